@@ -1,0 +1,56 @@
+# The few targets a newcomer needs. `make demo` and `make test` each set up .venv themselves.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export OMP_NUM_THREADS ?= 2
+export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
+
+.PHONY: help setup demo test lint fmt docs bench paper paper-small clean
+
+help:
+	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
+	@echo "make test         set up .venv and run lint + the test suite"
+	@echo "make lint         ruff, snakefmt --check, snakemake --lint"
+	@echo "make bench        benchmarks (results in reports/bench/)"
+	@echo "make paper-small  reduced paper benchmark (<= 20 min); make paper: the full one"
+
+setup: $(STAMP)
+
+# System packages (open3d needs libusb at import time), then the locked Python environment.
+$(STAMP): requirements.lock pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh "$(PYTHON)" "$(VENV)"
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m pipeline demo --out data/demo
+
+test: $(STAMP)
+	bash scripts/test.sh
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check pipeline tests benchmarks
+	$(VENV)/bin/ruff format --check pipeline tests benchmarks
+	$(VENV)/bin/snakefmt --check Snakefile workflows/
+	cd $$(mktemp -d) && $(CURDIR)/$(VENV)/bin/snakemake -s $(CURDIR)/Snakefile --configfile $(CURDIR)/workflows/config/demo.yaml --lint
+
+fmt: $(STAMP)
+	$(VENV)/bin/ruff format pipeline tests benchmarks
+	$(VENV)/bin/ruff check --fix pipeline tests benchmarks
+	$(VENV)/bin/snakefmt Snakefile workflows/
+
+docs: $(STAMP)
+	$(PY) -m pipeline.artifacts > docs/schemas.md
+
+bench: $(STAMP)
+	bash scripts/bench.sh
+
+paper-small: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 paper
+
+paper: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 paper
+
+clean:
+	rm -rf data/demo .snakemake .pytest_cache

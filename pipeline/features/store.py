@@ -1,0 +1,98 @@
+"""Per-image local-feature store: computed once per image, read by every later stage.
+
+Layout: ``RUN/features/<features_config_hash>/<sha256[:2]>/<sha256>.npz``, one file per distinct
+image content (duplicates share one file), written atomically. Keying on the file's SHA-256 and
+on the feature config hash makes re-runs on a grown photo archive extract only the new images,
+and a changed extractor setting never reads stale features.
+
+Each ``.npz`` (read with ``numpy.load(path, allow_pickle=False)``; no pickles) holds:
+
+=============== ============ ===============================================================
+key             dtype/shape  meaning
+=============== ============ ===============================================================
+keypoints       float32 M x2 (x, y) in pixels of the ORIGINAL image (EXIF-oriented), centre of
+                             the top-left pixel at (0.5, 0.5) as in COLMAP
+scores          float32 M    detector score (SIFT: scale)
+descriptors     float32 MxD  local descriptors (ALIKED D=128, DISK D=128, SIFT D=128 L1-root)
+image_size      int32 2      (width, height) of the original image, px
+feature_size    int32 2      (width, height) of the resized image the extractor saw, px
+extractor       str          extractor name, e.g. 'aliked'
+=============== ============ ===============================================================
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["LocalFeatures", "FeatureStore"]
+
+
+@dataclass
+class LocalFeatures:
+    """Local features of one image. Shapes: keypoints [M x 2], scores [M], descriptors [M x D]."""
+
+    keypoints: np.ndarray
+    scores: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]
+    feature_size: tuple[int, int]
+    extractor: str
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+    @property
+    def scale(self) -> float:
+        """feature_size / image_size along the long side (<= 1 when downscaled)."""
+        return max(self.feature_size) / max(max(self.image_size), 1)
+
+
+class FeatureStore:
+    """Content-addressed folder of :class:`LocalFeatures` files for one feature config."""
+
+    def __init__(self, features_dir: str | Path, config_hash: str) -> None:
+        self.root = Path(features_dir) / config_hash
+        self.config_hash = config_hash
+
+    def path(self, sha256: str) -> Path:
+        return self.root / sha256[:2] / f"{sha256}.npz"
+
+    def has(self, sha256: str) -> bool:
+        return self.path(sha256).is_file()
+
+    def write(self, sha256: str, feats: LocalFeatures) -> Path:
+        final = self.path(sha256)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{sha256}.", suffix=".tmp.npz", dir=final.parent)
+        os.close(fd)
+        try:
+            np.savez(
+                tmp,
+                keypoints=np.asarray(feats.keypoints, np.float32).reshape(-1, 2),
+                scores=np.asarray(feats.scores, np.float32).reshape(-1),
+                descriptors=np.asarray(feats.descriptors, np.float32).reshape(len(feats.keypoints), -1),
+                image_size=np.asarray(feats.image_size, np.int32),
+                feature_size=np.asarray(feats.feature_size, np.int32),
+                extractor=np.asarray(feats.extractor),
+            )
+            os.replace(tmp, final)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return final
+
+    def read(self, sha256: str) -> LocalFeatures:
+        with np.load(self.path(sha256), allow_pickle=False) as z:
+            return LocalFeatures(
+                keypoints=z["keypoints"],
+                scores=z["scores"],
+                descriptors=z["descriptors"],
+                image_size=tuple(int(v) for v in z["image_size"]),  # type: ignore[arg-type]
+                feature_size=tuple(int(v) for v in z["feature_size"]),  # type: ignore[arg-type]
+                extractor=str(z["extractor"]),
+            )
