@@ -366,6 +366,8 @@ def write_table(
 ) -> Path:
     """Validate ``data`` against ``spec`` and write it atomically with the ``ulvn`` metadata."""
     spec = TABLES[spec] if isinstance(spec, str) else spec
+    if vector_dim is None and not isinstance(data, pa.Table):
+        vector_dim = _infer_vector_dim(spec, data)
     if isinstance(data, pa.Table):
         table = data.select(spec.names)
     else:
@@ -399,6 +401,19 @@ def write_table(
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd", row_group_size=100_000)
     return Path(path)
+
+
+def _infer_vector_dim(spec: Table, data: Mapping[str, Any]) -> int | None:
+    import numpy as np
+
+    for c in spec.columns:
+        if c.type == FLOAT_VECTOR and c.name in data:
+            v = data[c.name]
+            if isinstance(v, np.ndarray) and v.ndim == 2:
+                return int(v.shape[1])
+            if len(v) and hasattr(v[0], "__len__"):
+                return len(v[0])
+    return None
 
 
 def _as_list_or_array(v: Any) -> Any:

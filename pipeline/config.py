@@ -207,6 +207,9 @@ class LocalizeConfig:
     fixed_w_p: float = 0.5  # prediction weight when fusion = fixed
     shortlist: int = 0  # FAISS top-M likelihood shortlist (0 = exact over all vertices)
     floor_log_likelihood: float = -50.0  # log-likelihood for vertices outside the shortlist
+    shortlist_index: str = "auto"  # faiss index of the shortlist: flat | hnsw | auto (hnsw from 5000 vertices)
+    lambda_sample: int = 1024  # shortlist mode: seeded vertex sample for the adaptive-lambda quantiles, count
+    seed: int = 0  # seed of the query perturbations and of the lambda sample
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -52,6 +52,13 @@ class LocalFeatures:
         return max(self.feature_size) / max(max(self.image_size), 1)
 
 
+def _as_matrix(descriptors: np.ndarray, m: int) -> np.ndarray:
+    """Descriptors as float32 ``[M x D]``, keeping D when M = 0 (a plain reshape(-1) cannot)."""
+    d = np.asarray(descriptors, np.float32)
+    width = d.shape[-1] if d.ndim == 2 else (d.size // m if m else 0)
+    return d.reshape(m, width)
+
+
 class FeatureStore:
     """Content-addressed folder of :class:`LocalFeatures` files for one feature config."""
 
@@ -75,7 +82,7 @@ class FeatureStore:
                 tmp,
                 keypoints=np.asarray(feats.keypoints, np.float32).reshape(-1, 2),
                 scores=np.asarray(feats.scores, np.float32).reshape(-1),
-                descriptors=np.asarray(feats.descriptors, np.float32).reshape(len(feats.keypoints), -1),
+                descriptors=_as_matrix(feats.descriptors, len(feats.keypoints)),
                 image_size=np.asarray(feats.image_size, np.int32),
                 feature_size=np.asarray(feats.feature_size, np.int32),
                 extractor=np.asarray(feats.extractor),
@@ -85,6 +92,11 @@ class FeatureStore:
             if os.path.exists(tmp):
                 os.unlink(tmp)
         return final
+
+    def num_keypoints(self, sha256: str) -> int:
+        """M of a stored image, reading only its ``scores`` array."""
+        with np.load(self.path(sha256), allow_pickle=False) as z:
+            return int(z["scores"].shape[0])
 
     def read(self, sha256: str) -> LocalFeatures:
         with np.load(self.path(sha256), allow_pickle=False) as z:

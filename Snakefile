@@ -1,0 +1,19 @@
+# Wiring only: the rules live in workflows/*.smk and call the pipeline CLI.
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "workflows/config/default.yaml"
+
+
+include: "workflows/common.smk"
+include: "workflows/sim.smk"
+include: "workflows/map.smk"
+include: "workflows/evaluate.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        all_targets(),

@@ -1,0 +1,212 @@
+"""``build``: run the RAVEL stages in order on one run directory.
+
+ingest -> features -> descriptors -> calibrate -> retrieval -> verify -> graph -> export
+
+Each stage is a module with ``main(cfg: BuildConfig, run: RunLayout) -> Path`` that skips its
+work when its output is fresh (same config hash and input fingerprint), so a re-run, or a run on a
+folder that grew overnight, only does new work. ``run.json`` records the source, the effective
+config and its hash, and per-stage wall times. A run directory built with another config is
+refused unless ``force``; two builds on one directory at once are refused by a lock.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import importlib
+import json
+import logging
+import os
+import platform
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+from pipeline.artifacts import RunLayout, git_commit, read_json, write_json
+from pipeline.config import BuildConfig, config_hash, to_dict
+from pipeline.errors import NotImplementedStage, UserError
+
+__all__ = ["STAGES", "main", "resolve_source", "run_lock", "print_summary", "build_hash"]
+
+log = logging.getLogger(__name__)
+
+# (stage name, module, attribute)
+STAGES: list[tuple[str, str, str]] = [
+    ("ingest", "pipeline.ingest", "main"),
+    ("features", "pipeline.features", "main"),
+    ("descriptors", "pipeline.descriptors", "main"),
+    ("calibrate", "pipeline.calibrate", "main"),
+    ("retrieval", "pipeline.retrieval", "main"),
+    ("verify", "pipeline.verify", "main"),
+    ("graph", "pipeline.graph", "main"),
+    ("export", "pipeline.colmap_export", "main"),
+]
+STAGE_NAMES = [s[0] for s in STAGES]
+
+
+def build_hash(cfg: BuildConfig) -> str:
+    """Hash of everything that changes the map (not worker counts or scheduler addresses)."""
+    d = to_dict(cfg)
+    d.pop("preset", None)
+    for key in ("workers", "scheduler", "chunk_size"):
+        d["verify"].pop(key, None)
+    d["features"].pop("device", None)
+    return config_hash(d)
+
+
+def resolve_source(source: Path) -> tuple[Path, Path | None]:
+    """(images_root, dataset_root): a dataset directory has images/ and images.parquet."""
+    source = Path(source)
+    if not source.exists():
+        raise UserError(source, "input folder not found")
+    if not source.is_dir():
+        raise UserError(source, "input must be a folder of images or a dataset directory")
+    if (source / "images").is_dir() and (source / "images.parquet").is_file():
+        return (source / "images").resolve(), source.resolve()
+    return source.resolve(), None
+
+
+@contextmanager
+def run_lock(run: RunLayout) -> Iterator[None]:
+    """Exclusive, non-blocking lock on RUN/.lock for the duration of a build."""
+    run.root.mkdir(parents=True, exist_ok=True)
+    fh = open(run.lock, "a+")  # noqa: SIM115 - held for the whole context
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(run.root, "another build is running on this run directory (locked)") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        yield
+    finally:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        finally:
+            fh.close()
+
+
+def _check_run_json(run: RunLayout, cfg: BuildConfig, images_root: Path, force: bool) -> dict[str, Any]:
+    bh = build_hash(cfg)
+    if run.run_json.is_file():
+        info = read_json(run.run_json)
+        if info.get("build_hash") != bh and not force:
+            raise UserError(
+                run.root,
+                f"was built with another config (preset {info.get('preset')}, hash {info.get('build_hash')}; "
+                f"now preset {cfg.preset}, hash {bh}): use --force to rebuild it, or another --out",
+            )
+        if info.get("images_root") != str(images_root) and not force:
+            raise UserError(
+                run.root, f"was built from {info.get('images_root')}, not {images_root}: use --force or another --out"
+            )
+        info.pop("_meta", None)
+        return info
+    return {}
+
+
+def main(
+    cfg: BuildConfig,
+    source: Path,
+    run_dir: Path,
+    *,
+    force: bool = False,
+    only: str | None = None,
+    until: str | None = None,
+    scheduler: str | None = None,
+) -> RunLayout:
+    """Build (or bring up to date) the map of ``source`` in ``run_dir``."""
+    import dataclasses
+
+    for name in (only, until):
+        if name is not None and name not in STAGE_NAMES:
+            raise UserError(None, f"unknown stage '{name}' (stages: {', '.join(STAGE_NAMES)})")
+    if scheduler:
+        cfg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, scheduler=scheduler))
+    images_root, dataset_root = resolve_source(source)
+    run = RunLayout(Path(run_dir))
+    with run_lock(run):
+        previous = _check_run_json(run, cfg, images_root, force)
+        info: dict[str, Any] = {
+            "pipeline_version": __version__,
+            "git_commit": git_commit(),
+            "source": str(Path(source).resolve()),
+            "images_root": str(images_root),
+            "dataset_root": str(dataset_root) if dataset_root else None,
+            "preset": cfg.preset,
+            "build_hash": build_hash(cfg),
+            "config": to_dict(cfg),
+            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+            "stages": previous.get("stages", {}),
+        }
+        write_json(run.run_json, info, config_hash=info["build_hash"])
+        selected = _select(only, until, cfg)
+        t_all = time.perf_counter()
+        for name, module, attr in STAGES:
+            if name not in selected:
+                continue
+            try:
+                mod = importlib.import_module(module)
+            except ModuleNotFoundError as exc:
+                if exc.name and module.startswith(exc.name):
+                    raise NotImplementedStage(f"build stage {name}") from None
+                raise
+            fn = getattr(mod, attr, None)
+            if fn is None:
+                raise NotImplementedStage(f"build stage {name}")
+            log.info("stage %s ...", name)
+            t0 = time.perf_counter()
+            fn(cfg, run)
+            dt = time.perf_counter() - t0
+            info["stages"][name] = {
+                "wall_time_s": round(dt, 3),
+                "finished_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            }
+            log.info("stage %s done in %.1f s", name, dt)
+            write_json(run.run_json, info, config_hash=info["build_hash"])
+        info["wall_time_s"] = round(sum(s["wall_time_s"] for s in info["stages"].values()), 3)
+        info["last_build_wall_time_s"] = round(time.perf_counter() - t_all, 3)
+        write_json(run.run_json, info, config_hash=info["build_hash"])
+    return run
+
+
+def _select(only: str | None, until: str | None, cfg: BuildConfig) -> list[str]:
+    if only:
+        return [only]
+    names = STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else list(STAGE_NAMES)
+    if "export" in names and (not cfg.export.enabled or not cfg.verify.enabled):
+        names.remove("export")
+    return names
+
+
+def print_summary(run: RunLayout) -> None:
+    """What the build wrote, and the graph stats."""
+    print(f"map written to {run.root}")
+    for label, path in [
+        ("images", run.images),
+        ("descriptors", run.descriptors),
+        ("calibration", run.calibration),
+        ("candidates", run.candidates),
+        ("verified", run.verified),
+        ("edges", run.edges),
+        ("colmap db", run.colmap_db),
+    ]:
+        if path.exists():
+            print(f"  {label:12s} {path}")
+    if run.calibration.is_file():
+        c = read_json(run.calibration)
+        print(
+            f"  calibration  tau={c.get('tau'):.1f} d_vpr={c.get('d_vpr'):.3f} "
+            f"({'fallback' if c.get('fallback_used') else 'calibrated'})"
+        )
+    if run.graph_stats.is_file():
+        s = read_json(run.graph_stats)
+        s.pop("_meta", None)
+        keys = ["vertices", "edges", "msf_edges", "loop_edges", "components", "largest_component", "mean_degree"]
+        keys += ["avg_shortest_path", "diameter"]
+        print("  graph        " + json.dumps({k: s[k] for k in keys if k in s}))

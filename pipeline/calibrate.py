@@ -1,0 +1,232 @@
+"""Stage 3: one-shot calibration of the inlier threshold tau and the retrieval radius d_VPR (RAVEL).
+
+Two anchors probe the collection: q0 (a seeded random 'ok' image with a descriptor, or
+``cfg.calibration.anchor``) and qf, the valid image whose global descriptor is farthest from q0's
+(FAISS search over all descriptors, -1 "no result" labels excluded). Each anchor is matched against
+every other image with the verification matcher and RANSAC (:func:`pipeline.verify.verify_pairs`, so
+the results also seed the verification cache). The pooled inlier counts are split by 2-means
+(``faiss.Kmeans``, k = 2, seeded): S_h is the cluster with the higher centroid, S_l the other, and
+
+    tau   = (min S_h + max S_l) / 2
+    d_VPR = max over the pairs in S_h of the L2 distance between the two global descriptors.
+
+Distances: plain L2 between L2-normalised descriptors (range [0, 2]) everywhere. The paper writes
+d_VPR with ||.||_2 but picks qf with the squared norm; the arg-max is the same either way, and we use
+plain L2 throughout, so the paper's fallback radius 1.7 is applied as an L2 distance (were it meant as
+squared L2 it would be sqrt(1.7) = 1.30 in our units).
+
+Degenerate cases fall back to the paper's tau = 15 and d_VPR = 1.7 (``fallback_used`` is recorded and a
+warning logged): calibration disabled, fewer than 2 * min_cluster_size samples, a cluster smaller than
+min_cluster_size, centroids closer than min_cluster_gap inliers, or an S_h made only of copies of the
+anchors (d_VPR = 0). The anchor-vs-itself pair is never a sample.
+
+Outputs: ``calibration.json`` (tau, d_vpr, distance_metric, anchors, fallback_used, fallback_reason,
+cluster_sizes, centroids, num_samples), ``calibration_samples.parquet`` and ``calibration.png``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, write_json, write_table
+from pipeline.config import BuildConfig, CalibrationConfig, config_hash
+from pipeline.errors import UserError
+
+__all__ = ["main", "choose_anchors", "two_means", "derive_thresholds", "Thresholds"]
+
+log = logging.getLogger(__name__)
+
+Thresholds = dict[str, Any]
+
+
+def choose_anchors(ids: np.ndarray, x: np.ndarray, cc: CalibrationConfig) -> tuple[int, int]:
+    """(q0, qf): q0 seeded random (or ``cc.anchor``), qf the farthest valid descriptor from q0.
+
+    ids: [N] image ids, x: [N x D] float32 unit descriptors. FAISS search over all N; invalid (-1)
+    labels and q0 itself are excluded. Ties in distance go to the smaller image id.
+    """
+    import faiss
+
+    if len(ids) < 2:
+        raise UserError("descriptors.parquet", f"calibration needs at least 2 images with descriptors, got {len(ids)}")
+    if cc.anchor >= 0:
+        hit = np.nonzero(ids == cc.anchor)[0]
+        if len(hit) == 0:
+            raise UserError("calibration.anchor", f"image_id {cc.anchor} is not an 'ok' image with a descriptor")
+        r0 = int(hit[0])
+    else:
+        r0 = int(np.random.default_rng(cc.seed).integers(len(ids)))
+    index = faiss.IndexFlatL2(x.shape[1])
+    index.add(x)
+    d2, lab = index.search(x[r0 : r0 + 1], len(ids))
+    d2, lab = d2[0], lab[0]
+    ok = (lab >= 0) & (lab != r0)
+    d2, lab = d2[ok], lab[ok]
+    far = np.lexsort((ids[lab], -d2))[0]
+    return int(ids[r0]), int(ids[lab[far]])
+
+
+def two_means(values: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """2-means of 1-D ``values`` [n] with faiss.Kmeans; returns (labels [n] with 1 = high cluster, centroids [2] (low, high))."""
+    import faiss
+
+    v = np.asarray(values, np.float32).reshape(-1, 1)
+    km = faiss.Kmeans(1, 2, niter=50, nredo=5, seed=int(seed), verbose=False, min_points_per_centroid=1, max_points_per_centroid=1 << 30)
+    km.train(v)
+    cent = km.centroids.reshape(-1).astype(np.float64)
+    _, lab = km.index.search(v, 1)
+    lab = lab.reshape(-1)
+    hi = int(np.argmax(cent))
+    labels = (lab == hi).astype(np.int64)
+    return labels, np.array([cent[1 - hi], cent[hi]])
+
+
+def derive_thresholds(inliers: np.ndarray, distances: np.ndarray, cc: CalibrationConfig) -> Thresholds:
+    """tau and d_VPR from pooled samples (inliers [n], L2 distances [n]); falls back when degenerate.
+
+    Returns dict with tau, d_vpr, fallback_used, fallback_reason, cluster_sizes, centroids, labels [n]
+    (1 = S_h, 0 = S_l, -1 = no clustering).
+    """
+    c = np.asarray(inliers, np.float64)
+    d = np.asarray(distances, np.float64)
+    n = len(c)
+    out: Thresholds = {"labels": np.full(n, -1, np.int64), "cluster_sizes": None, "centroids": None}
+    reason = ""
+    if not cc.enabled:
+        reason = "calibration disabled (calibration.enabled = false)"
+    elif n < 2 * max(1, cc.min_cluster_size):
+        reason = f"too few samples ({n} < 2 x min_cluster_size {cc.min_cluster_size})"
+    elif len(np.unique(c)) < 2:
+        reason = f"all {n} samples have the same inlier count ({c[0]:g})"
+    else:
+        labels, cent = two_means(c, cc.seed)
+        sizes = {"high": int(labels.sum()), "low": int(n - labels.sum())}
+        out.update(labels=labels, cluster_sizes=sizes, centroids={"low": float(cent[0]), "high": float(cent[1])})
+        if min(sizes.values()) < cc.min_cluster_size:
+            reason = f"a cluster is smaller than min_cluster_size {cc.min_cluster_size} ({sizes})"
+        elif cent[1] - cent[0] < cc.min_cluster_gap:
+            reason = f"centroids {cent[0]:.1f} and {cent[1]:.1f} are closer than min_cluster_gap {cc.min_cluster_gap}"
+        else:
+            s_h, s_l = c[labels == 1], c[labels == 0]
+            tau = 0.5 * (float(s_h.min()) + float(s_l.max()))
+            d_vpr = float(d[labels == 1].max())
+            if d_vpr <= 1e-6:
+                reason = "the high cluster holds only copies of the anchors (d_VPR = 0)"
+            else:
+                out.update(tau=tau, d_vpr=d_vpr, fallback_used=False, fallback_reason=None)
+                return out
+    out.update(tau=float(cc.fallback_tau), d_vpr=float(cc.fallback_d_vpr), fallback_used=True, fallback_reason=reason)
+    return out
+
+
+def _plot(path: Path, samples: pd.DataFrame, th: Thresholds) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pipeline.artifacts import atomic_path
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    c = samples["inliers"].to_numpy()
+    ax1.hist(c, bins=min(50, max(5, len(np.unique(c)))), color="#4c72b0")
+    ax1.axvline(th["tau"], color="#c44e52", ls="--", label=f"tau = {th['tau']:.1f}")
+    ax1.set_xlabel("RANSAC inliers (anchor vs image)")
+    ax1.set_ylabel("pairs")
+    ax1.legend()
+    colors = np.where(samples["cluster"].to_numpy() == "high", "#55a868", "#8c8c8c")
+    ax2.scatter(samples["distance"], c, s=8, c=colors)
+    ax2.axvline(th["d_vpr"], color="#c44e52", ls="--", label=f"d_VPR = {th['d_vpr']:.3f} (L2)")
+    ax2.set_xlabel("global descriptor distance (L2)")
+    ax2.set_ylabel("RANSAC inliers")
+    ax2.legend()
+    title = "calibration" + (f" - FALLBACK: {th['fallback_reason']}" if th["fallback_used"] else "")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
+    plt.close(fig)
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Calibrate tau and d_VPR; writes run.calibration, run.calibration_samples and run.calibration_png."""
+    from pipeline.retrieval import load_descriptors
+    from pipeline.verify import verify_hash
+
+    cc = cfg.calibration
+    cfg_hash = config_hash("calibration", cc, verify_hash(cfg) if cc.enabled else "")
+    fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.descriptors))
+    if is_fresh(run.calibration, cfg_hash, fp) and run.calibration_samples.exists():
+        log.info("calibration.json is up to date; skipping")
+        return run.calibration
+    t0 = time.perf_counter()
+    ids, x = load_descriptors(run)
+    samples = pd.DataFrame(
+        {"anchor": pd.Series(dtype=np.int32), "image_id": pd.Series(dtype=np.int32), "distance": pd.Series(dtype=np.float32)}
+    )
+    anchors: list[int] = []
+    if cc.enabled:
+        from pipeline.verify import verify_pairs
+
+        q0, qf = choose_anchors(ids, x, cc)
+        anchors = [q0, qf]
+        row = {int(v): k for k, v in enumerate(ids)}
+        parts = []
+        for q in anchors:
+            others = ids[ids != q]
+            dist = np.linalg.norm(x[[row[int(o)] for o in others]] - x[row[q]], axis=1).astype(np.float32)
+            parts.append(pd.DataFrame({"anchor": q, "image_id": others, "distance": dist}))
+        samples = pd.concat(parts, ignore_index=True)
+        log.info("calibration: anchors q0=%d, qf=%d; matching %d anchor pairs", q0, qf, len(samples))
+        pairs = pd.DataFrame(
+            {
+                "i": np.minimum(samples["anchor"], samples["image_id"]),
+                "j": np.maximum(samples["anchor"], samples["image_id"]),
+                "distance": samples["distance"],
+            }
+        )
+        res, _ = verify_pairs(cfg, run, pairs, tag="cal-")
+        samples["num_matches"] = res["num_matches"].to_numpy()
+        samples["inliers"] = res["inliers"].to_numpy()
+    else:
+        samples["num_matches"] = pd.Series(dtype=np.int32)
+        samples["inliers"] = pd.Series(dtype=np.int32)
+    th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
+    samples["cluster"] = np.where(th["labels"] == 1, "high", np.where(th["labels"] == 0, "low", "none"))
+    if th["fallback_used"]:
+        log.warning(
+            "calibration fell back to tau = %g, d_VPR = %g: %s", th["tau"], th["d_vpr"], th["fallback_reason"]
+        )
+    seconds = time.perf_counter() - t0
+    log.info("calibration: tau = %.2f inliers, d_VPR = %.4f (L2) from %d samples in %.1f s", th["tau"], th["d_vpr"], len(samples), seconds)
+    write_table(
+        run.calibration_samples,
+        "calibration_samples",
+        {c: samples[c].to_numpy() if c != "cluster" else samples[c].tolist() for c in
+         ("anchor", "image_id", "distance", "num_matches", "inliers", "cluster")},
+        config_hash=cfg_hash,
+        input_fingerprint=fp,
+    )
+    _plot(run.calibration_png, samples, th)
+    payload = {
+        "tau": th["tau"],
+        "d_vpr": th["d_vpr"],
+        "distance_metric": "l2",
+        "anchors": anchors,
+        "fallback_used": th["fallback_used"],
+        "fallback_reason": th["fallback_reason"],
+        "cluster_sizes": th["cluster_sizes"],
+        "centroids": th["centroids"],
+        "num_samples": len(samples),
+        "matcher": str(cfg.verify.matcher),
+        "ransac": str(cfg.verify.ransac),
+        "seconds": round(seconds, 3),
+        "note": "d_vpr is a plain L2 distance between L2-normalised descriptors (range [0, 2])",
+    }
+    return write_json(run.calibration, payload, config_hash=cfg_hash, input_fingerprint=fp)

@@ -1,0 +1,321 @@
+"""Command line: ``python -m pipeline <command> ...`` (also the ``pipeline`` console script).
+
+Every command has ``--help``. Stage modules are imported lazily so ``--help`` is instant and a
+command whose stage is missing says so (exit 2) instead of pretending. Bad input ends with one
+line ``error: <file>: <reason>`` and exit code 2; ``--debug`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pipeline import __version__
+from pipeline.errors import NotImplementedStage, UserError
+
+__all__ = ["main", "make_parser"]
+
+log = logging.getLogger("pipeline.cli")
+
+
+def _stage(module: str, attr: str, command: str) -> Callable[..., Any]:
+    """Import ``module.attr`` lazily; a missing stage module is a clear 'not implemented' error."""
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and (exc.name == module or module.startswith(exc.name + ".")):
+            raise NotImplementedStage(command) from None
+        raise
+    fn = getattr(mod, attr, None)
+    if fn is None:
+        raise NotImplementedStage(command)
+    return fn
+
+
+def _config_sections(args: argparse.Namespace) -> dict[str, Any]:
+    from pipeline.config import apply_overrides, load_yaml
+
+    data: dict[str, Any] = load_yaml(args.config) if getattr(args, "config", None) else {}
+    sets = getattr(args, "set", None) or []
+    return apply_overrides(data, sets) if sets else data
+
+
+def _section_config(args: argparse.Namespace, section: str, cls: type) -> Any:
+    from pipeline.config import from_dict
+
+    return from_dict(cls, _config_sections(args).get(section, {}), section)
+
+
+# ---------------------------------------------------------------------------------------- commands
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.config import SimConfig, from_dict, to_dict
+
+    base = to_dict(_section_config(args, "sim", SimConfig))
+    for key in ("seed", "width", "height", "scale", "streams", "stream_frames"):
+        value = getattr(args, key)
+        if value is not None:
+            base[key] = value
+    cfg = from_dict(SimConfig, base, "sim")
+    fn = _stage("pipeline.sim.dataset", "main", "simulate")
+    out = fn(cfg, args.scene, Path(args.out))
+    print(f"world {args.scene} written to {out}")
+    return 0
+
+
+def cmd_build(args: argparse.Namespace) -> int:
+    from pipeline import build
+    from pipeline.config import build_config
+
+    sections = _config_sections(args)
+    cfg = build_config(args.preset, sections.get("build", {}))
+    layout = build.main(
+        cfg,
+        Path(args.source),
+        Path(args.out),
+        force=args.force,
+        only=args.only,
+        until=args.until,
+        scheduler=args.scheduler,
+    )
+    if args.only is None and args.until is None:
+        build.print_summary(layout)
+    return 0
+
+
+def cmd_reconstruct(args: argparse.Namespace) -> int:
+    from pipeline.artifacts import RunLayout
+
+    fn = _stage("pipeline.colmap_export", "reconstruct", "reconstruct")
+    out = fn(_existing_run(args.run))
+    print(f"reconstruction written to {out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from pipeline.artifacts import DatasetLayout
+    from pipeline.config import EvaluateConfig
+
+    cfg = _section_config(args, "evaluate", EvaluateConfig)
+    fn = _stage("pipeline.evaluate", "main", "evaluate")
+    gt = Path(args.gt)
+    if not (gt / "images.parquet").is_file():
+        raise UserError(gt / "images.parquet", "ground-truth dataset has no images.parquet")
+    out = fn(cfg, _existing_run(args.run), DatasetLayout(gt))
+    _print_json_summary(out)
+    return 0
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from pipeline.config import LocalizeConfig
+
+    cfg = _section_config(args, "localize", LocalizeConfig)
+    fn = _stage("pipeline.localize", "main", "localize")
+    out = fn(
+        cfg,
+        _existing_run(args.run),
+        Path(args.stream),
+        condition=args.condition,
+        method=args.method,
+        out=Path(args.output) if args.output else None,
+    )
+    print(f"localization written to {out}")
+    return 0
+
+
+def cmd_navigate(args: argparse.Namespace) -> int:
+    from pipeline.artifacts import DatasetLayout
+    from pipeline.config import LocalizeConfig, NavigateConfig
+
+    cfg = _section_config(args, "navigate", NavigateConfig)
+    loc = _section_config(args, "localize", LocalizeConfig)
+    fn = _stage("pipeline.plan", "main", "navigate")
+    out = fn(cfg, loc, _existing_run(args.run), DatasetLayout(Path(args.world)), args.episodes)
+    print(f"navigation episodes written to {out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    fn = _stage("pipeline.report", "main", "report")
+    runs = [Path(r) for r in args.runs]
+    for r in runs:
+        _existing_run(r)
+    out = fn(
+        args.name,
+        runs,
+        out_root=Path(args.out_root),
+        title=args.title or "",
+        gt=[Path(g) for g in args.gt] if args.gt else None,
+        meta={"command": " ".join(["python -m pipeline", *sys.argv[1:]])},
+    )
+    print(f"report written to {out}")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline import inspect as insp
+
+    return insp.main(Path(args.run), as_json=args.json)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from pipeline import demo
+
+    return demo.main(Path(args.out), scene=args.scene, preset=args.preset, fresh=args.fresh)
+
+
+def _existing_run(path: str | Path) -> Any:
+    from pipeline.artifacts import RunLayout
+
+    p = Path(path)
+    if not p.is_dir():
+        raise UserError(p, "run directory not found")
+    if not (p / "run.json").is_file():
+        raise UserError(p, "not a run directory (no run.json; create one with `pipeline build`)")
+    return RunLayout(p)
+
+
+def _print_json_summary(path: Path) -> None:
+    import json
+
+    data = json.loads(Path(path).read_text())
+    data.pop("_meta", None)
+    print(f"wrote {path}")
+    for key in ("image", "node"):
+        if isinstance(data.get(key), dict):
+            m = data[key]
+            print(
+                f"  {key:5s} level: P={m.get('precision', float('nan')):.4f} R={m.get('recall', float('nan')):.4f} "
+                f"F1={m.get('f1', float('nan')):.4f} Acc={m.get('accuracy', float('nan')):.4f}"
+            )
+
+
+# ------------------------------------------------------------------------------------------ parser
+
+
+def make_parser() -> argparse.ArgumentParser:
+    def global_flags(sub: bool) -> argparse.ArgumentParser:
+        # Accepted before or after the command; the sub-level copy must not reset the top-level value.
+        g = argparse.ArgumentParser(add_help=False)
+        kw = {"default": argparse.SUPPRESS} if sub else {}
+        g.add_argument("--debug", action="store_true", help="show tracebacks instead of one-line errors", **kw)
+        g.add_argument("-v", "--verbose", action="count", help="more log output", **(kw or {"default": 0}))
+        g.add_argument("-q", "--quiet", action="store_true", help="warnings only, no progress bars", **kw)
+        g.add_argument("--log-file", help="also append the log to this file", **(kw or {"default": None}))
+        return g
+
+    common = global_flags(sub=True)
+
+    cfg = argparse.ArgumentParser(add_help=False)
+    cfg.add_argument("--config", metavar="FILE", help="YAML config (workflows/config/*.yaml format)")
+    cfg.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override one config field, e.g. --set build.verify.workers=1 (repeatable)",
+    )
+
+    p = argparse.ArgumentParser(
+        prog="pipeline",
+        description="Unordered photos -> verified topological map (RAVEL); localization (BPL); planning (BASS).",
+        parents=[global_flags(sub=False)],
+    )
+    p.add_argument("--version", action="version", version=f"pipeline {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    s = sub.add_parser("simulate", parents=[common, cfg], help="generate a simulated world (dataset directory)")
+    s.add_argument("--scene", required=True, help="world name: home-K or commercial-K (K=0..4 are the benchmark)")
+    s.add_argument("--out", required=True, metavar="DATASET_DIR", help="output dataset directory")
+    s.add_argument("--seed", type=int, help="layout seed (default: the scene's own seed)")
+    s.add_argument("--width", type=int, help="image width, px")
+    s.add_argument("--height", type=int, help="image height, px")
+    s.add_argument("--scale", type=float, help="world size factor (< 1 for small test worlds)")
+    s.add_argument("--streams", type=int, help="number of recorded trajectories")
+    s.add_argument("--stream-frames", dest="stream_frames", type=int, help="frames per trajectory")
+    s.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("build", parents=[common, cfg], help="build the topological map of an image folder or dataset")
+    b.add_argument("source", metavar="IMAGES_OR_DATASET_DIR", help="a folder of photos, or a dataset directory")
+    b.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created)")
+    b.add_argument("--preset", help="named preset, e.g. paper, fast, sift, no-msf; chain with '+' (fast+no-msf)")
+    b.add_argument("--force", action="store_true", help="reuse a RUN directory built with another config")
+    b.add_argument("--only", metavar="STAGE", help="run just this stage (its inputs must exist)")
+    b.add_argument("--until", metavar="STAGE", help="stop after this stage")
+    b.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler address for verification")
+    b.set_defaults(func=cmd_build)
+
+    r = sub.add_parser("reconstruct", parents=[common], help="SfM with pycolmap on RUN/colmap/database.db")
+    r.add_argument("run", metavar="RUN_DIR")
+    r.set_defaults(func=cmd_reconstruct)
+
+    e = sub.add_parser("evaluate", parents=[common, cfg], help="score a map against ground truth")
+    e.add_argument("run", metavar="RUN_DIR")
+    e.add_argument("--gt", required=True, metavar="DATASET_DIR", help="dataset directory with GT topology")
+    e.set_defaults(func=cmd_evaluate)
+
+    lo = sub.add_parser("localize", parents=[common, cfg], help="replay an image stream against a map (BPL)")
+    lo.add_argument("run", metavar="RUN_DIR")
+    lo.add_argument("--stream", required=True, metavar="STREAM_DIR", help="DATASET/streams/<name>")
+    lo.add_argument("--condition", default="clean", help="clean | rotation | rot+gauss | rot+poisson | rot+crop")
+    lo.add_argument("--method", default="bpl", help="bpl (default) or a baseline/ablation name")
+    lo.add_argument("--output", metavar="FILE", help="output Parquet (default RUN/localization/<stream>...)")
+    lo.set_defaults(func=cmd_localize)
+
+    n = sub.add_parser("navigate", parents=[common, cfg], help="simulated BASS navigation rollouts")
+    n.add_argument("run", metavar="RUN_DIR")
+    n.add_argument("--world", required=True, metavar="DATASET_DIR", help="simulated world the map was built from")
+    n.add_argument("--episodes", type=int, default=10, help="number of episodes")
+    n.set_defaults(func=cmd_navigate)
+
+    rp = sub.add_parser("report", parents=[common], help="write reports/<name>/ (Markdown + HTML) from runs")
+    rp.add_argument("name", help="report name (folder under --out-root)")
+    rp.add_argument("runs", nargs="+", metavar="RUN_DIR")
+    rp.add_argument("--gt", action="append", metavar="DATASET_DIR", help="ground truth per run (repeat, in order)")
+    rp.add_argument("--out-root", default="reports", help="parent folder of the report")
+    rp.add_argument("--title", help="report title")
+    rp.set_defaults(func=cmd_report)
+
+    i = sub.add_parser("inspect", parents=[common], help="list a run's artifacts: rows, versions, hashes, stats")
+    i.add_argument("run", metavar="RUN_DIR")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=cmd_inspect)
+
+    d = sub.add_parser("demo", parents=[common], help="generate a small world, map it, evaluate and localize")
+    d.add_argument("--out", default="data/demo", help="demo folder (world/ and run/ inside)")
+    d.add_argument("--scene", default="home-0", help="world to generate")
+    d.add_argument("--preset", default="fast", help="mapping preset")
+    d.add_argument("--fresh", action="store_true", help="delete the demo folder first")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pipeline import log as plog
+
+    parser = make_parser()
+    args = parser.parse_args(argv)
+    plog.setup(args.verbose, args.quiet, args.log_file)
+    t0 = time.perf_counter()
+    try:
+        rc = int(args.func(args) or 0)
+    except UserError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc.one_line()}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted (finished work is kept; re-run to resume)", file=sys.stderr)
+        return 130
+    log.debug("%s finished in %.1f s", args.command, time.perf_counter() - t0)
+    return rc
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,133 @@
+"""Generate ``workflows/config/config.schema.yaml`` (JSON Schema) from the config dataclasses.
+
+The dataclasses in :mod:`pipeline.config` are the single source of truth: their field types,
+defaults and the trailing comment of each field (its documentation, with the unit) become the
+schema that Snakemake's ``validate()`` and the CLI's ``--config`` loader apply. Regenerate with
+``python -m pipeline.config_schema > workflows/config/config.schema.yaml``; a test fails when the
+committed file is stale.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import inspect
+import re
+import typing
+from typing import Any
+
+import yaml
+
+from pipeline import config as C
+
+__all__ = ["schema", "render"]
+
+_FIELD_RE = re.compile(r"^\s+(\w+):\s*[^=#]+(?:=[^#]*)?#\s*(.+)$")
+
+
+def _comments(cls: type) -> dict[str, str]:
+    out = {}
+    for line in inspect.getsource(cls).splitlines():
+        m = _FIELD_RE.match(line)
+        if m:
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def _dataclass_schema(cls: type) -> dict[str, Any]:
+    hints = typing.get_type_hints(cls)
+    docs = _comments(cls)
+    props: dict[str, Any] = {}
+    defaults = cls()  # every config has defaults
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        value = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(tp):
+            sub = _dataclass_schema(tp)
+            sub["description"] = (tp.__doc__ or f.name).strip().splitlines()[0]
+            props[f.name] = sub
+            continue
+        entry: dict[str, Any]
+        if isinstance(tp, type) and issubclass(tp, enum.Enum):
+            entry = {"type": "string", "enum": [m.value for m in tp], "default": value.value}
+        elif tp is bool:
+            entry = {"type": "boolean", "default": value}
+        elif tp is int:
+            entry = {"type": "integer", "default": value}
+        elif tp is float:
+            entry = {"type": "number", "default": value}
+        else:
+            entry = {"type": "string", "default": value}
+        if f.name in docs:
+            entry["description"] = docs[f.name]
+        props[f.name] = entry
+    return {"type": "object", "additionalProperties": False, "properties": props}
+
+
+def schema() -> dict[str, Any]:
+    build = _dataclass_schema(C.BuildConfig)
+    build["description"] = "Mapping (RAVEL) settings: fields of pipeline.config.BuildConfig, on top of the preset."
+    build["properties"]["preset"]["enum"] = sorted(C.PRESETS)
+    build["properties"]["preset"].pop("enum")  # chains like 'fast+no-msf' are allowed
+    build["properties"]["preset"]["pattern"] = "^[a-z0-9-]+(\\+[a-z0-9-]+)*$"
+    sections = {
+        "sim": (C.SimConfig, "Simulated worlds (pipeline.config.SimConfig)."),
+        "localize": (C.LocalizeConfig, "BPL localization (pipeline.config.LocalizeConfig)."),
+        "navigate": (C.NavigateConfig, "BASS navigation (pipeline.config.NavigateConfig)."),
+        "evaluate": (C.EvaluateConfig, "Evaluation (pipeline.config.EvaluateConfig)."),
+    }
+    props: dict[str, Any] = {
+        "datadir": {"type": "string", "default": "data", "description": "Folder for generated worlds and runs."},
+        "worlds": {
+            "type": "array",
+            "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
+            "default": ["home-0"],
+            "description": "Simulated worlds to generate and map (home-K, commercial-K).",
+        },
+        "methods": {
+            "type": "object",
+            "additionalProperties": {"type": "string", "pattern": "^[a-z0-9-]+(\\+[a-z0-9-]+)*$"},
+            "default": {"ravel": "fast"},
+            "description": "Method name -> build preset (chain presets with '+').",
+        },
+        "conditions": {
+            "type": "array",
+            "items": {"type": "string", "enum": ["clean", "noise"]},
+            "default": ["clean"],
+            "description": "Mapping conditions: clean images, or the paper's +noise perturbations.",
+        },
+        "localize_conditions": {
+            "type": "array",
+            "items": {"type": "string", "enum": ["clean", "rotation", "rot+gauss", "rot+poisson", "rot+crop"]},
+            "default": ["clean"],
+            "description": "Query-stream perturbations for localization replay.",
+        },
+        "localize_methods": {
+            "type": "array",
+            "items": {"type": "string"},
+            "default": ["bpl"],
+            "description": "Localization methods (bpl and baselines) replayed on every stream.",
+        },
+        "build": build,
+    }
+    for key, (cls, desc) in sections.items():
+        s = _dataclass_schema(cls)
+        s["description"] = desc
+        props[key] = s
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": "pipeline workflow configuration",
+        "description": "Generated from pipeline/config.py by `python -m pipeline.config_schema`; do not edit.",
+        "type": "object",
+        "additionalProperties": False,
+        "properties": props,
+    }
+
+
+def render() -> str:
+    header = "# Generated from pipeline/config.py by `python -m pipeline.config_schema`; do not edit by hand.\n"
+    return header + yaml.safe_dump(schema(), sort_keys=False, width=120)
+
+
+if __name__ == "__main__":
+    print(render(), end="")

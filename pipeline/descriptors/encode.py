@@ -1,0 +1,319 @@
+"""RAVEL stage 2: one global descriptor per accepted image, and the matching query encoder.
+
+``main(cfg, run)`` writes ``RUN/descriptors.parquet`` (table ``descriptors``: ``image_id``,
+``descriptor`` fixed_size_list<float32>[D], unit L2 norm) with one row per ``status == 'ok'``
+image, duplicates included (they share the stored features of the content they duplicate).
+
+Encoders (``descriptors.encoder``):
+
+* ``vlad`` (default): VLAD over the stored local features (:mod:`pipeline.descriptors.vlad`). The
+  vocabulary ``RUN/vocabulary.npy`` is fitted once and then REUSED while its key (features hash +
+  vocabulary settings) matches, so the descriptors of a nightly growing collection stay comparable
+  from one night to the next; only a config change refits it.
+* ``checkpoint``: a user VPR checkpoint (:mod:`pipeline.descriptors.checkpoint`).
+* ``cnn-gem``: torchvision CNN + GeM (:mod:`pipeline.descriptors.cnn`), random weights unless
+  ``descriptors.checkpoint`` names a local torchvision state dict.
+
+:class:`QueryEncoder` rebuilds the encoder of an existing run from ``run.json`` so that stream
+frames are described exactly as the map images were.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import BuildConfig, Encoder, from_dict, to_dict
+from pipeline.errors import UserError
+from pipeline.features import features_hash
+from pipeline.features.image import load_image, resize_long_side
+from pipeline.features.store import FeatureStore
+
+from .vlad import Vocabulary, fit_pca, fit_vocabulary, l2_normalise, sample_indices
+
+__all__ = ["QueryEncoder", "descriptors_hash", "encode_collection", "main", "vocabulary_key"]
+
+log = logging.getLogger(__name__)
+
+
+# --------------------------------------------------------------------------------------- hashes
+def vocabulary_key(cfg: BuildConfig) -> str:
+    """Key of the VLAD vocabulary: the features hash and the settings that shape the vocabulary."""
+    from pipeline.config import config_hash
+
+    d = cfg.descriptors
+    return config_hash(
+        "vlad-vocabulary",
+        features_hash(cfg.features),
+        d.vocabulary_size,
+        d.kmeans_iterations,
+        d.kmeans_max_points,
+        d.pca_dim,
+        d.seed,
+    )
+
+
+def descriptors_hash(cfg: BuildConfig) -> str:
+    """Config hash of the descriptors table: encoder settings (+ features hash for VLAD)."""
+    from pipeline.config import config_hash
+
+    d = to_dict(cfg.descriptors)
+    if cfg.descriptors.encoder == Encoder.VLAD:
+        for unused in ("checkpoint", "cnn_arch", "image_size"):
+            d.pop(unused, None)
+        return config_hash("descriptors", d, features_hash(cfg.features))
+    for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points"):
+        d.pop(unused, None)
+    return config_hash("descriptors", d)
+
+
+# ------------------------------------------------------------------------------------- encoders
+def _rgb3(rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[..., None], 3, axis=2)
+    if rgb.ndim != 3 or rgb.shape[2] not in (3, 4):
+        raise ValueError(f"expected an H x W x 3 image, got shape {rgb.shape}")
+    if rgb.dtype != np.uint8:
+        raise ValueError(f"expected uint8 pixels, got {rgb.dtype}")
+    return np.ascontiguousarray(rgb[..., :3])
+
+
+class _VladQuery:
+    """VLAD of freshly extracted local features, with the run's vocabulary."""
+
+    def __init__(self, cfg: BuildConfig, vocabulary: Vocabulary) -> None:
+        self.cfg = cfg
+        self.vocabulary = vocabulary
+        self.dim = vocabulary.dim
+
+    def encode(self, rgb: np.ndarray) -> np.ndarray:
+        from pipeline.features.extract import extract
+
+        image = resize_long_side(_rgb3(rgb), self.cfg.features.resize_long_side)
+        _, _, desc = extract(self.cfg.features, image)
+        return self.vocabulary.encode(desc)
+
+
+def _net_encoder(cfg: BuildConfig) -> Any:
+    """The CNN/checkpoint encoder of ``cfg`` (a :class:`~pipeline.descriptors.cnn.NetEncoder`)."""
+    from .cnn import NetEncoder, build_cnn_gem
+    from .checkpoint import load_checkpoint
+
+    if cfg.descriptors.encoder == Encoder.CHECKPOINT:
+        if not cfg.descriptors.checkpoint:
+            raise UserError("descriptors.checkpoint", "encoder 'checkpoint' needs the path of a checkpoint file")
+        model, meta = load_checkpoint(cfg.descriptors.checkpoint)
+        return NetEncoder(model, image_size=int(meta["image_size"]), device=cfg.features.device, **meta["norm"])
+    model = build_cnn_gem(cfg.descriptors.cnn_arch, weights=cfg.descriptors.checkpoint or None, seed=cfg.descriptors.seed)
+    return NetEncoder(model, image_size=cfg.descriptors.image_size, device=cfg.features.device)
+
+
+class QueryEncoder:
+    """Global descriptors for new images (stream frames), consistent with a built map.
+
+    Reads the build config from ``run.json`` (key ``config``) and, for VLAD, the run's vocabulary;
+    ``encode(rgb [H x W x 3] uint8) -> [D] float32`` applies the same resizing, extractor and
+    normalisation as the map. ``dim`` is D.
+    """
+
+    def __init__(self, run: Any) -> None:
+        from pipeline.artifacts import RunLayout
+
+        self.run = run if isinstance(run, RunLayout) else RunLayout(Path(run))
+        info = self.run.run_info()
+        if "config" not in info:
+            raise UserError(self.run.run_json, "has no 'config' entry: not written by 'build'")
+        self.cfg: BuildConfig = from_dict(BuildConfig, info["config"], "run.json config")
+        if self.cfg.descriptors.encoder == Encoder.VLAD:
+            vocabulary = Vocabulary.load(self.run.vocabulary, vocabulary_key(self.cfg))
+            if vocabulary is None:
+                raise UserError(
+                    self.run.vocabulary, "missing or fitted for other settings: run 'build' to (re)create it"
+                )
+            self._impl: Any = _VladQuery(self.cfg, vocabulary)
+        else:
+            self._impl = _net_encoder(self.cfg)
+        self.dim: int = int(self._impl.dim)
+
+    def encode(self, rgb: np.ndarray) -> np.ndarray:
+        """Descriptor ``[D] float32`` (unit norm) of one RGB image ``[H x W x 3] uint8`` of any size."""
+        return self._impl.encode(rgb)
+
+    def encode_many(self, rgbs: Sequence[np.ndarray]) -> np.ndarray:
+        """Descriptors ``[N x D] float32`` of a list of RGB images."""
+        out = np.zeros((len(rgbs), self.dim), dtype=np.float32)
+        for i, rgb in enumerate(rgbs):
+            out[i] = self.encode(rgb)
+        return out
+
+
+def encode_collection(cfg: BuildConfig, rgbs: Sequence[np.ndarray]) -> tuple[np.ndarray, Vocabulary | None]:
+    """Describe an in-memory collection on its own (tests, simulations): ``([N x D] float32, vocabulary)``.
+
+    For VLAD the vocabulary (and PCA) is fitted on these images, as ``main`` would; for the network
+    encoders the returned vocabulary is None.
+    """
+    if cfg.descriptors.encoder != Encoder.VLAD:
+        enc = _net_encoder(cfg)
+        return np.stack([enc.encode(_rgb3(r)) for r in rgbs]) if len(rgbs) else np.zeros((0, enc.dim)), None
+    from pipeline.features.extract import extract
+
+    descs = [extract(cfg.features, resize_long_side(_rgb3(r), cfg.features.resize_long_side))[2] for r in rgbs]
+    vocabulary = _fit(cfg, descs, counts=[len(d) for d in descs], info={"source": "in-memory collection"})
+    return _encode_vlad(vocabulary, descs), vocabulary
+
+
+# -------------------------------------------------------------------------------------- VLAD fit
+def _fit(
+    cfg: BuildConfig, descs: Sequence[np.ndarray] | Any, counts: Sequence[int], info: dict[str, Any]
+) -> Vocabulary:
+    """Fit centroids (and PCA) from per-image descriptors; ``descs`` is indexable by image position."""
+    d = cfg.descriptors
+    picks = sample_indices(counts, d.kmeans_max_points, d.seed)
+    sample = [descs[i][rows] for i, rows in enumerate(picks) if len(rows)]
+    points = np.concatenate(sample) if sample else np.zeros((0, 128), np.float32)
+    t0 = time.perf_counter()
+    centroids = fit_vocabulary(points, d.vocabulary_size, d.kmeans_iterations, d.seed)
+    log.info(
+        "VLAD vocabulary: %d words from %d local descriptors of %d images (%.2f s)",
+        d.vocabulary_size,
+        len(points),
+        sum(1 for c in counts if c),
+        time.perf_counter() - t0,
+    )
+    vocabulary = Vocabulary(
+        centroids=centroids,
+        key=vocabulary_key(cfg),
+        info={
+            **info,
+            "features_hash": features_hash(cfg.features),
+            "descriptors_config": to_dict(d),
+            "num_points": len(points),
+            "num_images": sum(1 for c in counts if c),
+        },
+    )
+    if d.pca_dim > 0:
+        raw = np.stack([vocabulary.raw(descs[i]) for i, c in enumerate(counts) if c])
+        vocabulary.pca = fit_pca(raw, d.pca_dim)
+        log.info("PCA-whitening %d -> %d dims fitted on %d images", raw.shape[1], d.pca_dim, len(raw))
+    return vocabulary
+
+
+def _encode_vlad(vocabulary: Vocabulary, descs: Sequence[np.ndarray]) -> np.ndarray:
+    if not descs:
+        return np.zeros((0, vocabulary.dim), np.float32)
+    raw = np.stack([vocabulary.raw(x) for x in descs])
+    return vocabulary.finish(raw, np.array([len(x) == 0 for x in descs]))
+
+
+class _StoreDescriptors:
+    """Lazy per-image local descriptors from the feature store (a sequence indexed like ``shas``)."""
+
+    def __init__(self, store: FeatureStore, shas: list[str]) -> None:
+        self.store = store
+        self.shas = shas
+
+    def __len__(self) -> int:
+        return len(self.shas)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.store.read(self.shas[i]).descriptors
+
+
+# -------------------------------------------------------------------------------------- the stage
+def _vocabulary_fingerprint(run: Any) -> str:
+    from pipeline.artifacts import file_fingerprint
+
+    npy, sidecar, pca = Vocabulary.paths(run.vocabulary)
+    return ",".join(file_fingerprint(p) if p.is_file() else "-" for p in (npy, pca))
+
+
+def main(cfg: BuildConfig, run: Any) -> Path:
+    """Write ``run.descriptors`` for every accepted image of ``run``; returns its path (skips when fresh)."""
+    import pyarrow as pa
+
+    from pipeline import artifacts
+    from pipeline.log import progress
+
+    images = artifacts.read_table(run.images, "images").to_pydict()
+    rows = [
+        (int(i), sha, path)
+        for i, sha, path, status in zip(images["image_id"], images["sha256"], images["path"], images["status"])
+        if status == "ok"
+    ]
+    rows.sort()
+    encoder = Encoder(cfg.descriptors.encoder)
+    cfg_hash = descriptors_hash(cfg)
+
+    def input_fp() -> str:
+        parts: list[Any] = [artifacts.file_fingerprint(run.images)]
+        if encoder == Encoder.VLAD:
+            parts.append(_vocabulary_fingerprint(run))
+        elif cfg.descriptors.checkpoint and Path(cfg.descriptors.checkpoint).is_file():
+            parts.append(artifacts.file_fingerprint(cfg.descriptors.checkpoint))
+        return artifacts.fingerprint(*parts)
+
+    if artifacts.is_fresh(run.descriptors, cfg_hash, input_fp()):
+        log.info("descriptors: up to date (%s)", run.descriptors)
+        return Path(run.descriptors)
+
+    ids = np.array([r[0] for r in rows], dtype=np.int32)
+    t0 = time.perf_counter()
+    extra: dict[str, Any] = {"encoder": encoder.value}
+    if encoder == Encoder.VLAD:
+        store = FeatureStore(run.features_dir, features_hash(cfg.features))
+        unique = list(dict.fromkeys(sha for _, sha, _ in rows))  # distinct contents, image_id order
+        missing = [sha for sha in unique if not store.has(sha)]
+        if missing:
+            raise UserError(store.root, f"no local features for {len(missing)} image(s): run the features stage first")
+        key = vocabulary_key(cfg)
+        vocabulary = Vocabulary.load(run.vocabulary, key)
+        if vocabulary is None:
+            descs = _StoreDescriptors(store, unique)
+            counts = [store.num_keypoints(sha) for sha in unique]
+            vocabulary = _fit(cfg, descs, counts, info={"fitted_on": "collection"})
+            vocabulary.save(run.vocabulary)
+        else:
+            log.info("VLAD vocabulary reused (%s, key %s)", run.vocabulary, key)
+        by_sha: dict[str, np.ndarray] = {}
+        empty = 0
+        for sha in progress(unique, desc="descriptors", total=len(unique), unit="img"):
+            desc = store.read(sha).descriptors
+            empty += len(desc) == 0
+            by_sha[sha] = vocabulary.encode(desc)
+        if empty:
+            log.warning("descriptors: %d image(s) without keypoints got the fixed fallback descriptor", empty)
+        matrix = np.stack([by_sha[sha] for _, sha, _ in rows]) if rows else np.zeros((0, vocabulary.dim), np.float32)
+        extra.update({"vocabulary_key": key, "empty_images": int(empty)})
+    else:
+        net = _net_encoder(cfg)
+        root = run.images_root()
+        cache: dict[str, np.ndarray] = {}
+        for _, sha, path in progress(rows, desc="descriptors", total=len(rows), unit="img"):
+            if sha not in cache:
+                rgb, _ = load_image(root / path, 0)
+                cache[sha] = net.encode(rgb)
+        matrix = np.stack([cache[sha] for _, sha, _ in rows]) if rows else np.zeros((0, net.dim), np.float32)
+        extra.update({"checkpoint": cfg.descriptors.checkpoint, "arch": cfg.descriptors.cnn_arch})
+    matrix = l2_normalise(matrix)
+    dim = int(matrix.shape[1])
+    elapsed = time.perf_counter() - t0
+    log.info("descriptors: %d images, D = %d, %.4f s/image", len(rows), dim, elapsed / max(len(rows), 1))
+    table = pa.table(
+        {
+            "image_id": pa.array(ids, pa.int32()),
+            "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(matrix.reshape(-1), pa.float32()), dim),
+        }
+    )
+    extra["dim"] = dim
+    artifacts.write_table(
+        run.descriptors, "descriptors", table, config_hash=cfg_hash, input_fingerprint=input_fp(), extra=extra
+    )
+    return Path(run.descriptors)
+

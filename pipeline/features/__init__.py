@@ -1,0 +1,53 @@
+"""RAVEL stage 1: local features, extracted once per distinct image content and stored.
+
+``main(cfg, run)`` fills ``RUN/features/<features_hash>/`` (see :mod:`pipeline.features.store`)
+for every accepted, non-duplicate image of ``RUN/images.parquet`` that is not stored yet, so a
+re-run on a grown folder extracts only the new photos. Importing this package is cheap: torch,
+pycolmap and the models load on first use.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from pipeline.config import BuildConfig, FeaturesConfig, config_hash, to_dict
+from pipeline.features.image import load_image, resize_long_side
+from pipeline.features.store import FeatureStore, LocalFeatures
+
+if TYPE_CHECKING:
+    from pipeline.artifacts import RunLayout
+
+__all__ = [
+    "FeatureStore",
+    "LocalFeatures",
+    "features_hash",
+    "load_image",
+    "main",
+    "open_store",
+    "resize_long_side",
+]
+
+
+def features_hash(cfg: FeaturesConfig) -> str:
+    """Hash of the settings that change the features (everything but ``device``); names the store."""
+    values = to_dict(cfg)
+    values.pop("device", None)
+    return config_hash("features", values)
+
+
+def open_store(cfg: BuildConfig, run: RunLayout) -> FeatureStore:
+    """The feature store of ``run`` for the feature settings of ``cfg``."""
+    return FeatureStore(run.features_dir, features_hash(cfg.features))
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Extract the local features of every accepted image of ``run`` not stored yet; returns the store root.
+
+    Reads ``run.images`` (images with ``status == 'ok'`` and no ``duplicate_of``), loads each from
+    ``run.images_root() / path`` and writes one ``.npz`` per sha256 (keypoints in original-image px,
+    COLMAP convention). Images without keypoints are stored with M = 0 and logged.
+    """
+    from pipeline.features.extract import run_stage
+
+    return run_stage(cfg, run)

@@ -1,0 +1,97 @@
+"""``inspect RUN``: every artifact present, with rows, schema version, creation time, config hash.
+
+For the graph it also prints the stats of graph_stats.json; ``--json`` prints one JSON document.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from pipeline.artifacts import RunLayout, read_json, read_meta
+from pipeline.errors import UserError
+
+__all__ = ["main", "collect"]
+
+
+def collect(run_dir: Path) -> dict[str, Any]:
+    """Describe the artifacts of ``run_dir`` (Parquet and JSON files, feature store, COLMAP db)."""
+    run = RunLayout(run_dir)
+    if not run.root.is_dir():
+        raise UserError(run.root, "run directory not found")
+    if not run.run_json.is_file():
+        raise UserError(run.root, "not a run directory (no run.json)")
+    info = read_json(run.run_json)
+    out: dict[str, Any] = {
+        "run": str(run.root),
+        "preset": info.get("preset"),
+        "build_hash": info.get("build_hash"),
+        "source": info.get("source"),
+        "wall_time_s": info.get("wall_time_s"),
+        "artifacts": [],
+    }
+    for path in sorted(run.root.rglob("*.parquet")):
+        if run.verify_chunks in path.parents or "cache" in path.relative_to(run.root).parts:
+            continue
+        entry: dict[str, Any] = {"file": path.relative_to(run.root).as_posix(), "kind": "parquet"}
+        try:
+            meta = read_meta(path)
+            entry.update(
+                table=meta.get("table"),
+                rows=meta.get("rows"),
+                schema_version=meta.get("schema_version"),
+                created_at=meta.get("created_at"),
+                config_hash=meta.get("config_hash"),
+                producer=meta.get("producer"),
+            )
+        except UserError as exc:
+            entry["error"] = exc.reason
+        out["artifacts"].append(entry)
+    for path in sorted(run.root.glob("*.json")):
+        data = read_json(path)
+        meta = data.get("_meta", {})
+        out["artifacts"].append(
+            {
+                "file": path.name,
+                "kind": "json",
+                "created_at": meta.get("created_at"),
+                "config_hash": meta.get("config_hash"),
+            }
+        )
+    if run.features_dir.is_dir():
+        n = sum(1 for _ in run.features_dir.rglob("*.npz"))
+        out["artifacts"].append({"file": "features/", "kind": "feature store", "rows": n})
+    if run.colmap_db.is_file():
+        out["artifacts"].append({"file": "colmap/database.db", "kind": "colmap database"})
+    if run.graph_stats.is_file():
+        stats = read_json(run.graph_stats)
+        stats.pop("_meta", None)
+        out["graph"] = stats
+    if run.calibration.is_file():
+        cal = read_json(run.calibration)
+        out["calibration"] = {k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "anchors")}
+    return out
+
+
+def main(run_dir: Path, as_json: bool = False) -> int:
+    data = collect(run_dir)
+    if as_json:
+        print(json.dumps(data, indent=2, sort_keys=True))
+        return 0
+    print(f"run {data['run']}  preset={data['preset']}  build_hash={data['build_hash']}")
+    print(f"source {data['source']}  wall_time_s={data['wall_time_s']}")
+    print(f"{'artifact':34s} {'rows':>8s} {'schema':>6s}  {'created':20s}  config_hash")
+    for a in data["artifacts"]:
+        rows = "" if a.get("rows") is None else str(a["rows"])
+        ver = "" if a.get("schema_version") is None else f"v{a['schema_version']}"
+        line = f"{a['file']:34s} {rows:>8s} {ver:>6s}  {a.get('created_at') or '':20s}  {a.get('config_hash') or ''}"
+        if a.get("error"):
+            line += f"  ERROR: {a['error']}"
+        print(line)
+    if "calibration" in data:
+        c = data["calibration"]
+        print(f"calibration: tau={c['tau']} d_vpr={c['d_vpr']} fallback_used={c['fallback_used']}")
+    if "graph" in data:
+        print("graph: " + ", ".join(f"{k}={v}" for k, v in sorted(data["graph"].items())))
+    return 0

@@ -1,0 +1,832 @@
+"""BPL: Belief Propagation Localization of an image stream on the topological map.
+
+The filter keeps a belief ``b_t`` over the map's vertices (the accepted images of a run) and
+runs one prediction-correction cycle per query frame:
+
+1. prediction ``bbar_t = b_{t-1} T`` with ``T`` the row-normalised K-hop reachability
+   ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never dense);
+2. likelihood ``L_i = exp(-lambda d_i)`` of the query descriptor ``z_t`` against every vertex
+   descriptor ``z_i`` (or a FAISS shortlist of them on large maps);
+3. fusion weights ``w_p`` / ``w_o = 1 - w_p`` from the normalised entropy of a belief;
+4. posterior ``b_t ∝ bbar_t^w_p L^w_o``, computed in log space, and the MAP vertex.
+
+Where the paper's main text and its appendix disagree, both variants are implemented and
+:class:`pipeline.config.LocalizeConfig` picks one (the defaults are marked *default*):
+
+=================  ===========================================  ==============================================
+choice             main text (§BPL)                             appendix (Alg. 1 + derivation)
+=================  ===========================================  ==============================================
+distance           squared L2 ``||z_t - z_i||^2`` (*default*)   Alg. 1: squared L2; prose: "Euclidean" (``l2``)
+lambda             fixed, 5 (impl. details say 10)              adaptive ``ln(delta) / (q97.5(d) - q2.5(d))``,
+                                                                delta = 5 (*default*)
+fusion weight      ``w_p = 1 - H_n(b_{t-1})`` of the PRIOR      piecewise in ``eta = H_n(bbar_t)`` of the
+                   belief (``fusion = entropy``)                PREDICTED belief (*default*, ``piecewise``)
+=================  ===========================================  ==============================================
+
+``lambda_fixed`` defaults to 10 (implementation details); the main text's 5 is one config
+value away. ``fusion = fixed`` is the ablation "without adaptive fusion".
+
+Poses are not used here; where they appear (ground truth), they follow the project convention:
+``x_m``, ``y_m`` on the floor plane, ``yaw_rad`` counter-clockwise from +x, camera poses named by
+direction (``cam_from_world`` maps world points into the camera frame, ``world_from_cam`` back).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+import scipy.sparse as sp
+
+from pipeline.artifacts import (
+    DatasetLayout,
+    RunLayout,
+    file_fingerprint,
+    fingerprint,
+    is_fresh,
+    read_json,
+    read_table,
+    write_json,
+    write_table,
+)
+from pipeline.config import LocalizeConfig, config_hash, to_dict
+from pipeline.errors import UserError
+from pipeline.log import progress
+
+if TYPE_CHECKING:
+    import faiss
+
+__all__ = [
+    "TransitionModel",
+    "BPLFilter",
+    "StepResult",
+    "Localizer",
+    "MapData",
+    "load_map",
+    "distances_to",
+    "adaptive_lambda",
+    "piecewise_w_p",
+    "normalized_entropy",
+    "replay",
+    "query_descriptors",
+    "output_path",
+    "main",
+]
+
+log = logging.getLogger(__name__)
+
+# Beliefs below this fraction of the predicted maximum count as outside the "support" that the
+# shortlist likelihood always evaluates exactly.
+SUPPORT_EPS = 1e-9
+HNSW_FROM = 5000  # 'auto' shortlist index: exact flat search below this many vertices
+
+
+# --------------------------------------------------------------------------------------------
+# Transition model
+# --------------------------------------------------------------------------------------------
+
+
+def _adjacency(n: int, i: np.ndarray, j: np.ndarray) -> sp.csr_matrix:
+    """Binary symmetric adjacency [N x N] (float64 CSR) without self loops."""
+    i = np.asarray(i, dtype=np.int64).ravel()
+    j = np.asarray(j, dtype=np.int64).ravel()
+    if i.shape != j.shape:
+        raise ValueError("edge endpoint arrays differ in length")
+    if i.size and (min(i.min(), j.min()) < 0 or max(i.max(), j.max()) >= n):
+        raise ValueError(f"edge endpoint outside 0..{n - 1}")
+    keep = i != j
+    i, j = i[keep], j[keep]
+    rows = np.concatenate([i, j])
+    cols = np.concatenate([j, i])
+    a = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n), dtype=np.float64)
+    a.sum_duplicates()
+    a.data[:] = 1.0  # parallel edges count once
+    return a
+
+
+class TransitionModel:
+    """Row-stochastic K-hop transition ``T = rownorm(sum_{m=0..K} A^m)`` on a sparse graph.
+
+    ``matrix`` is ``T`` [N x N] (CSR, float64): ``T[i, j] > 0`` exactly when the hop distance
+    between ``i`` and ``j`` is at most K. :meth:`predict` computes ``bbar = b T`` either with
+    ``T`` or, when cheaper, in factored form ``C (b / r)`` (``r`` = row sums of ``C``, ``C``
+    symmetric) by K sparse products with ``A`` (Horner's scheme): both are exact.
+    """
+
+    def __init__(self, adjacency: sp.csr_matrix, hops: int, matrix: sp.csr_matrix | None = None) -> None:
+        if hops < 0:
+            raise ValueError("hops must be >= 0")
+        self.adjacency = sp.csr_matrix(adjacency, dtype=np.float64)
+        self.hops = int(hops)
+        self.n = int(self.adjacency.shape[0])
+        self.row_sums = self._horner(np.ones(self.n))  # [N] sum_j C_ij (number of <=K walks)
+        self._matrix = matrix
+
+    @classmethod
+    def from_edges(cls, n_vertices: int, i: np.ndarray, j: np.ndarray, hops: int = 3) -> TransitionModel:
+        """Build from an undirected edge list (``i[k]``-``j[k]``, vertex indices 0..N-1)."""
+        a = _adjacency(int(n_vertices), i, j)
+        model = cls(a, hops)
+        model._matrix = model._build_matrix()
+        return model
+
+    @classmethod
+    def cached(
+        cls, cache_dir: Path, key: str, n_vertices: int, i: np.ndarray, j: np.ndarray, hops: int = 3
+    ) -> TransitionModel:
+        """Like :meth:`from_edges`, reusing ``cache_dir/transition-K{hops}-{key}.npz`` when present.
+
+        ``key`` must identify the edge list (e.g. the edges file fingerprint). The file holds the
+        CSR arrays of ``T`` (``scipy.sparse.save_npz``, no pickle).
+        """
+        path = Path(cache_dir) / f"transition-K{hops}-{key}.npz"
+        a = _adjacency(int(n_vertices), i, j)
+        if path.is_file():
+            try:
+                t = sp.load_npz(path).tocsr()
+                if t.shape == (n_vertices, n_vertices):
+                    log.debug("transition loaded from %s", path)
+                    return cls(a, hops, t)
+            except (OSError, ValueError) as exc:
+                log.warning("ignoring unreadable transition cache %s (%s)", path, exc)
+        model = cls(a, hops)
+        model._matrix = model._build_matrix()
+        model.save(path)
+        return model
+
+    def save(self, path: Path) -> Path:
+        """Write ``T`` as a CSR .npz (atomic)."""
+        from pipeline.artifacts import atomic_path
+
+        with atomic_path(path, suffix=".npz") as tmp:
+            sp.save_npz(tmp, self.matrix, compressed=False)
+        return Path(path)
+
+    def _build_matrix(self) -> sp.csr_matrix:
+        n = self.n
+        eye = sp.identity(n, dtype=np.float64, format="csr")
+        c = eye.copy()
+        power = eye
+        for _ in range(self.hops):
+            power = (power @ self.adjacency).tocsr()  # walk counts grow fast: float64
+            c = c + power
+        c = c.tocsr()
+        c.sum_duplicates()
+        t = sp.diags(1.0 / np.asarray(c.sum(axis=1)).ravel()) @ c
+        return sp.csr_matrix(t)
+
+    @property
+    def matrix(self) -> sp.csr_matrix:
+        """``T`` [N x N] CSR float64, rows sum to 1."""
+        if self._matrix is None:
+            self._matrix = self._build_matrix()
+        return self._matrix
+
+    def _horner(self, x: np.ndarray) -> np.ndarray:
+        y = x
+        for _ in range(self.hops):
+            y = x + self.adjacency @ y
+        return y
+
+    @property
+    def factored_cost(self) -> int:
+        return self.hops * int(self.adjacency.nnz) + (self.hops + 1) * self.n
+
+    def predict(self, belief: np.ndarray, how: str = "auto") -> np.ndarray:
+        """``bbar = b T`` for a belief [N] (float64); ``how`` = auto | matrix | factored."""
+        if how == "auto":
+            how = "matrix" if self._matrix is not None and self._matrix.nnz <= self.factored_cost else "factored"
+        if how == "matrix":
+            return self.matrix.T @ belief
+        return self._horner(belief / self.row_sums)
+
+    def neighbours(self, vertex: int) -> np.ndarray:
+        """Vertices within K hops of ``vertex`` (including itself)."""
+        t = self.matrix
+        return t.indices[t.indptr[vertex] : t.indptr[vertex + 1]]
+
+
+# --------------------------------------------------------------------------------------------
+# Filter pieces
+# --------------------------------------------------------------------------------------------
+
+
+def distances_to(
+    query: np.ndarray, descriptors: np.ndarray, sq_norms: np.ndarray | None = None, kind: str = "l2sq"
+) -> np.ndarray:
+    """Distances [N] from ``query`` [D] to ``descriptors`` [N x D] without an N x N anything.
+
+    ``kind = 'l2sq'``: squared L2 (range [0, 4] for unit vectors); ``'l2'``: plain L2 ([0, 2]).
+    """
+    q = np.asarray(query, dtype=np.float32).ravel()
+    if sq_norms is None:
+        sq_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+    d = sq_norms + float(q @ q) - 2.0 * (descriptors @ q)
+    d = np.maximum(d.astype(np.float64), 0.0)
+    if kind == "l2":
+        return np.sqrt(d)
+    if kind != "l2sq":
+        raise UserError("localize.distance", f"'{kind}' is not one of: l2sq, l2")
+    return d
+
+
+def adaptive_lambda(d: np.ndarray, delta: float, fallback: float) -> float:
+    """Appendix: ``lambda = ln(delta) / (q_0.975(d) - q_0.025(d))``.
+
+    Guard: when the 95 % spread is (numerically) zero the likelihood would be flat anyway and
+    the formula divides by zero: ``fallback`` (the fixed lambda) is returned.
+    """
+    if d.size < 2:
+        return float(fallback)
+    lo, hi = np.quantile(d, [0.025, 0.975])
+    spread = float(hi - lo)
+    if not math.isfinite(spread) or spread <= 1e-12:
+        return float(fallback)
+    return float(math.log(delta) / spread)
+
+
+def piecewise_w_p(eta: float) -> float:
+    """Appendix schedule: 0.6 below eta 0.3, linear 0.6 - 0.75 (eta - 0.3) up to 0.7, then 0.3."""
+    if eta < 0.3:
+        return 0.6
+    if eta <= 0.7:
+        return 0.6 - 0.75 * (eta - 0.3)
+    return 0.3
+
+
+def normalized_entropy(p: np.ndarray, log_p: np.ndarray | None = None) -> float:
+    """``H_n(p) = -sum p ln p / ln N`` in [0, 1] (0 for N = 1); zero entries contribute 0."""
+    n = p.size
+    if n <= 1:
+        return 0.0
+    if log_p is None:
+        with np.errstate(divide="ignore"):
+            log_p = np.log(p)
+    terms = np.where(p > 0, log_p, 0.0)
+    h = -float(np.dot(p, terms)) / math.log(n)
+    return min(max(h, 0.0), 1.0)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One filter update.
+
+    estimate: MAP vertex (row index into the map descriptors); map_prob: its posterior;
+    entropy: normalised entropy of the belief that set the fusion weight (prior for 'entropy',
+    predicted for 'piecewise' and 'fixed'); w_p: prediction weight; top5: [5] most probable
+    vertices (best first); belief: [N] float64 posterior (the filter's state: copy to keep).
+    """
+
+    estimate: int
+    map_prob: float
+    entropy: float
+    w_p: float
+    top5: np.ndarray
+    belief: np.ndarray
+
+
+class Localizer(Protocol):
+    """What :func:`replay` drives: BPL and every baseline."""
+
+    def reset(self, belief: np.ndarray | None = None) -> None: ...
+
+    def update(self, descriptor: np.ndarray) -> StepResult: ...
+
+
+def _top(values: np.ndarray, k: int = 5) -> np.ndarray:
+    k = min(k, values.size)
+    idx = np.argpartition(-values, k - 1)[:k]
+    return idx[np.argsort(-values[idx], kind="stable")]
+
+
+class BPLFilter:
+    """The BPL filter over N map vertices.
+
+    transition: :class:`TransitionModel` on the N vertices; map_descriptors: [N x D] float32
+    (L2-normalised global descriptors, row = vertex); cfg: :class:`LocalizeConfig`.
+
+    With ``cfg.shortlist = M`` (0 < M < N) the likelihood is evaluated exactly only on the union
+    of a FAISS top-M shortlist of the query and the support of the predicted belief (entries
+    above ``1e-9`` of its maximum, at most M of them, largest first); every other vertex gets the
+    shortlist's worst log-likelihood plus ``cfg.floor_log_likelihood``. The adaptive lambda then
+    takes its quantiles over a fixed seeded sample of ``cfg.lambda_sample`` vertices (all of
+    them on maps that small), not over the shortlist, whose distances are the smallest ones and
+    would inflate lambda.
+    """
+
+    def __init__(self, transition: TransitionModel, map_descriptors: np.ndarray, cfg: LocalizeConfig) -> None:
+        z = np.ascontiguousarray(map_descriptors, dtype=np.float32)
+        if z.ndim != 2 or z.shape[0] != transition.n:
+            raise ValueError(f"map_descriptors must be [N x D] with N = {transition.n}, got {z.shape}")
+        if cfg.lambda_mode not in ("adaptive", "fixed"):
+            raise UserError("localize.lambda_mode", f"'{cfg.lambda_mode}' is not one of: adaptive, fixed")
+        if cfg.fusion not in ("piecewise", "entropy", "fixed"):
+            raise UserError("localize.fusion", f"'{cfg.fusion}' is not one of: piecewise, entropy, fixed")
+        if cfg.distance not in ("l2sq", "l2"):
+            raise UserError("localize.distance", f"'{cfg.distance}' is not one of: l2sq, l2")
+        if not 0.0 <= cfg.fixed_w_p <= 1.0:
+            raise UserError("localize.fixed_w_p", "must lie in [0, 1]")
+        self.transition = transition
+        self.cfg = cfg
+        self.descriptors = z
+        self.n, self.dim = z.shape
+        self.sq_norms = np.einsum("ij,ij->i", z, z)
+        self.use_shortlist = 0 < cfg.shortlist < self.n
+        self._index: faiss.Index | None = None
+        self._sample: np.ndarray | None = None
+        if self.use_shortlist:
+            self._index = self._build_index()
+            if self.n > cfg.lambda_sample:
+                rng = np.random.default_rng(cfg.seed)
+                self._sample = np.sort(rng.choice(self.n, size=cfg.lambda_sample, replace=False))
+                self._sample_z = np.ascontiguousarray(z[self._sample])
+                self._sample_sq = self.sq_norms[self._sample]
+        self.reset()
+
+    def _build_index(self) -> faiss.Index:
+        import faiss
+
+        kind = self.cfg.shortlist_index
+        if kind == "auto":
+            kind = "hnsw" if self.n >= HNSW_FROM else "flat"
+        if kind == "flat":
+            index = faiss.IndexFlatL2(self.dim)
+        elif kind == "hnsw":
+            index = faiss.IndexHNSWFlat(self.dim, 32)
+            index.hnsw.efConstruction = 64
+            index.hnsw.efSearch = max(2 * self.cfg.shortlist, 64)
+        else:
+            raise UserError("localize.shortlist_index", f"'{kind}' is not one of: auto, flat, hnsw")
+        index.add(self.descriptors)
+        return index
+
+    # -- state ------------------------------------------------------------------------------
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        """Start from ``belief`` [N] (normalised here) or the uniform belief."""
+        if belief is None:
+            b = np.full(self.n, 1.0 / self.n)
+        else:
+            b = np.asarray(belief, dtype=np.float64).ravel()
+            if b.size != self.n or np.any(b < 0) or not np.isfinite(b).all() or b.sum() <= 0:
+                raise ValueError("belief must be a non-negative finite [N] vector with positive mass")
+            b = b / b.sum()
+        with np.errstate(divide="ignore"):
+            self._log_b = np.log(b)
+        self._b = b
+        self._entropy = normalized_entropy(b, self._log_b)
+
+    @property
+    def belief(self) -> np.ndarray:
+        """Current posterior [N] (a view: copy to keep)."""
+        return self._b
+
+    # -- likelihood -------------------------------------------------------------------------
+
+    def _lambda(self, d_for_quantiles: np.ndarray) -> float:
+        if self.cfg.lambda_mode == "fixed":
+            return float(self.cfg.lambda_fixed)
+        return adaptive_lambda(d_for_quantiles, self.cfg.delta, self.cfg.lambda_fixed)
+
+    def log_likelihood(self, descriptor: np.ndarray, predicted: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """Log-likelihood [N] ``-lambda d_i`` of a query descriptor [D], and the lambda used."""
+        q = np.asarray(descriptor, dtype=np.float32).ravel()
+        if q.size != self.dim:
+            raise ValueError(f"query descriptor has {q.size} dims, the map {self.dim}")
+        if not self.use_shortlist:
+            d = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
+            lam = self._lambda(d)
+            return -lam * d, lam
+        assert self._index is not None
+        m = self.cfg.shortlist
+        _, ids = self._index.search(q[None, :], m)
+        short = ids[0][ids[0] >= 0]
+        cand = short
+        if predicted is not None:
+            support = np.flatnonzero(predicted >= SUPPORT_EPS * predicted.max())
+            if support.size > m:
+                support = support[np.argpartition(-predicted[support], m - 1)[:m]]
+            cand = np.union1d(short, support)
+        d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance)
+        if self.cfg.lambda_mode == "fixed":
+            lam = float(self.cfg.lambda_fixed)
+        elif self._sample is None:
+            lam = self._lambda(distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance))
+        else:
+            lam = self._lambda(distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance))
+        ll_cand = -lam * d_cand
+        in_short = np.isin(cand, short, assume_unique=True)
+        worst = float(ll_cand[in_short].min()) if in_short.any() else float(ll_cand.min())
+        out = np.full(self.n, worst + self.cfg.floor_log_likelihood)
+        out[cand] = ll_cand
+        return out, lam
+
+    # -- update -----------------------------------------------------------------------------
+
+    def _w_p(self, eta_prior: float, eta_pred: float) -> tuple[float, float]:
+        if self.cfg.fusion == "entropy":  # main text: prior belief b_{t-1}
+            return 1.0 - eta_prior, eta_prior
+        if self.cfg.fusion == "piecewise":  # appendix: predicted belief bbar_t
+            return piecewise_w_p(eta_pred), eta_pred
+        return float(self.cfg.fixed_w_p), eta_pred
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
+        pred = self.transition.predict(self._b)
+        with np.errstate(divide="ignore"):
+            log_pred = np.log(pred)  # -inf where unreachable
+        eta_pred = normalized_entropy(pred, log_pred) if self.cfg.fusion != "entropy" else 0.0
+        w_p, eta = self._w_p(self._entropy, eta_pred)
+        w_o = 1.0 - w_p
+        log_l, _ = self.log_likelihood(descriptor, pred if self.use_shortlist else None)
+        # b ∝ bbar^w_p L^w_o in log space; a zero weight drops its term (0 * -inf would be nan)
+        if w_p <= 0.0:
+            log_post = w_o * log_l
+        elif w_o <= 0.0:
+            log_post = w_p * log_pred
+        else:
+            log_post = w_p * log_pred + w_o * log_l
+        top = float(np.max(log_post))
+        shifted = log_post - top
+        b = np.exp(shifted)
+        total = float(b.sum())
+        b /= total
+        self._b = b
+        self._log_b = shifted - math.log(total)
+        self._entropy = normalized_entropy(b, self._log_b)
+        est = int(np.argmax(b))
+        return StepResult(est, float(b[est]), float(eta), float(w_p), _top(b), b)
+
+
+# --------------------------------------------------------------------------------------------
+# Map + ground truth loading
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MapData:
+    """A run's map as the replay sees it.
+
+    vertex_ids: [N] image_id of each vertex (descriptor rows, sorted); descriptors: [N x D]
+    float32; edge_i, edge_j: [E] vertex indices (not image ids), edge_weight: [E];
+    vertex_node: [N] GT node of each vertex (-1 unknown); gt_adjacency: node -> set of
+    GT-adjacent nodes (empty without GT); dataset: the dataset the GT came from (or None).
+    """
+
+    run: RunLayout
+    vertex_ids: np.ndarray
+    descriptors: np.ndarray
+    edge_i: np.ndarray
+    edge_j: np.ndarray
+    edge_weight: np.ndarray
+    vertex_node: np.ndarray
+    gt_adjacency: dict[int, set[int]]
+    dataset: DatasetLayout | None
+    edges_fp: str
+    descriptors_fp: str
+
+    @property
+    def n(self) -> int:
+        return int(self.vertex_ids.size)
+
+    def index_of(self, image_ids: np.ndarray) -> np.ndarray:
+        """Vertex index of each image_id (-1 when not a vertex)."""
+        ids = np.asarray(image_ids)
+        pos = np.searchsorted(self.vertex_ids, ids)
+        pos = np.clip(pos, 0, max(self.n - 1, 0))
+        ok = self.vertex_ids[pos] == ids if self.n else np.zeros(ids.shape, bool)
+        return np.where(ok, pos, -1)
+
+    def transition(self, hops: int) -> TransitionModel:
+        """The K-hop transition of this map, cached under RUN/cache/."""
+        key = fingerprint(self.edges_fp, self.descriptors_fp)
+        return TransitionModel.cached(self.run.root / "cache", key, self.n, self.edge_i, self.edge_j, hops)
+
+
+def _dataset_for(run: RunLayout, stream_dir: Path | None) -> DatasetLayout | None:
+    root: Path | None = None
+    if run.run_json.is_file():
+        try:
+            root = run.dataset_root()
+        except (UserError, KeyError):
+            root = None
+    if root is None and stream_dir is not None:
+        cand = Path(stream_dir).resolve().parent.parent
+        if (cand / "images.parquet").is_file():
+            root = cand
+    if root is None or not (root / "images.parquet").is_file():
+        return None
+    return DatasetLayout(root)
+
+
+def load_map(run: RunLayout, stream_dir: Path | None = None) -> MapData:
+    """Read a run's vertices, descriptors, edges and (when known) the GT node of each vertex.
+
+    GT comes from the dataset the run was built from (``run.json`` ``dataset_root``), else from
+    the dataset holding ``stream_dir`` (``DATASET/streams/<name>``); RUN/images.parquet ``path``
+    is joined to DATASET/images.parquet ``file``.
+    """
+    for p in (run.edges, run.descriptors):
+        if not p.is_file():
+            raise UserError(run.root, f"not a map run: {p.name} is missing (run `build` first)")
+    dt = read_table(run.descriptors, "descriptors")
+    vertex_ids = dt.column("image_id").to_numpy().astype(np.int64)
+    desc = dt.column("descriptor").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    if vertex_ids.size == 0:
+        raise UserError(run.descriptors, "the map has no vertices")
+    desc = np.ascontiguousarray(desc.reshape(vertex_ids.size, -1), dtype=np.float32)
+    order = np.argsort(vertex_ids, kind="stable")
+    vertex_ids, desc = vertex_ids[order], desc[order]
+    et = read_table(run.edges, "edges")
+    ei = et.column("i").to_numpy().astype(np.int64)
+    ej = et.column("j").to_numpy().astype(np.int64)
+    ew = et.column("weight").to_numpy().astype(np.float64)
+    md = MapData(
+        run=run,
+        vertex_ids=vertex_ids,
+        descriptors=desc,
+        edge_i=ei,
+        edge_j=ej,
+        edge_weight=ew,
+        vertex_node=np.full(vertex_ids.size, -1, dtype=np.int64),
+        gt_adjacency={},
+        dataset=None,
+        edges_fp=file_fingerprint(run.edges),
+        descriptors_fp=file_fingerprint(run.descriptors),
+    )
+    pi, pj = md.index_of(ei), md.index_of(ej)
+    ok = (pi >= 0) & (pj >= 0)
+    if not ok.all():
+        log.warning("%d edges reference images without a descriptor; dropped", int((~ok).sum()))
+    md.edge_i, md.edge_j, md.edge_weight = pi[ok], pj[ok], ew[ok]
+    ds = _dataset_for(run, stream_dir)
+    if ds is not None and run.images.is_file():
+        md.dataset = ds
+        _attach_gt(md, ds)
+    return md
+
+
+def _attach_gt(md: MapData, ds: DatasetLayout) -> None:
+    imgs = read_table(md.run.images, "images", columns=["image_id", "path"]).to_pydict()
+    dimg = read_table(ds.images, "dataset_images", columns=["file", "node_id"]).to_pydict()
+    node_of_file = {f: n for f, n in zip(dimg["file"], dimg["node_id"]) if n is not None}
+    node_of_image = {i: node_of_file.get(p) for i, p in zip(imgs["image_id"], imgs["path"])}
+    vn = np.array([node_of_image.get(int(v)) if node_of_image.get(int(v)) is not None else -1 for v in md.vertex_ids])
+    md.vertex_node = vn.astype(np.int64)
+    if (vn < 0).all():
+        log.warning("no map image matched %s by path: no node-level ground truth", ds.images)
+    if ds.gt_edges.is_file():
+        ge = read_table(ds.gt_edges, "gt_edges", columns=["node_a", "node_b"]).to_pydict()
+        adj: dict[int, set[int]] = {}
+        for a, b in zip(ge["node_a"], ge["node_b"]):
+            adj.setdefault(a, set()).add(b)
+            adj.setdefault(b, set()).add(a)
+        md.gt_adjacency = adj
+
+
+# --------------------------------------------------------------------------------------------
+# Query descriptors
+# --------------------------------------------------------------------------------------------
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except (OSError, UnidentifiedImageError) as exc:
+        raise UserError(path, f"not a readable image ({exc})") from None
+
+
+def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int) -> np.ndarray:
+    """Encode stream frames [F x D] with the map's encoder, perturbing each frame first."""
+    from pipeline.descriptors import QueryEncoder
+
+    encoder = QueryEncoder(run)
+    apply = None
+    if condition != "clean":
+        from pipeline.perturb import apply_condition
+
+        apply = apply_condition
+    rng = np.random.default_rng(seed)
+    out = []
+    for f in progress(files, desc=f"encode {condition}", total=len(files), unit="frame"):
+        rgb = _read_rgb(f)
+        if apply is not None:
+            rgb = apply(rgb, condition, rng)
+        out.append(np.asarray(encoder.encode(rgb), dtype=np.float32))
+    return np.stack(out)
+
+
+def _read_descriptor_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    t = read_table(path, "descriptors")
+    ids = t.column("image_id").to_numpy().astype(np.int64)
+    flat = t.column("descriptor").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    return ids, np.ascontiguousarray(flat.reshape(ids.size, -1) if ids.size else flat.reshape(0, 0), np.float32)
+
+
+def query_descriptors(md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int) -> np.ndarray:
+    """Query descriptors [F x D] of a stream under a condition, cached per stream + condition.
+
+    A stream may ship ``descriptors.parquet`` (table 'descriptors', image_id = frame row), used
+    as-is for the condition 'clean' (e.g. descriptors of an external VPR model that also made
+    the map). Otherwise frames are perturbed, encoded with the map's encoder and cached in
+    ``RUN/localization/queries/<stream>-<condition>.parquet`` so baselines and ablations reuse them.
+    """
+    stream_dir = Path(stream_dir)
+    shipped = stream_dir / "descriptors.parquet"
+    if condition == "clean" and shipped.is_file():
+        ids, q = _read_descriptor_table(shipped)
+        if ids.size != n_frames or not np.array_equal(np.sort(ids), np.arange(n_frames)):
+            raise UserError(shipped, f"holds {ids.size} rows, expected one per frame (0..{n_frames - 1})")
+        q = q[np.argsort(ids)]
+        source = shipped
+    else:
+        frames_fp = file_fingerprint(stream_dir / "frames.parquet")
+        cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}.parquet"
+        chash = config_hash("query-descriptors", condition, seed)
+        vocab_fp = file_fingerprint(md.run.vocabulary) if md.run.vocabulary.is_file() else ""
+        fp = fingerprint(frames_fp, md.descriptors_fp, vocab_fp)
+        if is_fresh(cache, chash, fp):
+            _, q = _read_descriptor_table(cache)
+        else:
+            paths = [stream_dir / "images" / f for f in files]
+            for p in paths:
+                if not p.is_file():
+                    raise UserError(p, "frame image listed in frames.parquet is missing")
+            q = _encode_frames(md.run, paths, condition, seed)
+            write_table(
+                cache,
+                "descriptors",
+                {"image_id": np.arange(n_frames, dtype=np.int32), "descriptor": q},
+                config_hash=chash,
+                input_fingerprint=fp,
+                extra={"stream": str(stream_dir), "condition": condition},
+            )
+        source = cache
+    if q.ndim != 2 or q.shape[1] != md.descriptors.shape[1]:
+        raise UserError(
+            source, f"query descriptors have {q.shape[-1]} dims but the map's have {md.descriptors.shape[1]}"
+        )
+    return q
+
+
+# --------------------------------------------------------------------------------------------
+# Replay
+# --------------------------------------------------------------------------------------------
+
+
+def replay(localizer: Localizer, queries: np.ndarray, desc: str = "localize") -> dict[str, np.ndarray]:
+    """Run a localizer over query descriptors [F x D] from a fresh reset.
+
+    Returns arrays: estimate [F] (vertex index), map_prob [F], entropy [F], w_p [F],
+    top5 [F x 5] (vertex indices, -1 padded), latency_ms [F] (per update).
+    """
+    localizer.reset()
+    f = queries.shape[0]
+    est = np.empty(f, np.int64)
+    prob = np.empty(f)
+    ent = np.empty(f)
+    wp = np.empty(f)
+    top5 = np.full((f, 5), -1, np.int64)
+    lat = np.empty(f)
+    for t in progress(range(f), desc=desc, total=f, unit="frame"):
+        t0 = time.perf_counter()
+        r = localizer.update(queries[t])
+        lat[t] = (time.perf_counter() - t0) * 1e3
+        est[t], prob[t], ent[t], wp[t] = r.estimate, r.map_prob, r.entropy, r.w_p
+        top5[t, : r.top5.size] = r.top5[:5]
+    return {"estimate": est, "map_prob": prob, "entropy": ent, "w_p": wp, "top5": top5, "latency_ms": lat}
+
+
+def output_path(run: RunLayout, stream_dir: Path, condition: str, method: str) -> Path:
+    """RUN/localization/<stream>[-<condition>][-<method>].parquet (clean / bpl omitted)."""
+    name = Path(stream_dir).name
+    if condition != "clean":
+        name += f"-{condition}"
+    if method != "bpl":
+        name += f"-{method}"
+    return run.localization_dir / f"{name}.parquet"
+
+
+def _read_stream(stream_dir: Path) -> dict[str, Any]:
+    frames = stream_dir / "frames.parquet"
+    if not frames.is_file():
+        raise UserError(frames, "stream has no frames.parquet")
+    data = read_table(frames, "frames").to_pydict()
+    if not data["t"]:
+        raise UserError(frames, "stream has no frames")
+    return data
+
+
+def _valid_sets(stream_dir: Path, n_frames: int) -> list[set[int]] | None:
+    """Optional ``valid_nodes.json`` ({"valid": [[node, ...] per frame]}): every node that counts as correct."""
+    p = stream_dir / "valid_nodes.json"
+    if not p.is_file():
+        return None
+    valid = read_json(p).get("valid")
+    if not isinstance(valid, list) or len(valid) != n_frames:
+        raise UserError(p, f"'valid' must list one set of nodes per frame ({n_frames})")
+    return [{int(v) for v in row} for row in valid]
+
+
+def main(
+    cfg: LocalizeConfig,
+    run: RunLayout,
+    stream_dir: Path,
+    condition: str = "clean",
+    method: str = "bpl",
+    out: Path | None = None,
+) -> Path:
+    """Replay ``stream_dir`` against the map of ``run`` and write the localization table.
+
+    Writes ``out`` (default :func:`output_path`) with table 'localization' and a JSON summary
+    next to it (same name, ``.json``): accuracy, within-1-hop accuracy on the GT graph, accuracy
+    on difficult frames, frames to re-converge after kidnaps (``kidnap.json`` in the stream),
+    mean update latency. Skips when the output is fresh.
+    """
+    from pipeline.replay import metrics
+    from pipeline.replay.baselines import make_localizer, method_config
+
+    stream_dir = Path(stream_dir)
+    data = _read_stream(stream_dir)
+    md = load_map(run, stream_dir)
+    mcfg = method_config(method, cfg)  # validates the method name
+    out = Path(out) if out is not None else output_path(run, stream_dir, condition, method)
+    n_frames = len(data["t"])
+    queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, cfg.seed)
+    chash = config_hash(mcfg, method, condition)
+    fp = fingerprint(md.edges_fp, md.descriptors_fp, file_fingerprint(stream_dir / "frames.parquet"), len(queries))
+    summary_path = out.with_suffix(".json")
+    if is_fresh(out, chash, fp) and summary_path.is_file():
+        log.info("%s is fresh; skipping", out)
+        return out
+
+    localizer = make_localizer(method, mcfg, md)
+    res = replay(localizer, queries, desc=f"{method} {stream_dir.name}")
+    est_node = md.vertex_node[res["estimate"]]
+    true_node = [None if v is None else int(v) for v in data["node_id"]]
+    valid = _valid_sets(stream_dir, n_frames)
+    has_gt = (md.vertex_node >= 0).any() and any(v is not None for v in true_node)
+    correct = metrics.correct_frames(est_node, true_node, valid) if has_gt else [None] * n_frames
+    top5_ids = [[int(md.vertex_ids[v]) for v in row if v >= 0] for row in res["top5"]]
+    write_table(
+        out,
+        "localization",
+        {
+            "t": np.asarray(data["t"], dtype=np.float64),
+            "frame": np.arange(n_frames, dtype=np.int32),
+            "estimate": md.vertex_ids[res["estimate"]].astype(np.int32),
+            "estimate_node": [int(v) if v >= 0 else None for v in est_node],
+            "map_prob": res["map_prob"],
+            "entropy": res["entropy"],
+            "w_p": res["w_p"],
+            "top5": top5_ids,
+            "true_node": true_node,
+            "correct": correct,
+        },
+        config_hash=chash,
+        input_fingerprint=fp,
+        extra={"method": method, "condition": condition, "stream": stream_dir.name},
+    )
+    kidnaps: list[int] = []
+    kp = stream_dir / "kidnap.json"
+    if kp.is_file():
+        kidnaps = [int(k) for k in read_json(kp).get("kidnap_frames", [])]
+    summary: dict[str, Any] = {
+        "stream": stream_dir.name,
+        "condition": condition,
+        "method": method,
+        "frames": n_frames,
+        "vertices": md.n,
+        "edges": int(md.edge_i.size),
+        "mean_update_ms": float(res["latency_ms"].mean()),
+        "p95_update_ms": float(np.percentile(res["latency_ms"], 95)),
+        "config": to_dict(mcfg),
+    }
+    if has_gt:
+        difficult = [bool(x) for x in data.get("difficult", [None] * n_frames)]
+        summary.update(
+            metrics.summarize(
+                est_node, true_node, correct, valid=valid, gt_adjacency=md.gt_adjacency, difficult=difficult
+            )
+        )
+        summary["reconverge_frames"] = [metrics.reconverge_frames(correct, k) for k in kidnaps]
+    write_json(summary_path, summary, config_hash=chash, input_fingerprint=fp)
+    acc = summary.get("accuracy")
+    log.info(
+        "%s %s/%s: %d frames, accuracy %s, %.2f ms/update",
+        stream_dir.name,
+        condition,
+        method,
+        n_frames,
+        "n/a" if acc is None else f"{acc:.3f}",
+        summary["mean_update_ms"],
+    )
+    return out

@@ -1,0 +1,245 @@
+"""Localization baselines and BPL ablations, all on the same query and map descriptors.
+
+Selectable by name (``pipeline localize --method NAME``):
+
+==================  ===========================================================================
+name                what
+==================  ===========================================================================
+``bpl``             BPL with the given :class:`LocalizeConfig` (defaults: appendix variant)
+``bpl-k0..bpl-k9``  BPL with K = 0..9 hops (ablation of the propagation depth)
+``bpl-fixed``       BPL without adaptive fusion: ``w_p = fixed_w_p`` (ablation)
+``bpl-entropy``     BPL with the main text's fusion ``w_p = 1 - H_n(b_{t-1})``
+``bpl-lambda-fixed`` BPL with the fixed lambda (``lambda_fixed``) instead of the adaptive one
+``bpl-main``        the main text's variant: entropy fusion, fixed lambda = 5, squared L2
+``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
+``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
+``seq-avg``         JIST-style: window-averaged query descriptor vs neighbourhood-averaged map
+``placenav``        PlaceNav-style discrete Bayes filter with a 1-hop transition
+==================  ===========================================================================
+
+The map is **unordered**, so "sequences" of map images do not exist: ``seq`` defines them with
+the graph. The score of vertex ``v`` at frame ``t`` is the smallest mean descriptor distance
+along any graph walk that ends at ``v`` and moves at most one edge per frame over the last W
+frames (a min-sum dynamic programme, SeqSLAM's trajectory search with the graph in place of
+the constant-velocity line). ``seq-avg`` is the cheaper descriptor-window variant: the mean of
+the last W query descriptors is matched against map descriptors averaged over each vertex's
+closed 1-hop neighbourhood. ``placenav`` multiplies prediction and likelihood (``w_p = w_o = 1``,
+the textbook Bayes filter PlaceNav runs along its 1D route) with the transition restricted to
+one hop; a tiny uniform floor (1e-12 of the mass) keeps far vertices reachable after a jump.
+
+Baselines report a pseudo-probability (softmax of ``-lambda_fixed * score``) in ``map_prob`` and
+its normalised entropy, with ``w_p = 0``, so the output table has the same shape for every method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections import deque
+from typing import TYPE_CHECKING
+
+import numpy as np
+import scipy.sparse as sp
+
+from pipeline.config import LocalizeConfig
+from pipeline.errors import UserError
+from pipeline.localize import (
+    BPLFilter,
+    Localizer,
+    StepResult,
+    TransitionModel,
+    _adjacency,
+    _top,
+    distances_to,
+    normalized_entropy,
+)
+
+if TYPE_CHECKING:
+    from pipeline.localize import MapData
+
+__all__ = [
+    "METHODS",
+    "method_config",
+    "make_localizer",
+    "VPRLocalizer",
+    "GraphSeqLocalizer",
+    "WindowAverageLocalizer",
+    "PlaceNavFilter",
+]
+
+METHODS = (
+    "bpl",
+    "bpl-k0",
+    "bpl-k1",
+    "bpl-k2",
+    "bpl-k3",
+    "bpl-k4",
+    "bpl-fixed",
+    "bpl-entropy",
+    "bpl-lambda-fixed",
+    "bpl-main",
+    "vpr",
+    "seq",
+    "seq-avg",
+    "placenav",
+)
+DEFAULT_WINDOW = 5
+
+
+def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
+    """The effective config of a method (BPL ablations override fields of ``cfg``)."""
+    rep = dataclasses.replace
+    if method == "bpl" or method in ("vpr", "seq-avg", "placenav") or re.fullmatch(r"seq(-w\d+)?", method):
+        return cfg
+    m = re.fullmatch(r"bpl-k(\d)", method)
+    if m:
+        return rep(cfg, hops=int(m.group(1)))
+    if method == "bpl-fixed":
+        return rep(cfg, fusion="fixed")
+    if method == "bpl-entropy":
+        return rep(cfg, fusion="entropy")
+    if method == "bpl-lambda-fixed":
+        return rep(cfg, lambda_mode="fixed")
+    if method == "bpl-main":
+        return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
+    raise UserError("--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, bpl-kN)")
+
+
+def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
+    """A ready localizer for ``method`` on map ``md`` (``cfg`` from :func:`method_config`)."""
+    if method.startswith("bpl"):
+        return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
+    if method == "vpr":
+        return VPRLocalizer(md.descriptors, cfg)
+    if method == "seq-avg":
+        return WindowAverageLocalizer(md.descriptors, md.n, md.edge_i, md.edge_j, cfg)
+    if method == "placenav":
+        return PlaceNavFilter(TransitionModel.from_edges(md.n, md.edge_i, md.edge_j, hops=1), md.descriptors, cfg)
+    m = re.fullmatch(r"seq(?:-w(\d+))?", method)
+    if m:
+        window = int(m.group(1)) if m.group(1) else DEFAULT_WINDOW
+        return GraphSeqLocalizer(md.descriptors, md.n, md.edge_i, md.edge_j, cfg, window=window)
+    raise UserError("--method", f"unknown method '{method}'")
+
+
+def _pseudo_result(score: np.ndarray, lam: float) -> StepResult:
+    """StepResult from a score [N] (lower = better) with a softmax pseudo-probability."""
+    logit = -lam * (score - score.min())
+    p = np.exp(logit)
+    p /= p.sum()
+    est = int(np.argmin(score))
+    return StepResult(est, float(p[est]), normalized_entropy(p), 0.0, _top(-score), p)
+
+
+class VPRLocalizer:
+    """Single-frame VPR: every frame is matched on its own against all map descriptors [N x D]."""
+
+    def __init__(self, map_descriptors: np.ndarray, cfg: LocalizeConfig) -> None:
+        self.z = np.ascontiguousarray(map_descriptors, dtype=np.float32)
+        self.sq = np.einsum("ij,ij->i", self.z, self.z)
+        self.cfg = cfg
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        return None
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        d = distances_to(descriptor, self.z, self.sq, self.cfg.distance)
+        return _pseudo_result(d, self.cfg.lambda_fixed)
+
+
+def _closed_neighbourhood(n: int, i: np.ndarray, j: np.ndarray) -> sp.csr_matrix:
+    a = _adjacency(n, i, j) + sp.identity(n, format="csr")
+    a = sp.csr_matrix(a)
+    a.sort_indices()
+    return a
+
+
+class GraphSeqLocalizer:
+    """SeqSLAM-style sequence matching on the graph over a window of W query frames.
+
+    score_t(v) = min over walks (v_{t-W+1}, ..., v_t = v), each step staying or moving one edge,
+    of the mean distance d_k(v_k); computed by W - 1 min-pooling passes over the closed 1-hop
+    neighbourhoods (CSR ``reduceat``), O(W (N D + E)) per frame, no N x N matrix.
+    """
+
+    def __init__(
+        self, map_descriptors: np.ndarray, n: int, i: np.ndarray, j: np.ndarray, cfg: LocalizeConfig, window: int = 5
+    ) -> None:
+        if window < 1:
+            raise UserError("--method", "sequence window must be >= 1")
+        self.z = np.ascontiguousarray(map_descriptors, dtype=np.float32)
+        self.sq = np.einsum("ij,ij->i", self.z, self.z)
+        self.nb = _closed_neighbourhood(n, i, j)
+        self.cfg = cfg
+        self.window = window
+        self._recent: deque[np.ndarray] = deque(maxlen=window)
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        self._recent.clear()
+
+    def _minpool(self, c: np.ndarray) -> np.ndarray:
+        return np.minimum.reduceat(c[self.nb.indices], self.nb.indptr[:-1])
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        self._recent.append(distances_to(descriptor, self.z, self.sq, self.cfg.distance))
+        frames = list(self._recent)
+        cost = frames[0]
+        for d in frames[1:]:
+            cost = d + self._minpool(cost)
+        return _pseudo_result(cost / len(frames), self.cfg.lambda_fixed)
+
+
+class WindowAverageLocalizer:
+    """JIST-style: mean of the last W query descriptors vs neighbourhood-mean map descriptors."""
+
+    def __init__(
+        self, map_descriptors: np.ndarray, n: int, i: np.ndarray, j: np.ndarray, cfg: LocalizeConfig, window: int = 5
+    ) -> None:
+        nb = _closed_neighbourhood(n, i, j)
+        deg = np.asarray(nb.sum(axis=1)).ravel()
+        smooth = (nb @ np.asarray(map_descriptors, dtype=np.float64)) / deg[:, None]
+        smooth /= np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-12)
+        self.z = np.ascontiguousarray(smooth, dtype=np.float32)
+        self.sq = np.einsum("ij,ij->i", self.z, self.z)
+        self.cfg = cfg
+        self._recent: deque[np.ndarray] = deque(maxlen=window)
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        self._recent.clear()
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        self._recent.append(np.asarray(descriptor, dtype=np.float64))
+        q = np.mean(self._recent, axis=0)
+        q /= max(float(np.linalg.norm(q)), 1e-12)
+        d = distances_to(q, self.z, self.sq, self.cfg.distance)
+        return _pseudo_result(d, self.cfg.lambda_fixed)
+
+
+class PlaceNavFilter:
+    """Discrete Bayes filter ``b_t ∝ (b_{t-1} T1) * exp(-lambda_fixed d)`` with a 1-hop ``T1``."""
+
+    FLOOR = 1e-12
+
+    def __init__(self, transition: TransitionModel, map_descriptors: np.ndarray, cfg: LocalizeConfig) -> None:
+        self.t = transition
+        self.z = np.ascontiguousarray(map_descriptors, dtype=np.float32)
+        self.sq = np.einsum("ij,ij->i", self.z, self.z)
+        self.cfg = cfg
+        self.n = self.z.shape[0]
+        self.reset()
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        self._b = np.full(self.n, 1.0 / self.n) if belief is None else np.asarray(belief, float) / np.sum(belief)
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        pred = self.t.predict(self._b)
+        pred = (1.0 - self.FLOOR) * pred + self.FLOOR / self.n
+        d = distances_to(descriptor, self.z, self.sq, self.cfg.distance)
+        log_post = np.log(pred) - self.cfg.lambda_fixed * d
+        log_post -= log_post.max()
+        b = np.exp(log_post)
+        b /= b.sum()
+        self._b = b
+        est = int(np.argmax(b))
+        h = normalized_entropy(b)
+        return StepResult(est, float(b[est]), h, 1.0, _top(b), b)

@@ -1,0 +1,166 @@
+"""Localization metrics: accuracy, within-k-hop accuracy, difficult frames, kidnap recovery.
+
+A frame is *correct* when the GT node of the MAP vertex is the frame's true node (stream
+frames record ``node_id`` = the nearest GT node), or, when the stream ships a per-frame set of
+valid nodes (``valid_nodes.json``, e.g. the corridor data), when it lies in that set.
+*Within 1 hop*: the estimated node is a true (or valid) node or GT-adjacent to one.
+
+:func:`kidnap_stream` splices two segments of a stream into a new stream directory and records
+the splice index in ``kidnap.json``; :func:`reconverge_frames` counts the frames from a kidnap
+until the estimate is correct again.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.artifacts import read_table, write_json, write_table
+from pipeline.errors import UserError
+
+__all__ = [
+    "correct_frames",
+    "within_hops",
+    "summarize",
+    "reconverge_frames",
+    "kidnap_indices",
+    "kidnap_stream",
+]
+
+
+def _truth_sets(true_node: Sequence[int | None], valid: Sequence[set[int]] | None) -> list[set[int] | None]:
+    if valid is not None:
+        return [set(v) for v in valid]
+    return [None if t is None else {int(t)} for t in true_node]
+
+
+def correct_frames(
+    estimate_node: np.ndarray, true_node: Sequence[int | None], valid: Sequence[set[int]] | None = None
+) -> list[bool | None]:
+    """Per frame: estimated node in the truth set (None where the frame has no truth).
+
+    estimate_node: [F] GT node of each MAP vertex (-1 when that vertex has no GT node).
+    """
+    out: list[bool | None] = []
+    for e, truth in zip(np.asarray(estimate_node).tolist(), _truth_sets(true_node, valid)):
+        out.append(None if not truth else (e >= 0 and e in truth))
+    return out
+
+
+def within_hops(
+    estimate_node: np.ndarray,
+    true_node: Sequence[int | None],
+    adjacency: dict[int, set[int]],
+    hops: int = 1,
+    valid: Sequence[set[int]] | None = None,
+) -> list[bool | None]:
+    """Per frame: the estimated node is within ``hops`` GT-graph hops of a true node."""
+    out: list[bool | None] = []
+    cache: dict[int, set[int]] = {}
+    for e, truth in zip(np.asarray(estimate_node).tolist(), _truth_sets(true_node, valid)):
+        if not truth:
+            out.append(None)
+            continue
+        if e < 0:
+            out.append(False)
+            continue
+        if e not in cache:
+            ball, frontier = {e}, {e}
+            for _ in range(hops):
+                frontier = {m for v in frontier for m in adjacency.get(v, ())} - ball
+                ball |= frontier
+            cache[e] = ball
+        out.append(bool(cache[e] & truth))
+    return out
+
+
+def _share(flags: Sequence[bool | None]) -> float | None:
+    vals = [bool(f) for f in flags if f is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def summarize(
+    estimate_node: np.ndarray,
+    true_node: Sequence[int | None],
+    correct: Sequence[bool | None],
+    *,
+    valid: Sequence[set[int]] | None = None,
+    gt_adjacency: dict[int, set[int]] | None = None,
+    difficult: Sequence[bool] | None = None,
+) -> dict[str, Any]:
+    """Accuracy, within-1-hop accuracy (GT graph) and accuracy on difficult frames."""
+    scored = sum(c is not None for c in correct)
+    out: dict[str, Any] = {"accuracy": _share(correct), "scored_frames": scored}
+    if gt_adjacency:
+        out["accuracy_within_1_hop"] = _share(within_hops(estimate_node, true_node, gt_adjacency, 1, valid))
+    else:
+        out["accuracy_within_1_hop"] = None
+    if difficult is not None:
+        hard = [c for c, d in zip(correct, difficult) if d]
+        out["difficult_frames"] = sum(1 for d in difficult if d)
+        out["accuracy_difficult"] = _share(hard)
+    return out
+
+
+def reconverge_frames(correct: Sequence[bool | None], kidnap_at: int) -> int | None:
+    """Frames from the kidnap at index ``kidnap_at`` until the first correct frame (0 = at once).
+
+    None when the estimate never becomes correct again.
+    """
+    for t in range(max(int(kidnap_at), 0), len(correct)):
+        if correct[t]:
+            return t - int(kidnap_at)
+    return None
+
+
+def kidnap_indices(n_frames: int, first: tuple[int, int], second: tuple[int, int]) -> tuple[np.ndarray, int]:
+    """Frame rows of a spliced stream (``first`` then ``second``, half-open ranges) and the kidnap index."""
+    for a, b in (first, second):
+        if not 0 <= a < b <= n_frames:
+            raise UserError(None, f"segment {a}..{b} is not inside the stream's 0..{n_frames}")
+    rows = np.concatenate([np.arange(*first), np.arange(*second)])
+    return rows, first[1] - first[0]
+
+
+def kidnap_stream(
+    stream_dir: Path, out_dir: Path, first: tuple[int, int], second: tuple[int, int], link: bool = True
+) -> Path:
+    """Write a kidnapped copy of a stream: frames ``first`` then ``second`` (a jump between them).
+
+    Times are made continuous (the second segment keeps the first one's frame period); images are
+    hard-linked (or copied); ``kidnap.json`` records the frame index of the jump. Returns ``out_dir``.
+    """
+    stream_dir, out_dir = Path(stream_dir), Path(out_dir)
+    frames = read_table(stream_dir / "frames.parquet", "frames").to_pydict()
+    n = len(frames["t"])
+    rows, k = kidnap_indices(n, first, second)
+    t = np.asarray(frames["t"], dtype=np.float64)
+    dt = float(np.median(np.diff(t))) if n > 1 else 1.0
+    new = {key: [frames[key][r] for r in rows] for key in frames}
+    new["t"] = (t[rows[0]] + dt * np.arange(rows.size)).tolist()
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    for f in sorted(set(new["file"])):
+        src, dst = stream_dir / "images" / f, out_dir / "images" / f
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if dst.exists():
+            continue
+        try:
+            if not link:
+                raise OSError
+            os.link(src, dst)
+        except OSError:
+            shutil.copy2(src, dst)
+    write_table(out_dir / "frames.parquet", "frames", new, extra={"kidnap_of": str(stream_dir)})
+    valid = stream_dir / "valid_nodes.json"
+    if valid.is_file():
+        import json
+
+        rows_valid = json.loads(valid.read_text())["valid"]
+        write_json(out_dir / "valid_nodes.json", {"valid": [rows_valid[r] for r in rows]})
+    write_json(out_dir / "kidnap.json", {"kidnap_frames": [k], "first": list(first), "second": list(second)})
+    return out_dir

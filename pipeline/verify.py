@@ -1,0 +1,406 @@
+"""Stage 5: geometric verification of every retrieval candidate, in parallel on Dask, resumable, incremental.
+
+Every candidate pair (i, j) of ``candidates.parquet`` is matched with :func:`pipeline.matching.match_pair`
+(LightGlue or MNN, then MAGSAC or COLMAP's two-view estimator) and the result is written to
+``verified.parquet`` (i, j, distance, num_matches, inliers, model), sorted by (i, j).
+
+Result cache (resume and nightly re-builds)
+-------------------------------------------
+Results are keyed on image CONTENT, not on image ids: ``(sha256_lo, sha256_hi, verify_hash)`` where
+``sha256_lo < sha256_hi`` are the two images' SHA-256 and ``verify_hash`` hashes the matcher settings and
+the feature config (:func:`verify_hash`). Each pair is always matched in that content order, so its
+result does not depend on the ids ingest happened to give the images. The cache is the folder
+``RUN/verify_chunks/<verify_hash>/``; every finished chunk of pairs is two files written atomically:
+
+* ``chunk-<k>-<digest>.parquet``: table ``verified`` for the chunk's pairs (ids of the run that wrote it);
+  its ``ulvn.extra`` holds ``sha256`` (image_id -> SHA-256 of those ids) and ``verify_hash``.
+  The parquet is written last, so it is the completion marker of the chunk.
+* ``chunk-<k>-<digest>.npz``: the pairs' matches, ``offsets`` int64 [P+1], ``matches`` int32 [T x 2] and
+  ``inlier_mask`` bool [T]; rows ``offsets[p]:offsets[p+1]`` belong to row p of the parquet; column 0
+  indexes the keypoints of the image with the SMALLER SHA-256 (read them with :func:`load_matches`,
+  which turns them into (i, j) order). The COLMAP export reads the inlier matches from here.
+
+A run killed at any point (even ``kill -9``) leaves only complete chunks; the next run loads every
+chunk of the folder, matches only the pairs that are missing and writes the same ``verified.parquet``
+as an uninterrupted run. A re-build on a grown folder reuses every pair whose two images were verified
+before with the same settings (ids may shift; the join is by SHA-256) and matches only the new pairs.
+Calibration writes its anchor-vs-all pairs into the same cache, so verification reuses them too.
+The folder only grows; delete it to reclaim space (the next run then re-matches everything).
+
+Parallelism: a local ``distributed.LocalCluster`` with ``cfg.verify.workers`` processes and one thread
+each; ``cfg.verify.scheduler`` connects to an existing scheduler instead (its workers must see the run
+folder at the same path). With one worker or one chunk the work runs in this process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.artifacts import (
+    RunLayout,
+    atomic_path,
+    file_fingerprint,
+    fingerprint,
+    is_fresh,
+    read_meta,
+    read_table,
+    write_table,
+)
+from pipeline.config import BuildConfig, config_hash
+from pipeline.errors import UserError
+from pipeline.log import progress
+
+__all__ = ["main", "verify_hash", "verify_pairs", "load_matches", "stage_hash", "load_image_table"]
+
+log = logging.getLogger(__name__)
+
+MODEL_UNVERIFIED = "unverified"
+_WORKER_READY: list[bool] = []
+
+
+def verify_hash(cfg: BuildConfig) -> str:
+    """Hash of everything a pair's verification result depends on (matcher, RANSAC, features)."""
+    from pipeline.matching import feature_store
+
+    v = cfg.verify
+    return config_hash(
+        "verify-cache-v1",
+        feature_store(cfg, ".").config_hash,
+        v.matcher,
+        v.ransac,
+        v.ransac_threshold_px,
+        v.ransac_confidence,
+        v.ransac_max_iters,
+        v.mnn_max_ratio,
+        v.min_matches,
+    )
+
+
+def stage_hash(cfg: BuildConfig) -> str:
+    """Config hash recorded in verified.parquet (the cache hash plus whether verification is on)."""
+    return config_hash("verify", verify_hash(cfg), cfg.verify.enabled)
+
+
+def load_image_table(run: RunLayout) -> pd.DataFrame:
+    """images.parquet as a DataFrame (image_id, path, sha256, width, height, status, ...)."""
+    return read_table(run.images, "images").to_pandas()
+
+
+# --------------------------------------------------------------------------- worker side
+
+
+def _init_worker() -> None:
+    """One thread per worker process for torch, faiss, OpenCV (the parallelism is across processes)."""
+    if _WORKER_READY:
+        return
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import cv2
+    import faiss
+
+    cv2.setNumThreads(1)
+    faiss.omp_set_num_threads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    _WORKER_READY.append(True)
+
+
+def _match_chunk(
+    cfg: BuildConfig, features_dir: str, rows: list[tuple[int, int, str, str, float]], out_stem: str, vhash: str
+) -> dict[str, Any]:
+    """Verify one chunk of pairs and write its two cache files; runs on a Dask worker.
+
+    rows: (i, j, sha256_i, sha256_j, distance) with i < j. Features are read once per image per chunk.
+    Returns the results as plain lists (i, j, num_matches, inliers, model) and the compute time.
+    """
+    from pipeline.features.store import LocalFeatures
+    from pipeline.matching import feature_store, match_pair
+
+    _init_worker()
+    t0 = time.perf_counter()
+    store = feature_store(cfg, features_dir)
+    feats: dict[str, LocalFeatures] = {}
+
+    def get(sha: str) -> LocalFeatures:
+        f = feats.get(sha)
+        if f is None:
+            if store.has(sha):
+                f = store.read(sha)
+            else:
+                log.warning("no stored features for image %s; it gets no matches", sha[:12])
+                f = LocalFeatures(
+                    np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 1), np.float32), (1, 1), (1, 1), ""
+                )
+            feats[sha] = f
+        return f
+
+    out: dict[str, list[Any]] = {k: [] for k in ("i", "j", "distance", "num_matches", "inliers", "model")}
+    offsets = [0]
+    all_matches: list[np.ndarray] = []
+    all_masks: list[np.ndarray] = []
+    sha_of: dict[str, str] = {}
+    for i, j, si, sj, dist in rows:
+        lo, hi = (si, sj) if si <= sj else (sj, si)
+        r = match_pair(cfg, get(lo), get(hi))
+        out["i"].append(int(i))
+        out["j"].append(int(j))
+        out["distance"].append(float(dist))
+        out["num_matches"].append(int(r.num_matches))
+        out["inliers"].append(int(r.inliers))
+        out["model"].append(r.model)
+        all_matches.append(np.asarray(r.matches, np.int32).reshape(-1, 2))
+        all_masks.append(np.asarray(r.inlier_mask, bool).reshape(-1))
+        offsets.append(offsets[-1] + len(r.matches))
+        sha_of[str(int(i))] = si
+        sha_of[str(int(j))] = sj
+    parquet = Path(out_stem + ".parquet")
+    with atomic_path(out_stem + ".npz") as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh,
+                offsets=np.asarray(offsets, np.int64),
+                matches=np.concatenate(all_matches) if all_matches else np.zeros((0, 2), np.int32),
+                inlier_mask=np.concatenate(all_masks) if all_masks else np.zeros(0, bool),
+            )
+    write_table(
+        parquet,
+        "verified",
+        out,
+        config_hash=vhash,
+        extra={"sha256": sha_of, "verify_hash": vhash, "match_columns": "sha256-order"},
+    )
+    out["seconds"] = [time.perf_counter() - t0]
+    return out
+
+
+# --------------------------------------------------------------------------- driver side
+
+
+def _executor(cfg: BuildConfig, n_tasks: int) -> Any:
+    """A dask.distributed Client, or None to run in-process (one worker or one task)."""
+    if cfg.verify.scheduler:
+        from distributed import Client
+
+        log.info("connecting to dask scheduler %s", cfg.verify.scheduler)
+        return Client(cfg.verify.scheduler)
+    if cfg.verify.workers <= 1 or n_tasks <= 1:
+        return None
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(
+        n_workers=int(cfg.verify.workers),
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.WARNING,
+    )
+    return Client(cluster)
+
+
+def _run_chunks(cfg: BuildConfig, features_dir: Path, tasks: list[tuple[list[Any], str]], vhash: str, desc: str) -> Iterator[dict[str, Any]]:
+    """Run :func:`_match_chunk` for every (rows, out_stem) task; yields results as they finish."""
+    client = _executor(cfg, len(tasks))
+    if client is None:
+        for rows, stem in progress(tasks, desc=desc, total=len(tasks), unit="chunk"):
+            yield _match_chunk(cfg, str(features_dir), rows, stem, vhash)
+        return
+    from distributed import as_completed
+
+    try:
+        futures = [client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, pure=False) for rows, stem in tasks]
+        for fut in progress(as_completed(futures), desc=desc, total=len(futures), unit="chunk"):
+            yield fut.result()
+    finally:
+        cluster = getattr(client, "cluster", None)
+        client.close()
+        if cluster is not None and not cfg.verify.scheduler:
+            cluster.close()
+
+
+def _clean_temporaries(folder: Path) -> None:
+    """Remove temporary files a killed writer left behind (finished files are renamed, never partial)."""
+    if folder.is_dir():
+        for p in folder.glob(".*.tmp*"):
+            p.unlink(missing_ok=True)
+
+
+def _load_cache(folder: Path) -> pd.DataFrame:
+    """Index of every finished chunk: lo, hi (SHA-256, lo <= hi), num_matches, inliers, model, stem, row."""
+    cols = ["lo", "hi", "num_matches", "inliers", "model", "stem", "row"]
+    frames = []
+    if folder.is_dir():
+        for p in sorted(folder.glob("chunk-*.parquet")):
+            try:
+                extra = read_meta(p).get("extra", {})
+                t = read_table(p, "verified").to_pandas()
+            except UserError:
+                log.warning("ignoring unreadable verification chunk %s", p)
+                continue
+            sha = extra.get("sha256", {})
+            si = t["i"].astype(str).map(sha)
+            sj = t["j"].astype(str).map(sha)
+            if si.isna().any() or sj.isna().any():
+                log.warning("ignoring verification chunk without content keys %s", p)
+                continue
+            swap = si > sj
+            frames.append(
+                pd.DataFrame(
+                    {
+                        "lo": np.where(swap, sj, si),
+                        "hi": np.where(swap, si, sj),
+                        "num_matches": t["num_matches"].to_numpy(),
+                        "inliers": t["inliers"].to_numpy(),
+                        "model": t["model"].to_numpy(),
+                        "stem": str(p.with_suffix("")),
+                        "row": np.arange(len(t)),
+                    }
+                )
+            )
+    if not frames:
+        return pd.DataFrame({c: pd.Series(dtype=object if c in ("lo", "hi", "model", "stem") else np.int64) for c in cols})
+    return pd.concat(frames, ignore_index=True).drop_duplicates(["lo", "hi"], keep="first")
+
+
+def _digest(lo: np.ndarray, hi: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a, b in zip(lo, hi):
+        h.update(f"{a}:{b};".encode())
+    return h.hexdigest()[:12]
+
+
+def verify_pairs(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str = "") -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Verify ``pairs`` (columns i, j, distance; i < j) through the content-keyed result cache.
+
+    Pairs already in ``RUN/verify_chunks/<verify_hash>/`` are reused; the others are matched in chunks of
+    ``cfg.verify.chunk_size`` (in the given order, so sort for locality first), in parallel, each chunk
+    written to the cache as it finishes. Returns (pairs with num_matches, inliers, model added, stats).
+    """
+    images = load_image_table(run)
+    sha_by_id = pd.Series(images["sha256"].to_numpy(), index=images["image_id"].to_numpy())
+    df = pairs[["i", "j", "distance"]].reset_index(drop=True).copy()
+    df["sha_i"] = sha_by_id.reindex(df["i"].to_numpy()).to_numpy()
+    df["sha_j"] = sha_by_id.reindex(df["j"].to_numpy()).to_numpy()
+    if df["sha_i"].isna().any() or df["sha_j"].isna().any():
+        raise UserError(run.candidates, "holds image ids that images.parquet does not know; re-run retrieval")
+    swap = df["sha_i"] > df["sha_j"]
+    df["lo"] = np.where(swap, df["sha_j"], df["sha_i"])
+    df["hi"] = np.where(swap, df["sha_i"], df["sha_j"])
+
+    vhash = verify_hash(cfg)
+    folder = run.verify_chunks / vhash
+    folder.mkdir(parents=True, exist_ok=True)
+    _clean_temporaries(folder)
+    cache = _load_cache(folder)
+    known = df.merge(cache[["lo", "hi"]].assign(_hit=True), on=["lo", "hi"], how="left")["_hit"].fillna(False).to_numpy(bool)
+    reused = int(known.sum())
+
+    cs = max(1, int(cfg.verify.chunk_size))
+    tasks: list[tuple[list[Any], str]] = []
+    for k, start in enumerate(range(0, len(df), cs)):
+        part = df.iloc[start : start + cs][~known[start : start + cs]]
+        if part.empty:
+            continue
+        rows = list(zip(part["i"].astype(int), part["j"].astype(int), part["sha_i"], part["sha_j"], part["distance"].astype(float)))
+        name = f"chunk-{tag}{k:06d}-{_digest(part['lo'].to_numpy(), part['hi'].to_numpy())}"
+        tasks.append((rows, str(folder / name)))
+    todo = int(sum(len(r) for r, _ in tasks))
+    log.info("verification: %d pairs, %d reused from earlier results, %d to match in %d chunks", len(df), reused, todo, len(tasks))
+
+    t0 = time.perf_counter()
+    if tasks:
+        from pipeline.matching import feature_store
+
+        store_dir = Path(run.features_dir)
+        feature_store(cfg, store_dir)  # resolve the feature hash once here (fails early when broken)
+        done = 0
+        for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify{(' ' + tag) if tag else ''}"):
+            done += len(res["i"])
+    wall = time.perf_counter() - t0
+    rate = todo / wall if todo and wall > 0 else 0.0
+    if todo:
+        log.info("verification: matched %d pairs in %.1f s (%.1f pairs/s)", todo, wall, rate)
+
+    cache = _load_cache(folder)
+    merged = df.merge(cache[["lo", "hi", "num_matches", "inliers", "model"]], on=["lo", "hi"], how="left")
+    if merged["model"].isna().any():  # pragma: no cover - every pair was just written
+        raise RuntimeError("verification results are missing for some pairs")
+    out = merged[["i", "j", "distance", "num_matches", "inliers", "model"]].copy()
+    stats = {"pairs": len(df), "reused_pairs": reused, "computed_pairs": todo, "seconds": round(wall, 3), "pairs_per_s": round(rate, 2)}
+    return out, stats
+
+
+def load_matches(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+    """Stored matches of ``pairs`` (columns i, j) from the verification cache.
+
+    Returns {(i, j): (matches [K x 2] int32 with column 0 indexing image i, inlier_mask [K] bool)}; pairs
+    without stored matches are absent (the caller re-matches them).
+    """
+    images = load_image_table(run)
+    sha_by_id = dict(zip(images["image_id"].astype(int), images["sha256"]))
+    cache = _load_cache(run.verify_chunks / verify_hash(cfg))
+    if cache.empty:
+        return {}
+    where = {(lo, hi): (stem, int(row)) for lo, hi, stem, row in zip(cache["lo"], cache["hi"], cache["stem"], cache["row"])}
+    wanted: dict[str, list[tuple[int, int, int, bool]]] = {}
+    for i, j in zip(pairs["i"].astype(int), pairs["j"].astype(int)):
+        si, sj = sha_by_id.get(i), sha_by_id.get(j)
+        if si is None or sj is None:
+            continue
+        swap = si > sj
+        hit = where.get((sj, si) if swap else (si, sj))
+        if hit is not None:
+            wanted.setdefault(hit[0], []).append((i, j, hit[1], swap))
+    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    for stem, items in wanted.items():
+        npz = Path(stem + ".npz")
+        if not npz.is_file():
+            continue
+        with np.load(npz, allow_pickle=False) as z:
+            off, m, mask = z["offsets"], z["matches"], z["inlier_mask"]
+        for i, j, row, swap in items:
+            mm = m[off[row] : off[row + 1]]
+            out[(i, j)] = (mm[:, ::-1].copy() if swap else mm.copy(), mask[off[row] : off[row + 1]].copy())
+    return out
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Verify every candidate pair; writes ``run.verified`` (table 'verified', sorted by (i, j))."""
+    cand = read_table(run.candidates, "candidates").to_pandas()
+    cfg_hash = stage_hash(cfg)
+    fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.candidates))
+    if is_fresh(run.verified, cfg_hash, fp):
+        log.info("verified.parquet is up to date; skipping")
+        return run.verified
+    cand = cand.sort_values(["i", "j"], kind="stable").reset_index(drop=True)
+    if not cfg.verify.enabled:
+        n = len(cand)
+        data = {
+            "i": cand["i"].to_numpy(),
+            "j": cand["j"].to_numpy(),
+            "distance": cand["distance"].to_numpy(),
+            "num_matches": np.full(n, -1, np.int32),
+            "inliers": np.full(n, -1, np.int32),
+            "model": [MODEL_UNVERIFIED] * n,
+        }
+        log.info("verification disabled: %d candidates kept unverified", n)
+        return write_table(run.verified, "verified", data, config_hash=cfg_hash, input_fingerprint=fp, extra={"verified": False})
+    out, stats = verify_pairs(cfg, run, cand)
+    out = out.sort_values(["i", "j"], kind="stable")
+    data = {c: out[c].to_numpy() for c in ("i", "j", "distance", "num_matches", "inliers")}
+    data["model"] = out["model"].astype(str).tolist()
+    stats["verify_hash"] = verify_hash(cfg)
+    ok = int((out["inliers"] > 0).sum())
+    log.info("verification: %d of %d pairs have a two-view model", ok, len(out))
+    return write_table(run.verified, "verified", data, config_hash=cfg_hash, input_fingerprint=fp, extra=stats)

@@ -1,0 +1,89 @@
+"""CLI: every command has --help; bad input is one line + exit 2; inspect reports artifacts."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline import build, cli
+from pipeline.artifacts import RunLayout, write_json, write_table
+from pipeline.config import build_config
+
+COMMANDS = ["simulate", "build", "reconstruct", "evaluate", "localize", "navigate", "report", "inspect", "demo"]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_in_process(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main([command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: pipeline " + command in capsys.readouterr().out
+
+
+def test_help_as_a_user_runs_it(cli):
+    res = cli("--help")
+    assert res.returncode == 0 and "simulate" in res.stdout and "inspect" in res.stdout
+    res = cli("build", "--help")
+    assert res.returncode == 0 and "--preset" in res.stdout
+
+
+def test_missing_run_dir_is_one_line(cli, tmp_path):
+    for args in (
+        ["inspect", str(tmp_path / "nope")],
+        ["evaluate", str(tmp_path / "nope"), "--gt", str(tmp_path)],
+        ["localize", str(tmp_path / "nope"), "--stream", str(tmp_path)],
+        ["reconstruct", str(tmp_path / "nope")],
+    ):
+        res = cli(*args)
+        assert res.returncode == 2, args
+        assert res.stderr.strip().splitlines()[-1].startswith("error: "), res.stderr
+        assert "Traceback" not in res.stderr
+
+
+def test_debug_shows_traceback(cli, tmp_path):
+    res = cli("--debug", "inspect", str(tmp_path / "nope"))
+    assert res.returncode != 0 and "Traceback" in res.stderr
+
+
+def test_bad_config_file_names_it(cli, tmp_path, image_folder):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("build:\n  features:\n    max_keypoints: lots\n")
+    res = cli("build", str(image_folder), "--out", str(tmp_path / "run"), "--config", str(cfg))
+    assert res.returncode == 2 and "bad.yaml" in res.stderr.splitlines()[-1]
+    res = cli("build", str(image_folder), "--out", str(tmp_path / "run"), "--preset", "nonsense")
+    assert res.returncode == 2 and "unknown preset" in res.stderr
+
+
+def test_run_dir_from_another_config_is_refused(image_folder, tmp_path):
+    from pipeline.errors import UserError
+
+    run = tmp_path / "run"
+    build.main(build_config("fast"), image_folder, run, until="ingest")
+    with pytest.raises(UserError, match="another config"):
+        build.main(build_config("sift"), image_folder, run, until="ingest")
+    build.main(build_config("sift"), image_folder, run, until="ingest", force=True)
+
+
+def test_second_build_is_locked_out(image_folder, tmp_path):
+    from pipeline.errors import UserError
+
+    run = RunLayout(tmp_path / "run")
+    with build.run_lock(run), pytest.raises(UserError, match="locked"):
+        build.main(build_config("fast"), image_folder, run.root, until="ingest")
+
+
+def test_inspect_lists_artifacts(image_folder, tmp_path, capsys):
+    run = RunLayout(tmp_path / "run")
+    build.main(build_config("fast"), image_folder, run.root, until="ingest")
+    write_table(run.edges, "edges", {"i": [0], "j": [1], "weight": [50.0], "kind": ["msf"]}, config_hash="c0ffee")
+    write_json(run.graph_stats, {"vertices": 6, "edges": 1, "components": 5})
+    assert cli.main(["inspect", str(run.root)]) == 0
+    out = capsys.readouterr().out
+    assert "images.parquet" in out and "edges.parquet" in out and "c0ffee" in out and "components=5" in out
+    assert cli.main(["inspect", str(run.root), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    rows = {a["file"]: a for a in data["artifacts"]}
+    assert rows["images.parquet"]["rows"] == 6 and rows["images.parquet"]["schema_version"] == 1
+    assert rows["edges.parquet"]["config_hash"] == "c0ffee"
+    assert data["graph"]["vertices"] == 6

@@ -1,0 +1,78 @@
+"""Snakemake: lint, dry run, and a real end-to-end run on the tiny demo config, equal to `build`."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.artifacts import read_json, read_meta
+
+ROOT = Path(__file__).resolve().parent.parent
+SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
+DEMO = ROOT / "workflows" / "config" / "demo.yaml"
+
+
+def _snakemake(workdir: Path, *args: str, timeout: int = 1200) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(DEMO), "--directory", str(workdir), *args],
+        cwd=workdir,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_snakemake_lint(tmp_path):
+    res = _snakemake(tmp_path, "--lint")
+    assert res.returncode == 0, res.stdout + res.stderr
+
+
+def test_dry_run_plans_every_stage(tmp_path):
+    res = _snakemake(tmp_path, "-n", "--quiet", "rules")
+    assert res.returncode == 0, res.stdout + res.stderr
+    for rule in ("simulate", "map_ingest", "map_describe", "map_calibrate", "map_retrieve", "map_verify"):
+        assert rule in res.stdout, rule
+    assert "map_prune" in res.stdout and "evaluate" in res.stdout
+
+
+def test_invalid_config_is_rejected_by_the_schema(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("worlds: [garage-1]\n")
+    res = subprocess.run(
+        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(bad), "--directory", str(tmp_path), "-n"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode != 0 and "garage-1" in (res.stdout + res.stderr)
+
+
+@pytest.mark.slow
+def test_real_run_matches_build(tmp_path):
+    res = _snakemake(tmp_path, "--cores", "2")
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    run = tmp_path / "data" / "snakemake-demo" / "runs" / "home-0" / "ravel"
+    world = tmp_path / "data" / "snakemake-demo" / "worlds" / "home-0"
+    for name in ("images.parquet", "descriptors.parquet", "calibration.json", "candidates.parquet"):
+        assert (run / name).is_file(), name
+    for name in ("verified.parquet", "edges.parquet", "graph_stats.json", "metrics.parquet", "evaluation.json"):
+        assert (run / name).is_file(), name
+    assert (run / "logs" / "verify.log").is_file()
+    stats = read_json(run / "graph_stats.json")
+    assert stats["vertices"] > 10 and stats["edges"] > 0
+    # the same config through `build` gives the same map
+    other = tmp_path / "build-run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--quiet", "build", str(world), "--out", str(other), "--preset", "fast"]
+        + ["--config", str(DEMO)],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("candidates.parquet", "verified.parquet", "edges.parquet"):
+        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], name

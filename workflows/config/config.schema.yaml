@@ -1,0 +1,466 @@
+# Generated from pipeline/config.py by `python -m pipeline.config_schema`; do not edit by hand.
+$schema: https://json-schema.org/draft/2020-12/schema
+title: pipeline workflow configuration
+description: Generated from pipeline/config.py by `python -m pipeline.config_schema`; do not edit.
+type: object
+additionalProperties: false
+properties:
+  datadir:
+    type: string
+    default: data
+    description: Folder for generated worlds and runs.
+  worlds:
+    type: array
+    items:
+      type: string
+      pattern: ^(home|commercial)-[0-9]+$
+    default:
+    - home-0
+    description: Simulated worlds to generate and map (home-K, commercial-K).
+  methods:
+    type: object
+    additionalProperties:
+      type: string
+      pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+    default:
+      ravel: fast
+    description: Method name -> build preset (chain presets with '+').
+  conditions:
+    type: array
+    items:
+      type: string
+      enum:
+      - clean
+      - noise
+    default:
+    - clean
+    description: 'Mapping conditions: clean images, or the paper''s +noise perturbations.'
+  localize_conditions:
+    type: array
+    items:
+      type: string
+      enum:
+      - clean
+      - rotation
+      - rot+gauss
+      - rot+poisson
+      - rot+crop
+    default:
+    - clean
+    description: Query-stream perturbations for localization replay.
+  localize_methods:
+    type: array
+    items:
+      type: string
+    default:
+    - bpl
+    description: Localization methods (bpl and baselines) replayed on every stream.
+  build:
+    type: object
+    additionalProperties: false
+    properties:
+      preset:
+        type: string
+        default: paper
+        description: name of the preset the values started from
+        pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+      ingest:
+        type: object
+        additionalProperties: false
+        properties:
+          max_pixels:
+            type: integer
+            default: 100000000
+            description: images with more pixels are rejected (decompression-bomb guard), px
+          min_side:
+            type: integer
+            default: 16
+            description: images with a smaller side are rejected, px
+          follow_symlinks:
+            type: boolean
+            default: true
+            description: follow symlinked files and folders (loops are detected and skipped)
+        description: 'IngestConfig(*, max_pixels: ''int'' = 100000000, min_side: ''int'' = 16, follow_symlinks: ''bool'' =
+          True)'
+      features:
+        type: object
+        additionalProperties: false
+        properties:
+          extractor:
+            type: string
+            enum:
+            - aliked
+            - disk
+            - sift
+            default: aliked
+            description: local feature type
+          max_keypoints:
+            type: integer
+            default: 1024
+            description: keypoints kept per image, count
+          resize_long_side:
+            type: integer
+            default: 640
+            description: images are resized so the long side is this many px (0 = original)
+          detection_threshold:
+            type: number
+            default: 0.0
+            description: ALIKED/DISK score threshold (0 = keep top max_keypoints)
+          device:
+            type: string
+            default: cpu
+            description: torch device for the learned extractors
+        description: 'FeaturesConfig(*, extractor: ''Extractor'' = <Extractor.ALIKED: ''aliked''>, max_keypoints: ''int''
+          = 1024, resize_long_side: ''int'' = 640, detection_threshold: ''float'' = 0.0, device: ''str'' = ''cpu'')'
+      descriptors:
+        type: object
+        additionalProperties: false
+        properties:
+          encoder:
+            type: string
+            enum:
+            - vlad
+            - checkpoint
+            - cnn-gem
+            default: vlad
+            description: global descriptor type
+          vocabulary_size:
+            type: integer
+            default: 32
+            description: VLAD clusters (faiss k-means), count
+          kmeans_iterations:
+            type: integer
+            default: 20
+            description: faiss k-means iterations
+          kmeans_max_points:
+            type: integer
+            default: 200000
+            description: local descriptors sampled to fit the vocabulary, count
+          pca_dim:
+            type: integer
+            default: 0
+            description: PCA-whitened output dimension (0 = no PCA), dims
+          seed:
+            type: integer
+            default: 0
+            description: seed for sampling and k-means
+          checkpoint:
+            type: string
+            default: ''
+            description: path of a user VPR checkpoint (encoder = checkpoint)
+          cnn_arch:
+            type: string
+            default: resnet18
+            description: torchvision architecture (encoder = cnn-gem)
+          image_size:
+            type: integer
+            default: 320
+            description: input size of CNN/checkpoint encoders, px (long side)
+        description: 'DescriptorsConfig(*, encoder: ''Encoder'' = <Encoder.VLAD: ''vlad''>, vocabulary_size: ''int'' = 32,
+          kmeans_iterations: ''int'' = 20, kmeans_max_points: ''int'' = 200000, pca_dim: ''int'' = 0, seed: ''int'' = 0, checkpoint:
+          ''str'' = '''', cnn_arch: ''str'' = ''resnet18'', image_size: ''int'' = 320)'
+      calibration:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled:
+            type: boolean
+            default: true
+            description: False = skip calibration and use the fallback values (ablation "w/o AVP")
+          seed:
+            type: integer
+            default: 0
+            description: seed of the random base anchor q0
+          anchor:
+            type: integer
+            default: -1
+            description: image_id of q0 (-1 = seeded random choice)
+          fallback_tau:
+            type: number
+            default: 15.0
+            description: inlier threshold when 2-means is degenerate (paper), inliers
+          fallback_d_vpr:
+            type: number
+            default: 1.7
+            description: retrieval radius when 2-means is degenerate (paper), L2 distance
+          min_cluster_size:
+            type: integer
+            default: 2
+            description: each 2-means cluster needs at least this many samples, count
+          min_cluster_gap:
+            type: number
+            default: 2.0
+            description: centroids closer than this many inliers count as degenerate
+        description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
+          ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0)'
+      retrieval:
+        type: object
+        additionalProperties: false
+        properties:
+          mode:
+            type: string
+            enum:
+            - radius
+            - topk
+            default: radius
+            description: radius (RAVEL) or top-k (baselines)
+          k:
+            type: integer
+            default: 20
+            description: neighbours per image in top-k mode, count
+          max_per_image:
+            type: integer
+            default: 50
+            description: cap on radius neighbours per image (nearest first), count
+          index:
+            type: string
+            default: flat
+            description: 'faiss index: flat | hnsw (approximate, for large collections)'
+          radius_scale:
+            type: number
+            default: 1.0
+            description: multiplies the calibrated d_VPR (sensitivity studies)
+        description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
+          ''int'' = 50, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
+      verify:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled:
+            type: boolean
+            default: true
+            description: False = keep retrieval candidates unverified (Top-k ANN baseline)
+          matcher:
+            type: string
+            enum:
+            - lightglue
+            - mnn
+            default: lightglue
+            description: local matcher
+          ransac:
+            type: string
+            enum:
+            - magsac
+            - colmap
+            default: magsac
+            description: robust two-view model estimator
+          ransac_threshold_px:
+            type: number
+            default: 1.5
+            description: epipolar inlier threshold at feature resolution, px
+          ransac_confidence:
+            type: number
+            default: 0.999
+            description: RANSAC confidence
+          ransac_max_iters:
+            type: integer
+            default: 10000
+            description: RANSAC iterations cap
+          mnn_max_ratio:
+            type: number
+            default: 1.0
+            description: Lowe ratio for MNN (1.0 = off)
+          min_matches:
+            type: integer
+            default: 8
+            description: fewer tentative matches than this -> 0 inliers, count
+          chunk_size:
+            type: integer
+            default: 64
+            description: pairs per Dask task / resumable chunk, count
+          workers:
+            type: integer
+            default: 2
+            description: local Dask workers (processes)
+          scheduler:
+            type: string
+            default: ''
+            description: dask.distributed scheduler address ("" = local cluster)
+        description: 'VerifyConfig(*, enabled: ''bool'' = True, matcher: ''Matcher'' = <Matcher.LIGHTGLUE: ''lightglue''>,
+          ransac: ''Ransac'' = <Ransac.MAGSAC: ''magsac''>, ransac_threshold_px: ''float'' = 1.5, ransac_confidence: ''float''
+          = 0.999, ransac_max_iters: ''int'' = 10000, mnn_max_ratio: ''float'' = 1.0, min_matches: ''int'' = 8, chunk_size:
+          ''int'' = 64, workers: ''int'' = 2, scheduler: ''str'' = '''')'
+      graph:
+        type: object
+        additionalProperties: false
+        properties:
+          fixed_tau:
+            type: number
+            default: -1.0
+            description: '>= 0 overrides the calibrated tau (ablations), inliers'
+          msf:
+            type: boolean
+            default: true
+            description: False = keep every edge above tau (ablation "w/o MSF")
+          loop_rule:
+            type: string
+            enum:
+            - factor
+            - kmeans
+            - none
+            default: factor
+            description: strong-loop reinsertion rule
+          tau_add_factor:
+            type: number
+            default: 1.5
+            description: tau_add = factor * tau (loop_rule = factor)
+          kmeans_k:
+            type: integer
+            default: 10
+            description: clusters of edge weights (loop_rule = kmeans)
+          kmeans_top:
+            type: integer
+            default: 2
+            description: tau_add = min weight in this many highest-centroid clusters
+          seed:
+            type: integer
+            default: 0
+            description: k-means seed
+        description: 'GraphConfig(*, fixed_tau: ''float'' = -1.0, msf: ''bool'' = True, loop_rule: ''LoopRule'' = <LoopRule.FACTOR:
+          ''factor''>, tau_add_factor: ''float'' = 1.5, kmeans_k: ''int'' = 10, kmeans_top: ''int'' = 2, seed: ''int'' = 0)'
+      export:
+        type: object
+        additionalProperties: false
+        properties:
+          enabled:
+            type: boolean
+            default: true
+            description: write RUN/colmap/database.db for SfM
+          camera_model:
+            type: string
+            default: SIMPLE_RADIAL
+            description: COLMAP camera model for images without known intrinsics
+        description: 'ExportConfig(*, enabled: ''bool'' = True, camera_model: ''str'' = ''SIMPLE_RADIAL'')'
+    description: 'Mapping (RAVEL) settings: fields of pipeline.config.BuildConfig, on top of the preset.'
+  sim:
+    type: object
+    additionalProperties: false
+    properties:
+      width:
+        type: integer
+        default: 640
+        description: rendered image width, px
+      height:
+        type: integer
+        default: 360
+        description: rendered image height, px
+      hfov_deg:
+        type: number
+        default: 121.04
+        description: horizontal field of view (paper), degrees
+      scale:
+        type: number
+        default: 1.0
+        description: world size factor (< 1 for small test worlds)
+      images_per_node:
+        type: integer
+        default: 2
+        description: 'views sampled per node out of the K headings (paper: 2)'
+      headings:
+        type: integer
+        default: 6
+        description: K headings at 360/K degrees around the tangent
+      streams:
+        type: integer
+        default: 3
+        description: recorded trajectories per world, count
+      stream_frames:
+        type: integer
+        default: 200
+        description: frames per recorded trajectory, count
+      seed:
+        type: integer
+        default: -1
+        description: world seed (-1 = the scene's default seed)
+    description: Simulated worlds (pipeline.config.SimConfig).
+  localize:
+    type: object
+    additionalProperties: false
+    properties:
+      hops:
+        type: integer
+        default: 3
+        description: K of the multi-hop transition sum_{m=0..K} A^m
+      lambda_mode:
+        type: string
+        default: adaptive
+        description: adaptive (appendix, ln(delta)/IQR95) | fixed
+      lambda_fixed:
+        type: number
+        default: 10.0
+        description: 'lambda when fixed (impl. details: 10; main text: 5)'
+      delta:
+        type: number
+        default: 5.0
+        description: delta of the adaptive lambda
+      distance:
+        type: string
+        default: l2sq
+        description: l2sq (main text) | l2 (appendix wording)
+      fusion:
+        type: string
+        default: piecewise
+        description: piecewise (appendix) | entropy (main text w_p = 1 - H) | fixed
+      fixed_w_p:
+        type: number
+        default: 0.5
+        description: prediction weight when fusion = fixed
+      shortlist:
+        type: integer
+        default: 0
+        description: FAISS top-M likelihood shortlist (0 = exact over all vertices)
+      floor_log_likelihood:
+        type: number
+        default: -50.0
+        description: log-likelihood for vertices outside the shortlist
+    description: BPL localization (pipeline.config.LocalizeConfig).
+  navigate:
+    type: object
+    additionalProperties: false
+    properties:
+      lookahead:
+        type: integer
+        default: 2
+        description: 'Delta: subgoal index offset on the path'
+      deviation_hops:
+        type: integer
+        default: 3
+        description: 'D_thres: replan when the MAP node is this far from the subgoal'
+      on_path_min_prob:
+        type: number
+        default: 0.05
+        description: replan when the belief mass on the path drops below this
+      success_prob:
+        type: number
+        default: 0.5
+        description: success when the belief on the goal node exceeds this
+      max_steps:
+        type: integer
+        default: 400
+        description: episode step budget
+      robot_radius_m:
+        type: number
+        default: 0.2
+        description: collision radius, m
+      seed:
+        type: integer
+        default: 0
+        description: episode sampling seed
+    description: BASS navigation (pipeline.config.NavigateConfig).
+  evaluate:
+    type: object
+    additionalProperties: false
+    properties:
+      true_edge:
+        type: string
+        default: same-or-adjacent
+        description: an image pair is a true edge when its nodes are equal or GT-adjacent
+      pose_max_distance_m:
+        type: number
+        default: 3.0
+        description: 'real data: pairs closer than this ...'
+      pose_max_angle_deg:
+        type: number
+        default: 60.0
+        description: '... and with viewing directions within this angle overlap'
+    description: Evaluation (pipeline.config.EvaluateConfig).
