@@ -119,8 +119,14 @@ def main(
     only: str | None = None,
     until: str | None = None,
     scheduler: str | None = None,
+    feature_cache: Path | None = None,
 ) -> RunLayout:
-    """Build (or bring up to date) the map of ``source`` in ``run_dir``."""
+    """Build (or bring up to date) the map of ``source`` in ``run_dir``.
+
+    ``feature_cache``: a folder shared by several runs (e.g. every method of a benchmark on one
+    world): ``RUN/features`` becomes a symlink to it. Safe because the store is keyed on image
+    content and feature config, and its writes are atomic.
+    """
     import dataclasses
 
     for name in (only, until):
@@ -145,6 +151,8 @@ def main(
             "stages": previous.get("stages", {}),
         }
         write_json(run.run_json, info, config_hash=info["build_hash"])
+        if feature_cache is not None:
+            _link_feature_cache(run, Path(feature_cache))
         selected = _select(only, until, cfg)
         t_all = time.perf_counter()
         for name, module, attr in STAGES:
@@ -173,6 +181,21 @@ def main(
         info["last_build_wall_time_s"] = round(time.perf_counter() - t_all, 3)
         write_json(run.run_json, info, config_hash=info["build_hash"])
     return run
+
+
+def _link_feature_cache(run: RunLayout, cache: Path) -> None:
+    cache = cache.resolve()
+    cache.mkdir(parents=True, exist_ok=True)
+    link = run.features_dir
+    if link.is_symlink():
+        if link.resolve() == cache:
+            return
+        link.unlink()
+    elif link.exists():
+        log.info("features: %s already holds features; not replacing it with the cache %s", link, cache)
+        return
+    link.symlink_to(cache, target_is_directory=True)
+    log.info("features: %s -> shared cache %s", link, cache)
 
 
 def _select(only: str | None, until: str | None, cfg: BuildConfig) -> list[str]:

@@ -70,6 +70,14 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_perturb(args: argparse.Namespace) -> int:
+    from pipeline import noise
+
+    out = noise.main(Path(args.dataset), Path(args.out), seed=args.seed)
+    print(f"+noise copy written to {out}")
+    return 0
+
+
 def cmd_build(args: argparse.Namespace) -> int:
     from pipeline import build
     from pipeline.config import build_config
@@ -84,6 +92,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         only=args.only,
         until=args.until,
         scheduler=args.scheduler,
+        feature_cache=Path(args.feature_cache) if args.feature_cache else None,
     )
     if args.only is None and args.until is None:
         build.print_summary(layout)
@@ -241,6 +250,12 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--stream-frames", dest="stream_frames", type=int, help="frames per trajectory")
     s.set_defaults(func=cmd_simulate)
 
+    pt = sub.add_parser("perturb", parents=[common], help="write the paper's +noise copy of a dataset")
+    pt.add_argument("dataset", metavar="DATASET_DIR")
+    pt.add_argument("--out", required=True, metavar="DATASET_DIR", help="output dataset directory")
+    pt.add_argument("--seed", type=int, default=0, help="noise seed")
+    pt.set_defaults(func=cmd_perturb)
+
     b = sub.add_parser("build", parents=[common, cfg], help="build the topological map of an image folder or dataset")
     b.add_argument("source", metavar="IMAGES_OR_DATASET_DIR", help="a folder of photos, or a dataset directory")
     b.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created)")
@@ -249,6 +264,9 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--only", metavar="STAGE", help="run just this stage (its inputs must exist)")
     b.add_argument("--until", metavar="STAGE", help="stop after this stage")
     b.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler address for verification")
+    b.add_argument(
+        "--feature-cache", metavar="DIR", help="share local features with other runs: RUN/features links to DIR"
+    )
     b.set_defaults(func=cmd_build)
 
     r = sub.add_parser("reconstruct", parents=[common], help="SfM with pycolmap on RUN/colmap/database.db")

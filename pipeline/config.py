@@ -206,7 +206,8 @@ class LocalizeConfig:
     fusion: str = "piecewise"  # piecewise (appendix) | entropy (main text w_p = 1 - H) | fixed
     fixed_w_p: float = 0.5  # prediction weight when fusion = fixed
     shortlist: int = 0  # FAISS top-M likelihood shortlist (0 = exact over all vertices)
-    floor_log_likelihood: float = -50.0  # log-likelihood for vertices outside the shortlist
+    shortlist_fill: str = "sample"  # log-lik. outside the shortlist: sample (median sampled distance) | floor
+    floor_log_likelihood: float = -50.0  # fill = floor: shortlist's worst log-likelihood plus this
     shortlist_index: str = "auto"  # faiss index of the shortlist: flat | hnsw | auto (hnsw from 5000 vertices)
     lambda_sample: int = 1024  # shortlist mode: seeded vertex sample for the adaptive-lambda quantiles, count
     seed: int = 0  # seed of the query perturbations and of the lambda sample

@@ -312,11 +312,14 @@ class BPLFilter:
 
     With ``cfg.shortlist = M`` (0 < M < N) the likelihood is evaluated exactly only on the union
     of a FAISS top-M shortlist of the query and the support of the predicted belief (entries
-    above ``1e-9`` of its maximum, at most M of them, largest first); every other vertex gets the
-    shortlist's worst log-likelihood plus ``cfg.floor_log_likelihood``. The adaptive lambda then
-    takes its quantiles over a fixed seeded sample of ``cfg.lambda_sample`` vertices (all of
-    them on maps that small), not over the shortlist, whose distances are the smallest ones and
-    would inflate lambda.
+    above ``1e-9`` of its maximum; the M largest when there are more). The adaptive lambda takes
+    its quantiles over a fixed seeded sample of ``cfg.lambda_sample`` vertices (all of them on
+    maps that small), not over the shortlist, whose distances are the smallest ones and would
+    inflate lambda. Every other vertex gets one shared log-likelihood: ``shortlist_fill =
+    'sample'`` (default) uses ``-lambda`` times the median sampled distance beyond the
+    shortlist's worst (an estimate of a typical far vertex, which keeps the entropy, hence the
+    fusion weight, close to the exact filter's); ``'floor'`` uses the shortlist's worst
+    log-likelihood plus ``cfg.floor_log_likelihood`` (far vertices are all but excluded).
     """
 
     def __init__(self, transition: TransitionModel, map_descriptors: np.ndarray, cfg: LocalizeConfig) -> None:
@@ -329,6 +332,8 @@ class BPLFilter:
             raise UserError("localize.fusion", f"'{cfg.fusion}' is not one of: piecewise, entropy, fixed")
         if cfg.distance not in ("l2sq", "l2"):
             raise UserError("localize.distance", f"'{cfg.distance}' is not one of: l2sq, l2")
+        if cfg.shortlist_fill not in ("sample", "floor"):
+            raise UserError("localize.shortlist_fill", f"'{cfg.shortlist_fill}' is not one of: sample, floor")
         if not 0.0 <= cfg.fixed_w_p <= 1.0:
             raise UserError("localize.fixed_w_p", "must lie in [0, 1]")
         self.transition = transition
@@ -413,16 +418,20 @@ class BPLFilter:
                 support = support[np.argpartition(-predicted[support], m - 1)[:m]]
             cand = np.union1d(short, support)
         d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance)
-        if self.cfg.lambda_mode == "fixed":
-            lam = float(self.cfg.lambda_fixed)
-        elif self._sample is None:
-            lam = self._lambda(distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance))
+        if self._sample is None:
+            d_sample = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
         else:
-            lam = self._lambda(distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance))
+            d_sample = distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance)
+        lam = self._lambda(d_sample)
         ll_cand = -lam * d_cand
         in_short = np.isin(cand, short, assume_unique=True)
-        worst = float(ll_cand[in_short].min()) if in_short.any() else float(ll_cand.min())
-        out = np.full(self.n, worst + self.cfg.floor_log_likelihood)
+        d_worst = float(d_cand[in_short].max()) if in_short.any() else float(d_cand.max())
+        beyond = d_sample[d_sample > d_worst]
+        if self.cfg.shortlist_fill == "sample" and beyond.size:
+            fill = -lam * float(np.median(beyond))
+        else:
+            fill = -lam * d_worst + self.cfg.floor_log_likelihood
+        out = np.full(self.n, fill)
         out[cand] = ll_cand
         return out, lam
 
@@ -665,6 +674,7 @@ def query_descriptors(md: MapData, stream_dir: Path, n_frames: int, files: list[
                 cache,
                 "descriptors",
                 {"image_id": np.arange(n_frames, dtype=np.int32), "descriptor": q},
+                vector_dim=q.shape[1],
                 config_hash=chash,
                 input_fingerprint=fp,
                 extra={"stream": str(stream_dir), "condition": condition},

@@ -55,7 +55,7 @@ def test_invalid_config_is_rejected_by_the_schema(tmp_path):
 def test_real_run_matches_build(tmp_path):
     res = _snakemake(tmp_path, "--cores", "2")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    run = tmp_path / "data" / "snakemake-demo" / "runs" / "home-0" / "ravel"
+    run = tmp_path / "data" / "snakemake-demo" / "runs" / "home-0" / "clean" / "ravel"
     world = tmp_path / "data" / "snakemake-demo" / "worlds" / "home-0"
     for name in ("images.parquet", "descriptors.parquet", "calibration.json", "candidates.parquet"):
         assert (run / name).is_file(), name

@@ -13,15 +13,19 @@ PIPELINE = f"{sys.executable} -m pipeline --quiet"
 
 wildcard_constraints:
     scene="(home|commercial)-[0-9]+",
+    condition="clean|noise",
     method="[a-z0-9-]+",
 
 
-def world_dir(scene):
+def world_dir(scene, condition="clean"):
+    """The dataset a map is built from: the world itself, or its +noise copy."""
+    if condition == "noise":
+        return f"{DATADIR}/worlds-noise/{scene}"
     return f"{DATADIR}/worlds/{scene}"
 
 
-def run_dir(scene, method):
-    return f"{DATADIR}/runs/{scene}/{method}"
+def run_dir(scene, condition, method):
+    return f"{DATADIR}/runs/{scene}/{condition}/{method}"
 
 
 def preset_of(wildcards):
@@ -29,16 +33,25 @@ def preset_of(wildcards):
 
 
 def world_of(wildcards):
-    return world_dir(wildcards.scene)
+    return world_dir(wildcards.scene, wildcards.condition)
+
+
+def world_images_of(wildcards):
+    return f"{world_of(wildcards)}/images.parquet"
 
 
 def run_of(wildcards):
-    return run_dir(wildcards.scene, wildcards.method)
+    return run_dir(wildcards.scene, wildcards.condition, wildcards.method)
+
+
+def feature_cache_of(wildcards):
+    return f"{DATADIR}/cache/features/{wildcards.scene}-{wildcards.condition}"
 
 
 def all_targets():
     return [
-        f"{run_dir(scene, method)}/evaluation.json"
+        f"{run_dir(scene, condition, method)}/evaluation.json"
         for scene in config["worlds"]
+        for condition in config.get("conditions", ["clean"])
         for method in config["methods"]
     ]

@@ -3,13 +3,13 @@
 
 rule evaluate:
     input:
-        edges=f"{DATADIR}/runs/{{scene}}/{{method}}/edges.parquet",
+        edges=f"{RUN}/edges.parquet",
         gt=f"{DATADIR}/worlds/{{scene}}/gt_edges.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/metrics.parquet",
-        f"{DATADIR}/runs/{{scene}}/{{method}}/evaluation.json",
+        f"{RUN}/metrics.parquet",
+        f"{RUN}/evaluation.json",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/evaluate.log",
+        f"{RUN}/logs/evaluate.log",
     params:
         world=world_of,
         run=run_of,

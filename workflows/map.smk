@@ -1,124 +1,138 @@
 # RAVEL mapping, one rule per stage. Each rule runs `pipeline build --until STAGE`: earlier stages
-# are already fresh and skip in milliseconds, so every step stays runnable without Snakemake.
+# are already fresh and skip in milliseconds, so every step is also a command a user can run by
+# hand. All methods of one world and condition share one feature cache (content-addressed).
+RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 
 
 rule map_ingest:
     input:
-        f"{DATADIR}/worlds/{{scene}}/images.parquet",
+        world_images_of,
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/images.parquet",
+        f"{RUN}/images.parquet",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/ingest.log",
+        f"{RUN}/logs/ingest.log",
+    threads: 1
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
+        until="ingest",
     shell:
         "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --until ingest > {log} 2>&1"
+        "--feature-cache {params.cache} --config {params.config} "
+        "--set build.verify.workers={threads} --until {params.until} > {log} 2>&1"
 
 
-rule map_describe:
+use rule map_ingest as map_describe with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/images.parquet",
+        f"{RUN}/images.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/descriptors.parquet",
+        f"{RUN}/descriptors.parquet",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/describe.log",
+        f"{RUN}/logs/describe.log",
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
-    shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --until descriptors > {log} 2>&1"
+        until="descriptors",
 
 
-rule map_calibrate:
+use rule map_ingest as map_calibrate with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/descriptors.parquet",
+        f"{RUN}/descriptors.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/calibration.json",
-        f"{DATADIR}/runs/{{scene}}/{{method}}/calibration_samples.parquet",
+        f"{RUN}/calibration.json",
+        f"{RUN}/calibration_samples.parquet",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/calibrate.log",
+        f"{RUN}/logs/calibrate.log",
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
-    shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --until calibrate > {log} 2>&1"
+        until="calibrate",
 
 
-rule map_retrieve:
+use rule map_ingest as map_retrieve with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/calibration.json",
+        f"{RUN}/calibration.json",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/candidates.parquet",
+        f"{RUN}/candidates.parquet",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/retrieve.log",
+        f"{RUN}/logs/retrieve.log",
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
-    shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --until retrieval > {log} 2>&1"
+        until="retrieval",
 
 
-rule map_verify:
+use rule map_ingest as map_verify with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/candidates.parquet",
+        f"{RUN}/candidates.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/verified.parquet",
+        f"{RUN}/verified.parquet",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/verify.log",
+        f"{RUN}/logs/verify.log",
     threads: 2
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
-    shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --set build.verify.workers={threads} --until verify > {log} 2>&1"
+        until="verify",
 
 
-rule map_prune:
+use rule map_ingest as map_prune with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/verified.parquet",
+        f"{RUN}/verified.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/edges.parquet",
-        f"{DATADIR}/runs/{{scene}}/{{method}}/graph_stats.json",
+        f"{RUN}/edges.parquet",
+        f"{RUN}/graph_stats.json",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/prune.log",
+        f"{RUN}/logs/prune.log",
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
-    shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --until graph > {log} 2>&1"
+        until="graph",
 
 
-rule map_export:
+use rule map_ingest as map_export with:
     input:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/edges.parquet",
+        f"{RUN}/edges.parquet",
     output:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/colmap/database.db",
+        f"{RUN}/colmap/database.db",
     log:
-        f"{DATADIR}/runs/{{scene}}/{{method}}/logs/export.log",
+        f"{RUN}/logs/export.log",
     params:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        cache=feature_cache_of,
         config=CONFIGFILE,
+        until="export",
+
+
+rule perturb_world:
+    input:
+        f"{DATADIR}/worlds/{{scene}}/images.parquet",
+    output:
+        f"{DATADIR}/worlds-noise/{{scene}}/images.parquet",
+    log:
+        f"{DATADIR}/worlds-noise/{{scene}}.log",
+    params:
+        world=f"{DATADIR}/worlds/{{scene}}",
+        out=f"{DATADIR}/worlds-noise/{{scene}}",
     shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--config {params.config} --only export > {log} 2>&1"
+        "{PIPELINE} perturb {params.world} --out {params.out} > {log} 2>&1"

@@ -154,7 +154,7 @@ def _extract_learned(cfg: FeaturesConfig, rgb: np.ndarray) -> tuple[np.ndarray, 
         Extractor(cfg.extractor).value, cfg.max_keypoints, float(cfg.detection_threshold), cfg.device
     )
     device = _torch_device(cfg.device)
-    image = torch.from_numpy(np.ascontiguousarray(rgb)).to(device).permute(2, 0, 1)[None].float() / 255.0
+    image = torch.from_numpy(np.require(rgb, np.uint8, ["C", "W"])).to(device).permute(2, 0, 1)[None].float() / 255.0
     torch.manual_seed(0)
     with torch.no_grad():
         out = model.forward({"image": image})

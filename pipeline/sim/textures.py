@@ -26,6 +26,7 @@ __all__ = [
     "make_material",
     "photo",
     "mip_levels",
+    "draw",
 ]
 
 TEXTURE_SIZE = 256  # side of every texture, px
@@ -73,10 +74,12 @@ MATERIAL_KINDS: tuple[str, ...] = (
 
 def _value_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
     """Smooth tileable value noise in [0, 1]: ``[size x size]`` float32."""
+    import cv2
+
     grid = rng.random((cells, cells)).astype(np.float32)
-    # zoom with wrap-around so the result tiles
+    # bicubic upsampling of a 3x3 tiling, keeping the centre tile, so the result tiles
     tiled = np.tile(grid, (3, 3))
-    up = ndimage.zoom(tiled, size / cells, order=3, mode="grid-wrap")
+    up = cv2.resize(tiled, (3 * size, 3 * size), interpolation=cv2.INTER_CUBIC)
     out = up[size : 2 * size, size : 2 * size]
     return np.clip(out, 0.0, 1.0)
 
@@ -265,3 +268,10 @@ def mip_levels(tex: np.ndarray, levels: int) -> list[np.ndarray]:
             break
         out.append(t.reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3)))
     return out
+
+
+def draw(kind: str, seed: int = 0, photo_name: str = "", size: int = TEXTURE_SIZE) -> np.ndarray:
+    """Draw the texture described by a world's texture entry (``kind='photo'`` uses ``photo_name``)."""
+    if kind == "photo":
+        return photo(photo_name, size)
+    return make_material(kind, seed, size)

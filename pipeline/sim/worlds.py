@@ -498,7 +498,7 @@ def _furnish(b: _Builder, r: Room) -> None:
             for _ in range(int(rng.integers(2, 5))):
                 cw = float(rng.uniform(0.1, 0.25))
                 u = float(rng.uniform(start, start + max(w - cw, 0.01)))
-                clutter = b.material(("tiles", "dots", "stripes", "marble"))
+                clutter = b.tex(TextureSpec(("tiles", "dots", "stripes", "marble")[int(rng.integers(4))], 100 + int(rng.integers(4))))
                 bx = b.against_wall(span, u, cw, float(rng.uniform(0.1, depth - 0.05)), height, height + float(rng.uniform(0.1, 0.4)), clutter)
                 bx.uv_m = 0.3
     if kind in ("living", "dining", "kitchen", "office", "lobby") and min(r.w, r.h) > 3.4:

@@ -1,0 +1,261 @@
+"""Stage 7 (optional): the verified graph as a COLMAP database, and SfM on it with pycolmap.
+
+:func:`main` writes ``RUN/colmap/database.db`` through the ``pycolmap.Database`` API (no raw SQL):
+
+* cameras: one per image; when the dataset has a ``camera.json`` (a known single camera) one per image
+  size, with its focal as a prior (``has_prior_focal_length = True``, so COLMAP uses the calibrated
+  path). Without it the focal is guessed as 1.2 * max(w, h) with no prior, model ``cfg.export.camera_model``;
+* a rig per camera (the camera is its reference sensor) and a frame per image: pycolmap 4.x registers
+  nothing in ``incremental_mapping`` without these records;
+* keypoints (original-image pixels, centre of the top-left pixel at (0.5, 0.5) as COLMAP wants);
+* for every edge of ``edges.parquet``: the inlier matches of its verification as matches, and a two-view
+  geometry re-estimated on those inliers with ``pycolmap.estimate_two_view_geometry`` (config, F/E/H,
+  inlier matches). The matches come from the verification cache (the ``.npz`` beside each chunk, see
+  :mod:`pipeline.verify`); pairs without stored matches are matched again from the feature store.
+
+:func:`reconstruct` runs ``pycolmap.incremental_mapping`` on it and writes a short summary.
+Image ids in the database are COLMAP's (1-based); image names are the ``path`` of images.parquet.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.artifacts import DatasetLayout, RunLayout, file_fingerprint, fingerprint, read_json, read_table, write_json
+from pipeline.config import BuildConfig, config_hash
+from pipeline.errors import UserError
+from pipeline.log import progress
+
+__all__ = ["main", "reconstruct", "known_camera"]
+
+log = logging.getLogger(__name__)
+
+
+def known_camera(run: RunLayout) -> dict[str, float] | None:
+    """Intrinsics from the dataset's camera.json when there is one: {fx, fy, cx, cy, width, height}.
+
+    Accepted keys: ``fx`` (and optionally ``fy``, ``cx``, ``cy``), or ``focal_px``, or ``hfov_deg`` with
+    ``width``; ``cx``/``cy`` default to the image centre.
+    """
+    try:
+        root = run.dataset_root()
+    except UserError:
+        return None
+    if root is None:
+        return None
+    path = DatasetLayout(root).camera_json
+    if not path.is_file():
+        return None
+    cam = read_json(path)
+    cam = cam.get("camera", cam) if isinstance(cam, dict) else {}
+    w, h = cam.get("width"), cam.get("height")
+    fx = cam.get("fx", cam.get("focal_px"))
+    if fx is None and cam.get("hfov_deg") is not None and w:
+        fx = 0.5 * float(w) / math.tan(math.radians(float(cam["hfov_deg"])) / 2)
+    if fx is None:
+        log.warning("%s has no focal length (fx, focal_px or hfov_deg); ignoring it", path)
+        return None
+    out = {"fx": float(fx), "fy": float(cam.get("fy", fx))}
+    for k in ("cx", "cy", "width", "height"):
+        if cam.get(k) is not None:
+            out[k] = float(cam[k])
+    return out
+
+
+def _make_camera(cfg: BuildConfig, w: int, h: int, known: dict[str, float] | None) -> Any:
+    import pycolmap
+
+    if known is not None:
+        sx = w / known["width"] if known.get("width") else 1.0
+        sy = h / known["height"] if known.get("height") else 1.0
+        fx, fy = known["fx"] * sx, known["fy"] * sy
+        cx = known["cx"] * sx if "cx" in known else w / 2
+        cy = known["cy"] * sy if "cy" in known else h / 2
+        cam = pycolmap.Camera.create_from_model_name(0, "PINHOLE", fx, w, h)
+        cam.params = [fx, fy, cx, cy]
+        cam.has_prior_focal_length = True
+        return cam
+    cam = pycolmap.Camera.create_from_model_name(0, cfg.export.camera_model, 1.2 * max(w, h), w, h)
+    cam.has_prior_focal_length = False
+    return cam
+
+
+def _geometry(cam_a: Any, kp_a: np.ndarray, cam_b: Any, kp_b: np.ndarray, inl: np.ndarray) -> Any:
+    """Two-view geometry on the inlier matches [K x 2]; an uncalibrated F when COLMAP finds no model."""
+    import cv2
+    import pycolmap
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = 0
+    geom = pycolmap.estimate_two_view_geometry(cam_a, kp_a, cam_b, kp_b, inl.astype(np.uint32), opts)
+    cfg = pycolmap.TwoViewGeometryConfiguration(int(geom.config))
+    if cfg not in (pycolmap.TwoViewGeometryConfiguration.DEGENERATE, pycolmap.TwoViewGeometryConfiguration.UNDEFINED):
+        if len(geom.inlier_matches) > 0:
+            return geom
+    geom = pycolmap.TwoViewGeometry()
+    if len(inl) >= 8:
+        F, _ = cv2.findFundamentalMat(kp_a[inl[:, 0]], kp_b[inl[:, 1]], cv2.FM_8POINT)
+        if F is not None and F.shape == (3, 3):
+            geom.F = F
+            geom.config = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+            geom.inlier_matches = inl.astype(np.uint32)
+    return geom
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Write run.colmap_db for the edges of edges.parquet; returns its path."""
+    import pandas as pd
+    import pycolmap
+
+    from pipeline.matching import feature_store, match_pair
+    from pipeline.verify import load_image_table, load_matches, verify_hash
+
+    if not cfg.export.enabled:
+        log.info("COLMAP export disabled (export.enabled = false)")
+        return run.colmap_db
+    images = load_image_table(run)
+    images = images[images["status"] == "ok"].sort_values("image_id").reset_index(drop=True)
+    edges = read_table(run.edges, "edges").to_pandas()
+    cfg_hash = config_hash("colmap-export", cfg.export, verify_hash(cfg))
+    fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.edges))
+    stamp = run.colmap_dir / "export.json"
+    if run.colmap_db.is_file() and stamp.is_file():
+        meta = read_json(stamp).get("_meta", {})
+        if meta.get("config_hash") == cfg_hash and meta.get("input_fingerprint") == fp:
+            log.info("colmap/database.db is up to date; skipping")
+            return run.colmap_db
+    store = feature_store(cfg, run.features_dir)
+    known = known_camera(run)
+    run.colmap_dir.mkdir(parents=True, exist_ok=True)
+    tmp_db = run.colmap_dir / ".database.db.tmp"
+    tmp_db.unlink(missing_ok=True)
+    db = pycolmap.Database.open(str(tmp_db))
+    db_id: dict[int, int] = {}
+    cams: dict[int, Any] = {}
+    keypoints: dict[int, np.ndarray] = {}
+    shared: dict[tuple[int, int], tuple[Any, int]] = {}
+    feats_cache: dict[int, Any] = {}
+    try:
+        for row in progress(images.itertuples(index=False), desc="colmap images", total=len(images)):
+            iid = int(row.image_id)
+            if not store.has(row.sha256):
+                log.warning("image %d has no stored features; exported without keypoints", iid)
+                feats = None
+            else:
+                feats = store.read(row.sha256)
+            w, h = (int(row.width), int(row.height)) if feats is None else feats.image_size
+            key = (w, h)
+            if known is not None and key in shared:
+                cam, rig_id = shared[key]
+            else:
+                cam = _make_camera(cfg, w, h, known)
+                cam.camera_id = db.write_camera(cam)
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(cam.sensor_id)
+                rig_id = db.write_rig(rig)
+                if known is not None:
+                    shared[key] = (cam, rig_id)
+            image_id = db.write_image(pycolmap.Image(name=str(row.path), camera_id=cam.camera_id))
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(pycolmap.data_t(sensor_id=cam.sensor_id, id=image_id))
+            db.write_frame(frame)
+            kp = np.zeros((0, 2), np.float64) if feats is None else np.asarray(feats.keypoints, np.float64)
+            db.write_keypoints(image_id, kp.astype(np.float32))
+            db_id[iid], cams[iid], keypoints[iid] = image_id, cam, kp
+            if feats is not None:
+                feats_cache[iid] = row.sha256
+        stored = load_matches(cfg, run, edges)
+        rematched = 0
+        written = 0
+        for e in progress(edges.itertuples(index=False), desc="colmap pairs", total=len(edges)):
+            i, j = int(e.i), int(e.j)
+            if i not in db_id or j not in db_id:
+                continue
+            hit = stored.get((i, j))
+            if hit is None:
+                if i not in feats_cache or j not in feats_cache:
+                    continue
+                r = match_pair(cfg, store.read(feats_cache[i]), store.read(feats_cache[j]))
+                hit = (r.matches, r.inlier_mask)
+                rematched += 1
+            matches, mask = hit
+            inl = np.asarray(matches, np.int64)[np.asarray(mask, bool)]
+            if len(inl) == 0:
+                continue
+            db.write_matches(db_id[i], db_id[j], inl.astype(np.uint32))
+            geom = _geometry(cams[i], keypoints[i], cams[j], keypoints[j], inl)
+            db.write_two_view_geometry(db_id[i], db_id[j], geom)
+            written += 1
+        n_images = db.num_images()
+    finally:
+        db.close()
+    tmp_db.replace(run.colmap_db)
+    log.info(
+        "COLMAP database: %d images, %d verified pairs (%d re-matched, the rest from the verification cache)",
+        n_images,
+        written,
+        rematched,
+    )
+    write_json(
+        stamp,
+        {"images": n_images, "pairs": written, "rematched_pairs": rematched, "known_camera": known is not None,
+         "image_ids": pd.Series(db_id).to_dict()},
+        config_hash=cfg_hash,
+        input_fingerprint=fp,
+    )
+    return run.colmap_db
+
+
+def reconstruct(run: RunLayout) -> Path:
+    """pycolmap.incremental_mapping on run.colmap_db; writes the models and run.sparse_dir/summary.json."""
+    import pycolmap
+
+    if not run.colmap_db.is_file():
+        raise UserError(run.colmap_db, "file not found; run the COLMAP export first")
+    image_root = run.images_root()
+    if run.sparse_dir.exists():
+        shutil.rmtree(run.sparse_dir)
+    run.sparse_dir.mkdir(parents=True)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = 0
+    opts.extract_colors = image_root.is_dir()
+    recs = pycolmap.incremental_mapping(str(run.colmap_db), str(image_root), str(run.sparse_dir), opts)
+    models = []
+    for idx in sorted(recs):
+        rec = recs[idx]
+        models.append(
+            {
+                "model": int(idx),
+                "registered_images": int(rec.num_reg_images()),
+                "points": int(rec.num_points3D()),
+                "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else None,
+            }
+        )
+    best = max(models, key=lambda m: m["registered_images"], default=None)
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        total = db.num_images()
+    finally:
+        db.close()
+    summary = {
+        "images_in_database": int(total),
+        "models": models,
+        "registered_images": best["registered_images"] if best else 0,
+        "points": best["points"] if best else 0,
+        "mean_reprojection_error_px": best["mean_reprojection_error_px"] if best else None,
+    }
+    log.info(
+        "SfM: %d of %d images registered in the largest of %d models, %d points",
+        summary["registered_images"],
+        total,
+        len(models),
+        summary["points"],
+    )
+    return write_json(run.sparse_dir / "summary.json", summary)

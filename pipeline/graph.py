@@ -1,0 +1,239 @@
+"""Stage 6: the map graph: threshold at tau, maximum spanning forest, strong-loop reinsertion (RAVEL).
+
+W_ij = inliers_ij when inliers_ij > tau (tau from calibration.json, or ``cfg.graph.fixed_tau`` >= 0).
+The maximum spanning forest of the thresholded graph comes from ``networkx.maximum_spanning_tree``
+(Kruskal). networkx sorts edges by weight with Python's stable sort, so equal weights keep the order
+the edges were added in; we add them sorted by (i, j), which makes ties go to the smaller (i, j):
+the result is the same for the same input on every machine.
+
+Strong-loop reinsertion puts back non-forest edges with W > tau_add:
+
+* ``factor`` (appendix): tau_add = tau_add_factor * tau;
+* ``kmeans`` (main text): 1-D k-means (faiss, seeded) with k = kmeans_k (reduced to the number of
+  distinct weights when there are fewer) over ALL thresholded edge weights; tau_add = the smallest
+  weight in the ``kmeans_top`` clusters with the highest centroids;
+* ``none``: the plain forest.
+
+``cfg.graph.msf = False`` keeps every thresholded edge (kind 'raw'). Unverified baselines (verification
+disabled, model 'unverified') keep every candidate with weight = 2 - distance (a similarity in [0, 2])
+and kind 'raw'. Every 'ok' image is a vertex, isolated ones included.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_json, write_table
+from pipeline.config import BuildConfig, GraphConfig, LoopRule, config_hash
+from pipeline.errors import UserError
+
+__all__ = ["main", "maximum_spanning_forest", "kmeans_tau_add", "prune", "graph_stats"]
+
+log = logging.getLogger(__name__)
+
+_EXACT_PATHS_MAX = 2000  # above this many vertices, path statistics are estimated from sampled BFS sources
+_PATH_SAMPLES = 256
+
+
+def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Boolean mask [E] of the edges in the maximum spanning forest (Kruskal, ties by (i, j)).
+
+    i, j: [E] vertex ids with i < j, unique pairs; w: [E] weights.
+    """
+    import networkx as nx
+
+    order = np.lexsort((j, i))
+    g = nx.Graph()
+    g.add_nodes_from(sorted(set(i.tolist()) | set(j.tolist())))
+    g.add_weighted_edges_from((int(i[k]), int(j[k]), float(w[k])) for k in order)
+    forest = nx.maximum_spanning_tree(g, weight="weight", algorithm="kruskal")
+    chosen = {(min(a, b), max(a, b)) for a, b in forest.edges()}
+    return np.fromiter(((int(a), int(b)) in chosen for a, b in zip(i, j)), bool, count=len(i))
+
+
+def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | None:
+    """tau_add of the k-means loop rule: min weight within the ``top`` highest-centroid clusters of w [E]."""
+    import faiss
+
+    v = np.asarray(w, np.float32).reshape(-1, 1)
+    if len(v) == 0:
+        return None
+    k = max(1, min(int(k), len(np.unique(v))))
+    if k == 1:
+        return float(v.min())
+    km = faiss.Kmeans(1, k, niter=50, nredo=3, seed=int(seed), verbose=False, min_points_per_centroid=1, max_points_per_centroid=1 << 30)
+    km.train(v)
+    _, lab = km.index.search(v, 1)
+    lab = lab.reshape(-1)
+    cent = km.centroids.reshape(-1)
+    used = np.unique(lab)
+    best = used[np.argsort(-cent[used], kind="stable")][: max(1, int(top))]
+    return float(v[np.isin(lab, best), 0].min())
+
+
+def prune(i: np.ndarray, j: np.ndarray, inliers: np.ndarray, tau: float, gc: GraphConfig) -> tuple[pd.DataFrame, float | None]:
+    """Threshold, forest and loop reinsertion on verified pairs; returns (edges i, j, weight, kind, tau_add)."""
+    keep = inliers > tau
+    i, j, w = i[keep], j[keep], inliers[keep].astype(np.float64)
+    order = np.lexsort((j, i))
+    i, j, w = i[order], j[order], w[order]
+    if not gc.msf:
+        return pd.DataFrame({"i": i, "j": j, "weight": w, "kind": "raw"}), None
+    in_forest = maximum_spanning_forest(i, j, w)
+    tau_add: float | None = None
+    if gc.loop_rule == LoopRule.FACTOR:
+        tau_add = float(gc.tau_add_factor) * float(tau)
+    elif gc.loop_rule == LoopRule.KMEANS:
+        tau_add = kmeans_tau_add(w, gc.kmeans_k, gc.kmeans_top, gc.seed)
+    loop = ~in_forest & (w > tau_add) if tau_add is not None else np.zeros(len(w), bool)
+    kind = np.where(in_forest, "msf", "loop")
+    sel = in_forest | loop
+    return pd.DataFrame({"i": i[sel], "j": j[sel], "weight": w[sel], "kind": kind[sel]}), tau_add
+
+
+def graph_stats(vertices: np.ndarray, edges: pd.DataFrame, seed: int = 0) -> dict[str, Any]:
+    """Connectivity and path statistics; paths are unweighted hops inside the largest component."""
+    import networkx as nx
+
+    g = nx.Graph()
+    g.add_nodes_from(int(v) for v in vertices)
+    g.add_edges_from(zip(edges["i"].astype(int), edges["j"].astype(int)))
+    n = g.number_of_nodes()
+    comps = sorted(nx.connected_components(g), key=lambda c: (-len(c), min(c))) if n else []
+    largest = comps[0] if comps else set()
+    isolated = sorted(v for v in g.nodes if g.degree(v) == 0)
+    stats: dict[str, Any] = {
+        "vertices": n,
+        "edges": g.number_of_edges(),
+        "components": len(comps),
+        "largest_component": len(largest),
+        "largest_component_share": (len(largest) / n) if n else 0.0,
+        "isolated_vertices": len(isolated),
+        "isolated_vertex_ids": isolated[:1000],
+        "mean_degree": (2.0 * g.number_of_edges() / n) if n else 0.0,
+    }
+    sub = g.subgraph(largest)
+    m = sub.number_of_nodes()
+    if m <= 1:
+        stats.update(avg_shortest_path=0.0, diameter=0, paths_estimated=False)
+        return stats
+    nodes = sorted(sub.nodes)
+    if m <= _EXACT_PATHS_MAX:
+        sources, estimated = nodes, False
+    else:
+        rng = np.random.default_rng(seed)
+        sources, estimated = sorted(rng.choice(nodes, size=_PATH_SAMPLES, replace=False).tolist()), True
+    total, count, ecc = 0, 0, 0
+    for s in sources:
+        lengths = nx.single_source_shortest_path_length(sub, s)
+        total += sum(lengths.values())
+        count += len(lengths) - 1
+        ecc = max(ecc, max(lengths.values()))
+    stats.update(avg_shortest_path=total / count if count else 0.0, diameter=int(ecc), paths_estimated=estimated)
+    if estimated:
+        stats["paths_note"] = f"estimated from {len(sources)} seeded BFS sources (diameter is a lower bound)"
+    return stats
+
+
+def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolated: list[int]) -> list[int]:
+    """The isolated vertices whose stored features have no keypoints (read only those feature files)."""
+    from pipeline.matching import feature_store
+
+    try:
+        store = feature_store(cfg, run.features_dir)
+    except Exception:  # pragma: no cover - features package broken; stats stay without it
+        return []
+    sha = dict(zip(images["image_id"].astype(int), images["sha256"]))
+    out = []
+    for v in isolated[:10_000]:
+        s = sha.get(v)
+        if s is None:
+            continue
+        if not store.has(s):
+            out.append(v)
+            continue
+        with np.load(store.path(s), allow_pickle=False) as z:
+            if len(z["keypoints"]) == 0:
+                out.append(v)
+    return out
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Write run.edges and run.graph_stats from verified.parquet and calibration.json."""
+    gc = cfg.graph
+    ver = read_table(run.verified, "verified").to_pandas()
+    unverified = (not cfg.verify.enabled) or (len(ver) > 0 and bool((ver["model"] == "unverified").all()))
+    tau: float | None = None
+    parts: list[Any] = [file_fingerprint(run.images), file_fingerprint(run.verified)]
+    if not unverified:
+        if gc.fixed_tau >= 0:
+            tau = float(gc.fixed_tau)
+        else:
+            if not run.calibration.exists():
+                raise UserError(run.calibration, "file not found; run calibration first (or set graph.fixed_tau)")
+            calib = read_json(run.calibration)
+            if "tau" not in calib:
+                raise UserError(run.calibration, "has no 'tau'")
+            tau = float(calib["tau"])
+        parts.append(tau)
+    cfg_hash = config_hash("graph", gc, unverified)
+    fp = fingerprint(*parts)
+    if is_fresh(run.edges, cfg_hash, fp) and run.graph_stats.exists():
+        log.info("edges.parquet is up to date; skipping")
+        return run.edges
+    images = read_table(run.images, "images").to_pandas()
+    vertices = np.sort(images.loc[images["status"] == "ok", "image_id"].to_numpy().astype(np.int64))
+    i = ver["i"].to_numpy().astype(np.int64)
+    j = ver["j"].to_numpy().astype(np.int64)
+    known = np.isin(i, vertices) & np.isin(j, vertices)
+    tau_add = None
+    if unverified:
+        w = 2.0 - ver["distance"].to_numpy().astype(np.float64)
+        order = np.lexsort((j[known], i[known]))
+        edges = pd.DataFrame({"i": i[known][order], "j": j[known][order], "weight": w[known][order], "kind": "raw"})
+        rule = "none (unverified: weight = 2 - distance)"
+    else:
+        assert tau is not None
+        edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc)
+        rule = str(gc.loop_rule) if gc.msf else "none (msf disabled)"
+    stats = graph_stats(vertices, edges, gc.seed)
+    stats.update(
+        msf_edges=int((edges["kind"] == "msf").sum()),
+        loop_edges=int((edges["kind"] == "loop").sum()),
+        raw_edges=int((edges["kind"] == "raw").sum()),
+        tau=tau,
+        tau_add=tau_add,
+        loop_rule=rule,
+        verified_pairs=len(ver),
+        pairs_above_tau=int((ver["inliers"] > tau).sum()) if tau is not None else None,
+    )
+    stats["isolated_without_keypoints"] = _no_keypoints(cfg, run, images, stats["isolated_vertex_ids"])
+    log.info(
+        "graph: %d vertices, %d edges (%d msf, %d loop, %d raw), %d components, largest %d (%.0f%%), %d isolated",
+        stats["vertices"],
+        stats["edges"],
+        stats["msf_edges"],
+        stats["loop_edges"],
+        stats["raw_edges"],
+        stats["components"],
+        stats["largest_component"],
+        100 * stats["largest_component_share"],
+        stats["isolated_vertices"],
+    )
+    if stats["isolated_without_keypoints"]:
+        log.warning("%d images have no keypoints and stay isolated vertices", len(stats["isolated_without_keypoints"]))
+    write_table(
+        run.edges,
+        "edges",
+        {"i": edges["i"].to_numpy(), "j": edges["j"].to_numpy(), "weight": edges["weight"].to_numpy(), "kind": edges["kind"].tolist()},
+        config_hash=cfg_hash,
+        input_fingerprint=fp,
+        extra={"tau": tau, "tau_add": tau_add, "loop_rule": rule},
+    )
+    write_json(run.graph_stats, stats, config_hash=cfg_hash, input_fingerprint=fp)
+    return run.edges

@@ -1,0 +1,174 @@
+"""Local features: extractors, pixel conventions, image loading, and the cached ``features`` stage."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+from skimage import data
+
+from pipeline import artifacts
+from pipeline.config import BuildConfig, FeaturesConfig, to_dict
+from pipeline.features import FeatureStore, features_hash, load_image, main
+from pipeline.features import extract as extract_mod
+from pipeline.features.extract import extract, extract_image
+
+torch.set_num_threads(1)
+
+
+def textured(size: int = 256) -> np.ndarray:
+    """Astronaut photo, ``size x size x 3`` uint8."""
+    img = Image.fromarray(data.astronaut())
+    return np.asarray(img.resize((size, size), Image.Resampling.BILINEAR))
+
+
+def small_cfg(extractor: str = "aliked", **kw: object) -> FeaturesConfig:
+    return FeaturesConfig(extractor=extractor, max_keypoints=256, resize_long_side=256, **kw)
+
+
+def save(path: Path, rgb: np.ndarray) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(rgb).save(path)
+    return path
+
+
+@pytest.mark.parametrize("extractor", ["aliked", "disk", "sift"])
+def test_extractor_keypoints_scale_with_the_original_image(tmp_path: Path, extractor: str) -> None:
+    rgb = textured(256)
+    small = save(tmp_path / "small.png", rgb)
+    big = save(tmp_path / "big.png", np.asarray(Image.fromarray(rgb).resize((512, 512), Image.Resampling.BICUBIC)))
+    cfg = small_cfg(extractor)
+    a = extract_image(cfg, small)
+    b = extract_image(cfg, big)
+    assert len(a) > 100 and len(b) > 100
+    assert a.descriptors.shape == (len(a), 128) and a.descriptors.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(a.descriptors, axis=1), 1.0, atol=1e-4)
+    assert a.image_size == (256, 256) and b.image_size == (512, 512) and b.feature_size == (256, 256)
+    assert np.all(b.keypoints >= 0) and np.all(b.keypoints <= 512)
+    # the big image is seen at 256 px too: its keypoints (original px) are those of the small one x 2
+    dist = np.linalg.norm(b.keypoints[:, None, :] - 2.0 * a.keypoints[None, :, :], axis=2).min(axis=1)
+    assert np.mean(dist < 4.0) > 0.6, np.median(dist)
+
+
+@pytest.mark.parametrize("extractor", ["aliked", "sift"])
+def test_extraction_is_deterministic_and_flat_images_are_empty(extractor: str) -> None:
+    cfg = small_cfg(extractor)
+    rgb = textured(200)
+    k1, s1, d1 = extract(cfg, rgb)
+    k2, s2, d2 = extract(cfg, rgb.copy())
+    assert np.array_equal(k1, k2) and np.array_equal(s1, s2) and np.array_equal(d1, d2)
+    # COLMAP convention: keypoints lie inside [0, W] x [0, H]
+    assert k1.min() >= 0.0 and k1.max() <= 200.0
+    kf, sf, df = extract(cfg, np.full((120, 160, 3), 128, np.uint8))
+    assert kf.shape == (0, 2) and sf.shape == (0,) and df.shape == (0, 128)
+
+
+def test_load_image_modes_and_exif(tmp_path: Path) -> None:
+    rgb = textured(64)[:48]  # 64 wide, 48 high
+    grey = Image.fromarray(rgb).convert("L")
+    grey.save(tmp_path / "grey.png")
+    Image.fromarray((np.asarray(grey).astype(np.uint16) * 257)).save(tmp_path / "deep.png")
+    Image.fromarray(rgb).convert("RGBA").save(tmp_path / "alpha.png")
+    Image.fromarray(rgb).convert("CMYK").save(tmp_path / "cmyk.jpg")
+    exif = Image.Exif()
+    exif[0x0112] = 6  # rotate 90 degrees clockwise on display
+    Image.fromarray(rgb).save(tmp_path / "rotated.jpg", exif=exif.tobytes())
+
+    img, size = load_image(tmp_path / "grey.png", 0)
+    assert img.shape == (48, 64, 3) and img.dtype == np.uint8 and size == (64, 48)
+    deep, _ = load_image(tmp_path / "deep.png", 0)
+    assert np.abs(deep.astype(int) - img.astype(int)).max() <= 1  # 16-bit scaled back to 8 bits
+    alpha, _ = load_image(tmp_path / "alpha.png", 32)
+    assert alpha.shape == (24, 32, 3)
+    cmyk, _ = load_image(tmp_path / "cmyk.jpg", 0)
+    assert cmyk.shape == (48, 64, 3)
+    rot, size = load_image(tmp_path / "rotated.jpg", 0)
+    assert size == (48, 64) and rot.shape == (64, 48, 3)  # EXIF orientation applied
+    up, size = load_image(tmp_path / "grey.png", 128)
+    assert up.shape == (96, 128, 3) and size == (64, 48)
+
+    (tmp_path / "broken.jpg").write_bytes(b"not an image")
+    from pipeline.errors import UserError
+
+    with pytest.raises(UserError, match="broken.jpg"):
+        load_image(tmp_path / "broken.jpg", 0)
+
+
+def make_run(tmp_path: Path, images: dict[str, np.ndarray], cfg: BuildConfig) -> artifacts.RunLayout:
+    """A RUN directory with images.parquet + run.json, as ingest/build would write them."""
+    root = tmp_path / "images"
+    rows: dict[str, list] = {k: [] for k in artifacts.TABLES["images"].names}
+    first: dict[str, int] = {}
+    for i, (name, rgb) in enumerate(sorted(images.items())):
+        path = save(root / name, rgb)
+        sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        for key, value in [
+            ("image_id", i),
+            ("path", name),
+            ("sha256", sha),
+            ("width", rgb.shape[1]),
+            ("height", rgb.shape[0]),
+            ("status", "ok"),
+            ("reason", None),
+            ("duplicate_of", first.get(sha)),
+        ]:
+            rows[key].append(value)
+        first.setdefault(sha, i)
+    run = artifacts.RunLayout(tmp_path / "run")
+    run.root.mkdir(parents=True, exist_ok=True)
+    artifacts.write_table(run.images, "images", rows)
+    artifacts.write_json(run.run_json, {"images_root": str(root), "config": to_dict(cfg)})
+    return run
+
+
+def test_features_stage_extracts_once_and_stores_empty_images(tmp_path: Path, monkeypatch) -> None:
+    rgb = textured(160)
+    cfg = BuildConfig(features=FeaturesConfig(max_keypoints=128, resize_long_side=160))
+    run = make_run(
+        tmp_path,
+        {"a.png": rgb, "b.png": rgb[:, ::-1].copy(), "copy_of_a.png": rgb, "flat.png": np.full((90, 120, 3), 77, np.uint8)},
+        cfg,
+    )
+    calls: list[Path] = []
+    real = extract_mod.extract_image
+
+    def spy(c: FeaturesConfig, path: Path):  # type: ignore[no-untyped-def]
+        calls.append(Path(path))
+        return real(c, path)
+
+    monkeypatch.setattr(extract_mod, "extract_image", spy)
+    root = main(cfg, run)
+    store = FeatureStore(run.features_dir, features_hash(cfg.features))
+    assert root == store.root
+    assert sorted(p.name for p in calls) == ["a.png", "b.png", "flat.png"]  # the duplicate is not extracted
+    shas = artifacts.read_table(run.images, "images").column("sha256").to_pylist()
+    assert all(store.has(s) for s in shas)
+    flat = store.read(shas[3])
+    assert len(flat) == 0 and flat.descriptors.shape == (0, 128) and flat.image_size == (120, 90)
+    assert len(store.read(shas[0])) > 50
+
+    calls.clear()
+    main(cfg, run)  # everything cached
+    assert calls == []
+    # the device does not change the features: same store
+    assert features_hash(FeaturesConfig(device="cuda")) == features_hash(FeaturesConfig())
+    assert features_hash(FeaturesConfig(max_keypoints=5)) != features_hash(FeaturesConfig())
+
+
+def test_keypoints_follow_the_colmap_pixel_convention(tmp_path: Path) -> None:
+    """Blobs centred on pixel (c, r) are found at (c + 0.5, r + 0.5), also after a 2x downscale."""
+    yy, xx = np.mgrid[0:192, 0:256]
+    img = np.full((192, 256), 40.0)
+    centres = [(100, 60), (180, 130), (50, 150)]
+    for cx, cy in centres:
+        img += 200.0 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * 4.0**2))
+    path = save(tmp_path / "blobs.png", np.repeat(img.astype(np.uint8)[..., None], 3, axis=2))
+    for long_side in (256, 128):
+        feats = extract_image(FeaturesConfig(extractor="sift", max_keypoints=16, resize_long_side=long_side), path)
+        for cx, cy in centres:
+            err = np.linalg.norm(feats.keypoints - np.array([cx + 0.5, cy + 0.5]), axis=1).min()
+            assert err < 0.25, (long_side, cx, cy, err)
