@@ -38,7 +38,7 @@ from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fres
 from pipeline.config import BuildConfig, CalibrationConfig, config_hash
 from pipeline.errors import UserError
 
-__all__ = ["main", "choose_anchors", "two_means", "derive_thresholds", "Thresholds"]
+__all__ = ["Thresholds", "choose_anchors", "derive_thresholds", "main", "two_means"]
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,16 @@ def two_means(values: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray
     import faiss
 
     v = np.asarray(values, np.float32).reshape(-1, 1)
-    km = faiss.Kmeans(1, 2, niter=50, nredo=5, seed=int(seed), verbose=False, min_points_per_centroid=1, max_points_per_centroid=1 << 30)
+    km = faiss.Kmeans(
+        1,
+        2,
+        niter=50,
+        nredo=5,
+        seed=int(seed),
+        verbose=False,
+        min_points_per_centroid=1,
+        max_points_per_centroid=1 << 30,
+    )
     km.train(v)
     cent = km.centroids.reshape(-1).astype(np.float64)
     _, lab = km.index.search(v, 1)
@@ -168,7 +177,11 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     t0 = time.perf_counter()
     ids, x = load_descriptors(run)
     samples = pd.DataFrame(
-        {"anchor": pd.Series(dtype=np.int32), "image_id": pd.Series(dtype=np.int32), "distance": pd.Series(dtype=np.float32)}
+        {
+            "anchor": pd.Series(dtype=np.int32),
+            "image_id": pd.Series(dtype=np.int32),
+            "distance": pd.Series(dtype=np.float32),
+        }
     )
     anchors: list[int] = []
     if cc.enabled:
@@ -200,16 +213,22 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
     samples["cluster"] = np.where(th["labels"] == 1, "high", np.where(th["labels"] == 0, "low", "none"))
     if th["fallback_used"]:
-        log.warning(
-            "calibration fell back to tau = %g, d_VPR = %g: %s", th["tau"], th["d_vpr"], th["fallback_reason"]
-        )
+        log.warning("calibration fell back to tau = %g, d_VPR = %g: %s", th["tau"], th["d_vpr"], th["fallback_reason"])
     seconds = time.perf_counter() - t0
-    log.info("calibration: tau = %.2f inliers, d_VPR = %.4f (L2) from %d samples in %.1f s", th["tau"], th["d_vpr"], len(samples), seconds)
+    log.info(
+        "calibration: tau = %.2f inliers, d_VPR = %.4f (L2) from %d samples in %.1f s",
+        th["tau"],
+        th["d_vpr"],
+        len(samples),
+        seconds,
+    )
     write_table(
         run.calibration_samples,
         "calibration_samples",
-        {c: samples[c].to_numpy() if c != "cluster" else samples[c].tolist() for c in
-         ("anchor", "image_id", "distance", "num_matches", "inliers", "cluster")},
+        {
+            c: samples[c].to_numpy() if c != "cluster" else samples[c].tolist()
+            for c in ("anchor", "image_id", "distance", "num_matches", "inliers", "cluster")
+        },
         config_hash=cfg_hash,
         input_fingerprint=fp,
     )

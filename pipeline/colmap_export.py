@@ -27,12 +27,20 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import DatasetLayout, RunLayout, file_fingerprint, fingerprint, read_json, read_table, write_json
+from pipeline.artifacts import (
+    DatasetLayout,
+    RunLayout,
+    file_fingerprint,
+    fingerprint,
+    read_json,
+    read_table,
+    write_json,
+)
 from pipeline.config import BuildConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["main", "reconstruct", "known_camera"]
+__all__ = ["known_camera", "main", "reconstruct"]
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +62,7 @@ def known_camera(run: RunLayout) -> dict[str, float] | None:
         return None
     cam = read_json(path)
     cam = cam.get("camera", cam) if isinstance(cam, dict) else {}
-    w, h = cam.get("width"), cam.get("height")
+    w = cam.get("width")
     fx = cam.get("fx", cam.get("focal_px"))
     if fx is None and cam.get("hfov_deg") is not None and w:
         fx = 0.5 * float(w) / math.tan(math.radians(float(cam["hfov_deg"])) / 2)
@@ -95,9 +103,9 @@ def _geometry(cam_a: Any, kp_a: np.ndarray, cam_b: Any, kp_b: np.ndarray, inl: n
     opts.ransac.random_seed = 0
     geom = pycolmap.estimate_two_view_geometry(cam_a, kp_a, cam_b, kp_b, inl.astype(np.uint32), opts)
     cfg = pycolmap.TwoViewGeometryConfiguration(int(geom.config))
-    if cfg not in (pycolmap.TwoViewGeometryConfiguration.DEGENERATE, pycolmap.TwoViewGeometryConfiguration.UNDEFINED):
-        if len(geom.inlier_matches) > 0:
-            return geom
+    bad = (pycolmap.TwoViewGeometryConfiguration.DEGENERATE, pycolmap.TwoViewGeometryConfiguration.UNDEFINED)
+    if cfg not in bad and len(geom.inlier_matches) > 0:
+        return geom
     geom = pycolmap.TwoViewGeometry()
     if len(inl) >= 8:
         F, _ = cv2.findFundamentalMat(kp_a[inl[:, 0]], kp_b[inl[:, 1]], cv2.FM_8POINT)
@@ -205,8 +213,13 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     write_json(
         stamp,
-        {"images": n_images, "pairs": written, "rematched_pairs": rematched, "known_camera": known is not None,
-         "image_ids": pd.Series(db_id).to_dict()},
+        {
+            "images": n_images,
+            "pairs": written,
+            "rematched_pairs": rematched,
+            "known_camera": known is not None,
+            "image_ids": pd.Series(db_id).to_dict(),
+        },
         config_hash=cfg_hash,
         input_fingerprint=fp,
     )
@@ -235,7 +248,9 @@ def reconstruct(run: RunLayout) -> Path:
                 "model": int(idx),
                 "registered_images": int(rec.num_reg_images()),
                 "points": int(rec.num_points3D()),
-                "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else None,
+                "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error())
+                if rec.num_points3D()
+                else None,
             }
         )
     best = max(models, key=lambda m: m["registered_images"], default=None)

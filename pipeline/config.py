@@ -194,6 +194,11 @@ class SimConfig:
     streams: int = 3  # recorded trajectories per world, count
     stream_frames: int = 200  # frames per recorded trajectory, count
     seed: int = -1  # world seed (-1 = the scene's default seed)
+    views: str = "tangent"  # which headings get images: tangent (k=0 and k=K/2) | random (seeded choice)
+    stream_dt_s: float = 0.2  # time between stream frames, s
+    robot_radius_m: float = 0.2  # obstacle inflation of the ground-truth skeleton, m
+    jpeg_quality: int = 92  # JPEG quality of the written images (0-100)
+    figures: bool = True  # write floorplan.png and contact_sheet.png into the dataset
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -28,11 +28,20 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_json, write_table
+from pipeline.artifacts import (
+    RunLayout,
+    file_fingerprint,
+    fingerprint,
+    is_fresh,
+    read_json,
+    read_table,
+    write_json,
+    write_table,
+)
 from pipeline.config import BuildConfig, GraphConfig, LoopRule, config_hash
 from pipeline.errors import UserError
 
-__all__ = ["main", "maximum_spanning_forest", "kmeans_tau_add", "prune", "graph_stats"]
+__all__ = ["graph_stats", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +75,16 @@ def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | No
     k = max(1, min(int(k), len(np.unique(v))))
     if k == 1:
         return float(v.min())
-    km = faiss.Kmeans(1, k, niter=50, nredo=3, seed=int(seed), verbose=False, min_points_per_centroid=1, max_points_per_centroid=1 << 30)
+    km = faiss.Kmeans(
+        1,
+        k,
+        niter=50,
+        nredo=10,
+        seed=int(seed),
+        verbose=False,
+        min_points_per_centroid=1,
+        max_points_per_centroid=1 << 30,
+    )
     km.train(v)
     _, lab = km.index.search(v, 1)
     lab = lab.reshape(-1)
@@ -76,7 +94,9 @@ def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | No
     return float(v[np.isin(lab, best), 0].min())
 
 
-def prune(i: np.ndarray, j: np.ndarray, inliers: np.ndarray, tau: float, gc: GraphConfig) -> tuple[pd.DataFrame, float | None]:
+def prune(
+    i: np.ndarray, j: np.ndarray, inliers: np.ndarray, tau: float, gc: GraphConfig
+) -> tuple[pd.DataFrame, float | None]:
     """Threshold, forest and loop reinsertion on verified pairs; returns (edges i, j, weight, kind, tau_add)."""
     keep = inliers > tau
     i, j, w = i[keep], j[keep], inliers[keep].astype(np.float64)
@@ -230,7 +250,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     write_table(
         run.edges,
         "edges",
-        {"i": edges["i"].to_numpy(), "j": edges["j"].to_numpy(), "weight": edges["weight"].to_numpy(), "kind": edges["kind"].tolist()},
+        {
+            "i": edges["i"].to_numpy(),
+            "j": edges["j"].to_numpy(),
+            "weight": edges["weight"].to_numpy(),
+            "kind": edges["kind"].tolist(),
+        },
         config_hash=cfg_hash,
         input_fingerprint=fp,
         extra={"tau": tau, "tau_add": tau_add, "loop_rule": rule},

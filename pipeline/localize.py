@@ -80,9 +80,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-# Beliefs below this fraction of the predicted maximum count as outside the "support" that the
-# shortlist likelihood always evaluates exactly.
-SUPPORT_EPS = 1e-9
 HNSW_FROM = 5000  # 'auto' shortlist index: exact flat search below this many vertices
 
 
@@ -267,8 +264,11 @@ def normalized_entropy(p: np.ndarray, log_p: np.ndarray | None = None) -> float:
     if log_p is None:
         with np.errstate(divide="ignore"):
             log_p = np.log(p)
-    terms = np.where(p > 0, log_p, 0.0)
-    h = -float(np.dot(p, terms)) / math.log(n)
+    with np.errstate(invalid="ignore"):
+        s = float(np.dot(p, log_p))
+    if not math.isfinite(s):  # zero entries: 0 * -inf
+        s = float(np.dot(p, np.where(p > 0, log_p, 0.0)))
+    h = -s / math.log(n)
     return min(max(h, 0.0), 1.0)
 
 
@@ -311,8 +311,10 @@ class BPLFilter:
     (L2-normalised global descriptors, row = vertex); cfg: :class:`LocalizeConfig`.
 
     With ``cfg.shortlist = M`` (0 < M < N) the likelihood is evaluated exactly only on the union
-    of a FAISS top-M shortlist of the query and the support of the predicted belief (entries
-    above ``1e-9`` of its maximum; the M largest when there are more). The adaptive lambda takes
+    of a FAISS top-M shortlist of the query and the support of the prediction around the
+    previous estimate: the K-hop neighbourhoods of the previous posterior's five most probable
+    vertices, where the predicted belief concentrates (a threshold on the predicted belief
+    itself selects almost every vertex when the belief is flat). The adaptive lambda takes
     its quantiles over a fixed seeded sample of ``cfg.lambda_sample`` vertices (all of them on
     maps that small), not over the shortlist, whose distances are the smallest ones and would
     inflate lambda. Every other vertex gets one shared log-likelihood: ``shortlist_fill =
@@ -385,6 +387,9 @@ class BPLFilter:
             self._log_b = np.log(b)
         self._b = b
         self._entropy = normalized_entropy(b, self._log_b)
+        self._top5 = np.zeros(0, np.int64)
+        self._log_pred = np.empty(self.n)  # work buffers, reused by every update
+        self._log_l = np.empty(self.n)
 
     @property
     def belief(self) -> np.ndarray:
@@ -398,32 +403,35 @@ class BPLFilter:
             return float(self.cfg.lambda_fixed)
         return adaptive_lambda(d_for_quantiles, self.cfg.delta, self.cfg.lambda_fixed)
 
-    def log_likelihood(self, descriptor: np.ndarray, predicted: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def _support(self) -> np.ndarray:
+        """Vertices within K hops of the previous posterior's five most probable ones."""
+        if self._top5.size == 0:
+            return self._top5
+        t = self.transition.matrix
+        return np.concatenate([t.indices[t.indptr[v] : t.indptr[v + 1]] for v in self._top5.tolist()])
+
+    def log_likelihood(self, descriptor: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, float]:
         """Log-likelihood [N] ``-lambda d_i`` of a query descriptor [D], and the lambda used."""
         q = np.asarray(descriptor, dtype=np.float32).ravel()
         if q.size != self.dim:
             raise ValueError(f"query descriptor has {q.size} dims, the map {self.dim}")
+        if out is None:
+            out = np.empty(self.n)
         if not self.use_shortlist:
             d = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
             lam = self._lambda(d)
-            return -lam * d, lam
+            np.multiply(d, -lam, out=out)
+            return out, lam
         assert self._index is not None
-        m = self.cfg.shortlist
-        _, ids = self._index.search(q[None, :], m)
+        _, ids = self._index.search(q[None, :], self.cfg.shortlist)
         short = ids[0][ids[0] >= 0]
-        cand = short
-        if predicted is not None:
-            support = np.flatnonzero(predicted >= SUPPORT_EPS * predicted.max())
-            if support.size > m:
-                support = support[np.argpartition(-predicted[support], m - 1)[:m]]
-            cand = np.union1d(short, support)
+        cand = np.union1d(short, self._support())
         d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance)
         if self._sample is None:
             d_sample = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
         else:
             d_sample = distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance)
         lam = self._lambda(d_sample)
-        ll_cand = -lam * d_cand
         in_short = np.isin(cand, short, assume_unique=True)
         d_worst = float(d_cand[in_short].max()) if in_short.any() else float(d_cand.max())
         beyond = d_sample[d_sample > d_worst]
@@ -431,8 +439,8 @@ class BPLFilter:
             fill = -lam * float(np.median(beyond))
         else:
             fill = -lam * d_worst + self.cfg.floor_log_likelihood
-        out = np.full(self.n, fill)
-        out[cand] = ll_cand
+        out.fill(fill)
+        out[cand] = -lam * d_cand
         return out, lam
 
     # -- update -----------------------------------------------------------------------------
@@ -447,29 +455,34 @@ class BPLFilter:
     def update(self, descriptor: np.ndarray) -> StepResult:
         """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
         pred = self.transition.predict(self._b)
+        log_pred = self._log_pred
         with np.errstate(divide="ignore"):
-            log_pred = np.log(pred)  # -inf where unreachable
+            np.log(pred, out=log_pred)  # -inf where unreachable
         eta_pred = normalized_entropy(pred, log_pred) if self.cfg.fusion != "entropy" else 0.0
         w_p, eta = self._w_p(self._entropy, eta_pred)
         w_o = 1.0 - w_p
-        log_l, _ = self.log_likelihood(descriptor, pred if self.use_shortlist else None)
+        log_l, _ = self.log_likelihood(descriptor, out=self._log_l)
         # b ∝ bbar^w_p L^w_o in log space; a zero weight drops its term (0 * -inf would be nan)
+        post = log_l  # reuse the likelihood buffer for the log posterior
         if w_p <= 0.0:
-            log_post = w_o * log_l
+            post *= w_o
         elif w_o <= 0.0:
-            log_post = w_p * log_pred
+            np.multiply(log_pred, w_p, out=post)
         else:
-            log_post = w_p * log_pred + w_o * log_l
-        top = float(np.max(log_post))
-        shifted = log_post - top
-        b = np.exp(shifted)
+            post *= w_o
+            post += np.multiply(log_pred, w_p, out=log_pred)
+        post -= post.max()
+        b = np.exp(post)
         total = float(b.sum())
         b /= total
+        post -= math.log(total)
         self._b = b
-        self._log_b = shifted - math.log(total)
-        self._entropy = normalized_entropy(b, self._log_b)
+        self._log_b, self._log_l = post, self._log_b  # the two work buffers swap roles
+        if self.cfg.fusion == "entropy":
+            self._entropy = normalized_entropy(b, post)
         est = int(np.argmax(b))
-        return StepResult(est, float(b[est]), float(eta), float(w_p), _top(b), b)
+        self._top5 = _top(b)
+        return StepResult(est, float(b[est]), float(eta), float(w_p), self._top5, b)
 
 
 # --------------------------------------------------------------------------------------------

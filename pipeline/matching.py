@@ -30,15 +30,15 @@ if TYPE_CHECKING:
     from pipeline.features.store import LocalFeatures
 
 __all__ = [
-    "PairMatch",
-    "match_pair",
-    "tentative_matches",
-    "mnn_matches",
-    "lightglue_matches",
-    "estimate_model",
-    "default_camera",
     "MODEL_NONE",
+    "PairMatch",
+    "default_camera",
+    "estimate_model",
     "feature_store",
+    "lightglue_matches",
+    "match_pair",
+    "mnn_matches",
+    "tentative_matches",
 ]
 
 log = logging.getLogger(__name__)
@@ -260,19 +260,8 @@ def match_pair(
 
 
 def feature_store(cfg: BuildConfig, features_dir: Any) -> Any:
-    """The run's :class:`~pipeline.features.store.FeatureStore` for ``cfg.features``.
-
-    Uses ``pipeline.features.features_hash`` (config hash of the features config without ``device``);
-    falls back to computing that hash here when the features package does not provide it.
-    """
+    """The run's :class:`~pipeline.features.store.FeatureStore` for ``cfg.features`` under ``features_dir``."""
+    from pipeline.features import features_hash
     from pipeline.features.store import FeatureStore
 
-    try:
-        from pipeline.features import features_hash  # type: ignore[attr-defined]
-
-        h = features_hash(cfg.features)
-    except ImportError:
-        from pipeline.config import config_hash, to_dict
-
-        h = config_hash({k: v for k, v in to_dict(cfg.features).items() if k != "device"})
-    return FeatureStore(features_dir, h)
+    return FeatureStore(features_dir, features_hash(cfg.features))

@@ -6,7 +6,8 @@ L2-normalised descriptors; ``d_VPR`` is read from ``calibration.json``), nearest
 may end up with more than ``max_per_image`` candidates. Top-k mode (baselines): the k nearest of each
 image, union of both directions.
 
-FAISS ``IndexFlatL2`` works in SQUARED L2: the radius passed to ``range_search`` is ``r**2`` and returned
+FAISS ``IndexFlatL2`` works in SQUARED L2: the radius passed to ``range_search`` is ``r**2`` (widened by a
+relative 1e-5 so the bound is inclusive, ``distance <= r``, despite float32 rounding) and returned
 distances are square-rooted before they are stored. Queries run in batches so memory stays
 O(batch * N) even when the radius covers everything; no N x N array is ever built. ``index = 'hnsw'``
 (approximate, for large collections) searches ``IndexHNSWFlat`` with k = cap + 1 and keeps the hits
@@ -27,7 +28,7 @@ from pipeline.config import BuildConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["main", "load_descriptors", "radius_pairs", "topk_pairs", "degree_stats"]
+__all__ = ["degree_stats", "load_descriptors", "main", "radius_pairs", "topk_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,9 @@ def load_descriptors(run: RunLayout, ok_only: bool = True) -> tuple[np.ndarray, 
     x = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(len(ids), dim)
     if ok_only and run.images.exists():
         img = read_table(run.images, "images", columns=["image_id", "status"])
-        ok = set(np.asarray(img.column("image_id").to_numpy())[np.asarray(img.column("status").to_pylist()) == "ok"].tolist())
+        ok = set(
+            np.asarray(img.column("image_id").to_numpy())[np.asarray(img.column("status").to_pylist()) == "ok"].tolist()
+        )
         keep = np.array([i in ok for i in ids], bool)
         ids, x = ids[keep], x[keep]
     order = np.argsort(ids, kind="stable")
@@ -56,7 +59,9 @@ def load_descriptors(run: RunLayout, ok_only: bool = True) -> tuple[np.ndarray, 
     return ids, x
 
 
-def _finish(rows: list[np.ndarray], cols: list[np.ndarray], d2: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _finish(
+    rows: list[np.ndarray], cols: list[np.ndarray], d2: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Union of directed hits -> unique undirected pairs (row indices, i < j) with L2 distance."""
     if not rows:
         z = np.zeros(0, np.int64)
@@ -97,7 +102,9 @@ def radius_pairs(
     n = len(x)
     if n < 2:
         return _finish([], [], [])
-    r2 = float(radius) ** 2
+    # The radius is inclusive (s_ij <= d_VPR, as in the paper) while faiss' range search is strict and
+    # works in float32: widen the squared radius by a relative 1e-5 so the pair that defined d_VPR stays in.
+    r2 = float(radius) ** 2 * (1 + 1e-5) + 1e-7
     cap = max(0, int(max_per_image))
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []

@@ -59,7 +59,7 @@ from pipeline.config import BuildConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["main", "verify_hash", "verify_pairs", "load_matches", "stage_hash", "load_image_table"]
+__all__ = ["load_image_table", "load_matches", "main", "stage_hash", "verify_hash", "verify_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -141,7 +141,12 @@ def _match_chunk(
             else:
                 log.warning("no stored features for image %s; it gets no matches", sha[:12])
                 f = LocalFeatures(
-                    np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 1), np.float32), (1, 1), (1, 1), ""
+                    np.zeros((0, 2), np.float32),
+                    np.zeros(0, np.float32),
+                    np.zeros((0, 1), np.float32),
+                    (1, 1),
+                    (1, 1),
+                    "",
                 )
             feats[sha] = f
         return f
@@ -166,14 +171,13 @@ def _match_chunk(
         sha_of[str(int(i))] = si
         sha_of[str(int(j))] = sj
     parquet = Path(out_stem + ".parquet")
-    with atomic_path(out_stem + ".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(
-                fh,
-                offsets=np.asarray(offsets, np.int64),
-                matches=np.concatenate(all_matches) if all_matches else np.zeros((0, 2), np.int32),
-                inlier_mask=np.concatenate(all_masks) if all_masks else np.zeros(0, bool),
-            )
+    with atomic_path(out_stem + ".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(
+            fh,
+            offsets=np.asarray(offsets, np.int64),
+            matches=np.concatenate(all_matches) if all_matches else np.zeros((0, 2), np.int32),
+            inlier_mask=np.concatenate(all_masks) if all_masks else np.zeros(0, bool),
+        )
     write_table(
         parquet,
         "verified",
@@ -209,7 +213,9 @@ def _executor(cfg: BuildConfig, n_tasks: int) -> Any:
     return Client(cluster)
 
 
-def _run_chunks(cfg: BuildConfig, features_dir: Path, tasks: list[tuple[list[Any], str]], vhash: str, desc: str) -> Iterator[dict[str, Any]]:
+def _run_chunks(
+    cfg: BuildConfig, features_dir: Path, tasks: list[tuple[list[Any], str]], vhash: str, desc: str
+) -> Iterator[dict[str, Any]]:
     """Run :func:`_match_chunk` for every (rows, out_stem) task; yields results as they finish."""
     client = _executor(cfg, len(tasks))
     if client is None:
@@ -219,7 +225,9 @@ def _run_chunks(cfg: BuildConfig, features_dir: Path, tasks: list[tuple[list[Any
     from distributed import as_completed
 
     try:
-        futures = [client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, pure=False) for rows, stem in tasks]
+        futures = [
+            client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, pure=False) for rows, stem in tasks
+        ]
         for fut in progress(as_completed(futures), desc=desc, total=len(futures), unit="chunk"):
             yield fut.result()
     finally:
@@ -269,7 +277,9 @@ def _load_cache(folder: Path) -> pd.DataFrame:
                 )
             )
     if not frames:
-        return pd.DataFrame({c: pd.Series(dtype=object if c in ("lo", "hi", "model", "stem") else np.int64) for c in cols})
+        return pd.DataFrame(
+            {c: pd.Series(dtype=object if c in ("lo", "hi", "model", "stem") else np.int64) for c in cols}
+        )
     return pd.concat(frames, ignore_index=True).drop_duplicates(["lo", "hi"], keep="first")
 
 
@@ -280,7 +290,9 @@ def _digest(lo: np.ndarray, hi: np.ndarray) -> str:
     return h.hexdigest()[:12]
 
 
-def verify_pairs(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str = "") -> tuple[pd.DataFrame, dict[str, Any]]:
+def verify_pairs(
+    cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str = ""
+) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Verify ``pairs`` (columns i, j, distance; i < j) through the content-keyed result cache.
 
     Pairs already in ``RUN/verify_chunks/<verify_hash>/`` are reused; the others are matched in chunks of
@@ -303,7 +315,11 @@ def verify_pairs(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str
     folder.mkdir(parents=True, exist_ok=True)
     _clean_temporaries(folder)
     cache = _load_cache(folder)
-    known = df.merge(cache[["lo", "hi"]].assign(_hit=True), on=["lo", "hi"], how="left")["_hit"].fillna(False).to_numpy(bool)
+    known = (
+        df.merge(cache[["lo", "hi"]].assign(_hit=True), on=["lo", "hi"], how="left")["_hit"]
+        .fillna(False)
+        .to_numpy(bool)
+    )
     reused = int(known.sum())
 
     cs = max(1, int(cfg.verify.chunk_size))
@@ -312,11 +328,25 @@ def verify_pairs(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str
         part = df.iloc[start : start + cs][~known[start : start + cs]]
         if part.empty:
             continue
-        rows = list(zip(part["i"].astype(int), part["j"].astype(int), part["sha_i"], part["sha_j"], part["distance"].astype(float)))
+        rows = list(
+            zip(
+                part["i"].astype(int),
+                part["j"].astype(int),
+                part["sha_i"],
+                part["sha_j"],
+                part["distance"].astype(float),
+            )
+        )
         name = f"chunk-{tag}{k:06d}-{_digest(part['lo'].to_numpy(), part['hi'].to_numpy())}"
         tasks.append((rows, str(folder / name)))
     todo = int(sum(len(r) for r, _ in tasks))
-    log.info("verification: %d pairs, %d reused from earlier results, %d to match in %d chunks", len(df), reused, todo, len(tasks))
+    log.info(
+        "verification: %d pairs, %d reused from earlier results, %d to match in %d chunks",
+        len(df),
+        reused,
+        todo,
+        len(tasks),
+    )
 
     t0 = time.perf_counter()
     if tasks:
@@ -337,11 +367,19 @@ def verify_pairs(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame, tag: str
     if merged["model"].isna().any():  # pragma: no cover - every pair was just written
         raise RuntimeError("verification results are missing for some pairs")
     out = merged[["i", "j", "distance", "num_matches", "inliers", "model"]].copy()
-    stats = {"pairs": len(df), "reused_pairs": reused, "computed_pairs": todo, "seconds": round(wall, 3), "pairs_per_s": round(rate, 2)}
+    stats = {
+        "pairs": len(df),
+        "reused_pairs": reused,
+        "computed_pairs": todo,
+        "seconds": round(wall, 3),
+        "pairs_per_s": round(rate, 2),
+    }
     return out, stats
 
 
-def load_matches(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
+def load_matches(
+    cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame
+) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """Stored matches of ``pairs`` (columns i, j) from the verification cache.
 
     Returns {(i, j): (matches [K x 2] int32 with column 0 indexing image i, inlier_mask [K] bool)}; pairs
@@ -352,7 +390,9 @@ def load_matches(cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame) -> dict[
     cache = _load_cache(run.verify_chunks / verify_hash(cfg))
     if cache.empty:
         return {}
-    where = {(lo, hi): (stem, int(row)) for lo, hi, stem, row in zip(cache["lo"], cache["hi"], cache["stem"], cache["row"])}
+    where = {
+        (lo, hi): (stem, int(row)) for lo, hi, stem, row in zip(cache["lo"], cache["hi"], cache["stem"], cache["row"])
+    }
     wanted: dict[str, list[tuple[int, int, int, bool]]] = {}
     for i, j in zip(pairs["i"].astype(int), pairs["j"].astype(int)):
         si, sj = sha_by_id.get(i), sha_by_id.get(j)
@@ -395,7 +435,9 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             "model": [MODEL_UNVERIFIED] * n,
         }
         log.info("verification disabled: %d candidates kept unverified", n)
-        return write_table(run.verified, "verified", data, config_hash=cfg_hash, input_fingerprint=fp, extra={"verified": False})
+        return write_table(
+            run.verified, "verified", data, config_hash=cfg_hash, input_fingerprint=fp, extra={"verified": False}
+        )
     out, stats = verify_pairs(cfg, run, cand)
     out = out.sort_values(["i", "j"], kind="stable")
     data = {c: out[c].to_numpy() for c in ("i", "j", "distance", "num_matches", "inliers")}

@@ -12,8 +12,8 @@ from pipeline.artifacts import DatasetLayout, RunLayout, read_json, read_table, 
 from pipeline.config import EvaluateConfig
 from pipeline.errors import UserError
 from pipeline.evaluate import main as evaluate_main
-from pipeline.evaluate import metrics as M
-from pipeline.evaluate import structure as S
+from pipeline.evaluate import metrics as em
+from pipeline.evaluate import structure as es
 
 # A corridor of 4 nodes at x = 0, 2, 4, 6 m (y = 1 m), GT edges 0-1, 1-2, 2-3, two images per node.
 # A wall at x = 5 m separates node 3 from the rest (the GT edge 2-3 passes a door we do not draw).
@@ -153,7 +153,7 @@ def test_perfect_map_scores_one(tmp_path: Path) -> None:
 def test_errors_on_missing_or_foreign_inputs(tmp_path: Path) -> None:
     gt = make_dataset(tmp_path / "ds", with_occupancy=False)
     run = RunLayout(tmp_path / "empty")
-    with pytest.raises(UserError, match="edges.parquet"):
+    with pytest.raises(UserError, match=r"edges\.parquet"):
         evaluate_main(EvaluateConfig(), run, gt)
     other = make_run(tmp_path / "run")
     write_table(
@@ -179,23 +179,23 @@ def test_count_true_pairs_matches_brute_force() -> None:
         for y in range(x + 1, 40)
         if node[x] == node[y] or (min(node[x], node[y]), max(node[x], node[y])) in pairs
     )
-    assert M.count_true_image_pairs(node, ca, cb) == brute
+    assert em.count_true_image_pairs(node, ca, cb) == brute
 
 
 def test_graph_structure_path_graph() -> None:
     # path 0-1-2-3-4 plus the isolated vertex 5; a duplicate and a self loop are ignored
     i = np.array([0, 1, 2, 3, 1, 2])
     j = np.array([1, 2, 3, 4, 0, 2])
-    s = S.graph_structure(6, i, j)
+    s = es.graph_structure(6, i, j)
     assert s["edges"] == 4 and s["components"] == 2 and s["isolated"] == 1
     assert s["largest_component"] == 5 and s["largest_component_share"] == pytest.approx(5 / 6)
     assert s["diameter"] == 4 and s["avg_shortest_path"] == pytest.approx(2.0)
     assert s["mean_degree"] == pytest.approx(8 / 6)
     assert not s["paths_sampled"]
-    sampled = S.graph_structure(6, i, j, exact_limit=2, sample_sources=3, seed=1)
+    sampled = es.graph_structure(6, i, j, exact_limit=2, sample_sources=3, seed=1)
     assert sampled["paths_sampled"] and sampled["path_sources"] == 3
     assert sampled["diameter"] == 4  # the double sweep finds the true diameter of a path
-    empty = S.graph_structure(3, np.zeros(0), np.zeros(0))
+    empty = es.graph_structure(3, np.zeros(0), np.zeros(0))
     assert empty["components"] == 3 and empty["diameter"] == 0
 
 
@@ -206,11 +206,11 @@ def test_wall_crossings_with_door() -> None:
     blocked[18:22, 20] = False  # a 0.4 m door at y in [-0.2, 0.2)
     p0 = np.array([[-1.0, -1.5], [-1.0, 0.0], [-1.0, -1.5], [-1.0, 1.0], [0.5, 0.5]])
     p1 = np.array([[1.0, -1.5], [1.0, 0.0], [1.0, -0.5], [-1.5, -1.0], [0.5, 0.5]])
-    got = S.wall_crossings(p0, p1, blocked, res, (-2.0, -2.0))
+    got = es.wall_crossings(p0, p1, blocked, res, (-2.0, -2.0))
     # through the wall, through the door, diagonal through the wall, same side, zero length
     assert got.tolist() == [True, False, True, False, False]
     # chunking does not change the answer
-    again = S.wall_crossings(p0, p1, blocked, res, (-2.0, -2.0), max_samples=7)
+    again = es.wall_crossings(p0, p1, blocked, res, (-2.0, -2.0), max_samples=7)
     assert again.tolist() == got.tolist()
 
 
@@ -218,5 +218,69 @@ def test_occupancy_json_errors(tmp_path: Path) -> None:
     np.save(tmp_path / "occupancy.npy", np.zeros((2, 2), dtype=np.uint8))
     write_json(tmp_path / "occupancy.json", {"resolution_m": 0.1})
     with pytest.raises(UserError, match="origin_m"):
-        S.load_occupancy(tmp_path / "occupancy.npy", tmp_path / "occupancy.json")
-    assert S.load_occupancy(tmp_path / "missing.npy", tmp_path / "occupancy.json") is None
+        es.load_occupancy(tmp_path / "occupancy.npy", tmp_path / "occupancy.json")
+    assert es.load_occupancy(tmp_path / "missing.npy", tmp_path / "occupancy.json") is None
+
+
+def _exact_r_similarity(x: np.ndarray, r: float, rng: np.random.Generator) -> np.ndarray:
+    """y with sample Pearson r(x, y) == r exactly (noise orthogonalised against x)."""
+    xc = (x - x.mean()) / np.linalg.norm(x - x.mean())
+    e = rng.normal(size=x.size)
+    e -= e.mean()
+    e -= (e @ xc) * xc
+    e /= np.linalg.norm(e)
+    return r * xc + np.sqrt(1 - r * r) * e
+
+
+def test_pearson_descriptor_inliers_known_r(tmp_path: Path) -> None:
+    from pipeline.evaluate import correlation as ec
+
+    rng = np.random.default_rng(7)
+    run = RunLayout(tmp_path / "run")
+    # verified pairs (k, k + 1), k = 1..30, and (0, 41): similarity is an affine function of inliers -> r = 1
+    vi = np.concatenate([np.arange(1, 31), [0]])
+    vj = np.concatenate([np.arange(2, 32), [41]])
+    inl_v = rng.integers(20, 400, size=31)
+    sim_v = 0.2 + 0.7 * (inl_v - inl_v.min()) / np.ptp(inl_v)
+    write_table(
+        run.verified,
+        "verified",
+        {
+            "i": vi,
+            "j": vj,
+            "distance": np.sqrt(2 * (1 - sim_v)),
+            "num_matches": inl_v + 10,
+            "inliers": inl_v,
+            "model": ["fundamental"] * 31,
+        },
+    )
+    # calibration samples: anchor 0 vs 0..41; 1..40 have an exact r = 0.6 against inliers, the self row
+    # and the row of the verified pair (0, 41) are dropped
+    inl_c = rng.integers(0, 300, size=40).astype(np.float64)
+    y = _exact_r_similarity(inl_c, 0.6, rng)
+    sim_c = 0.5 * y / np.abs(y).max()  # affine map keeps r, stays inside [-1, 1]
+    write_table(
+        run.calibration_samples,
+        "calibration_samples",
+        {
+            "anchor": [0] * 42,
+            "image_id": np.arange(0, 42),
+            "distance": np.sqrt(2 * (1 - np.concatenate([[1.0], sim_c, [-0.9]]))),
+            "num_matches": np.concatenate([[500], inl_c + 5, [3]]).astype(int),
+            "inliers": np.concatenate([[500], inl_c, [999]]).astype(int),
+            "cluster": ["high"] * 42,
+        },
+    )
+    res = ec.pearson_descriptor_inliers(run)
+    assert res["verified"]["r"] == pytest.approx(1.0, abs=1e-5)
+    assert res["calibration"]["r"] == pytest.approx(0.6, abs=1e-4)
+    assert res["calibration"]["pairs"] == 40  # self row dropped, (0, 41) kept as verified
+    assert res["pairs"] == 71
+    s = ec.pair_samples(run)
+    assert res["r"] == pytest.approx(float(np.corrcoef(s["similarity"], s["inliers"])[0, 1]), abs=1e-9)
+    out = ec.main([run.root], tmp_path / "corr")
+    data = read_json(out)
+    assert data["runs"][0]["r"] == pytest.approx(res["r"])
+    assert "unknown" in data["by_encoder"]
+    assert (tmp_path / "corr" / "correlation.png").stat().st_size > 1000
+    assert ec.pearson(np.ones(5), np.arange(5))["r"] is None

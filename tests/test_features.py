@@ -71,7 +71,7 @@ def test_load_image_modes_and_exif(tmp_path: Path) -> None:
     rgb = textured(64)[:48]  # 64 wide, 48 high
     grey = Image.fromarray(rgb).convert("L")
     grey.save(tmp_path / "grey.png")
-    Image.fromarray((np.asarray(grey).astype(np.uint16) * 257)).save(tmp_path / "deep.png")
+    Image.fromarray(np.asarray(grey).astype(np.uint16) * 257).save(tmp_path / "deep.png")
     Image.fromarray(rgb).convert("RGBA").save(tmp_path / "alpha.png")
     Image.fromarray(rgb).convert("CMYK").save(tmp_path / "cmyk.jpg")
     exif = Image.Exif()
@@ -94,7 +94,7 @@ def test_load_image_modes_and_exif(tmp_path: Path) -> None:
     (tmp_path / "broken.jpg").write_bytes(b"not an image")
     from pipeline.errors import UserError
 
-    with pytest.raises(UserError, match="broken.jpg"):
+    with pytest.raises(UserError, match=r"broken\.jpg"):
         load_image(tmp_path / "broken.jpg", 0)
 
 
@@ -130,7 +130,12 @@ def test_features_stage_extracts_once_and_stores_empty_images(tmp_path: Path, mo
     cfg = BuildConfig(features=FeaturesConfig(max_keypoints=128, resize_long_side=160))
     run = make_run(
         tmp_path,
-        {"a.png": rgb, "b.png": rgb[:, ::-1].copy(), "copy_of_a.png": rgb, "flat.png": np.full((90, 120, 3), 77, np.uint8)},
+        {
+            "a.png": rgb,
+            "b.png": rgb[:, ::-1].copy(),
+            "copy_of_a.png": rgb,
+            "flat.png": np.full((90, 120, 3), 77, np.uint8),
+        },
         cfg,
     )
     calls: list[Path] = []

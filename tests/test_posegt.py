@@ -163,7 +163,9 @@ def test_main_colmap_with_covisibility(tmp_path: Path) -> None:
         R_cw = t[:, :3].T
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R_cw), -R_cw @ t[:, 3])
         kp = np.tile([[4.0, 4.0]], (3, 1))
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"c{k}.png", keypoints=kp, camera_id=1, image_id=k + 1), pose)
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"c{k}.png", keypoints=kp, camera_id=1, image_id=k + 1), pose
+        )
     # images 0 and 1 share 3 points, 1 and 4 share 1 point, 0 and 4 none
     for p in range(3):
         track = pycolmap.Track()

@@ -37,7 +37,9 @@ def sift_features(img: np.ndarray, n: int = 300) -> LocalFeatures:
     return LocalFeatures(xy, np.array([p.size for p in kp], np.float32), d, size, size, "sift")
 
 
-def warped_images(per_group: int = 3, size: int = 200, seed: int = 0, bases: tuple[str, ...] = BASES) -> list[tuple[str, np.ndarray]]:
+def warped_images(
+    per_group: int = 3, size: int = 200, seed: int = 0, bases: tuple[str, ...] = BASES
+) -> list[tuple[str, np.ndarray]]:
     """(group, image) list: ``per_group`` mild perspective warps of each base picture, centre crop."""
     import cv2
     from skimage import data
@@ -87,7 +89,9 @@ def write_run(
     store = features_store(cfg, run)
     rng = np.random.default_rng(seed)
     centres: dict[str, np.ndarray] = {}
-    rows: dict[str, list] = {k: [] for k in ("image_id", "path", "sha256", "width", "height", "status", "reason", "duplicate_of")}
+    rows: dict[str, list] = {
+        k: [] for k in ("image_id", "path", "sha256", "width", "height", "status", "reason", "duplicate_of")
+    }
     desc = []
     for k, (group, img) in enumerate(images):
         name = f"{k:03d}_{group}.png"
@@ -97,7 +101,14 @@ def write_run(
         sha = hashlib.sha256(buf.tobytes()).hexdigest()
         f = sift_features(img)
         if k in empty:
-            f = LocalFeatures(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 128), np.float32), f.image_size, f.feature_size, "sift")
+            f = LocalFeatures(
+                np.zeros((0, 2), np.float32),
+                np.zeros(0, np.float32),
+                np.zeros((0, 128), np.float32),
+                f.image_size,
+                f.feature_size,
+                "sift",
+            )
         store.write(sha, f)
         for key, v in zip(rows, (k, name, sha, img.shape[1], img.shape[0], "ok", None, None)):
             rows[key].append(v)
@@ -107,7 +118,11 @@ def write_run(
         v = centres[group] + noise * rng.normal(size=dim)
         desc.append(v / np.linalg.norm(v))
     write_table(run.images, "images", rows)
-    write_table(run.descriptors, "descriptors", {"image_id": np.arange(len(images), dtype=np.int32), "descriptor": np.asarray(desc, np.float32)})
+    write_table(
+        run.descriptors,
+        "descriptors",
+        {"image_id": np.arange(len(images), dtype=np.int32), "descriptor": np.asarray(desc, np.float32)},
+    )
     return run
 
 
@@ -206,8 +221,10 @@ def test_killed_subprocess_resumes(tmp_path: Path, images) -> None:
     deadline = time.time() + 60
     while time.time() < deadline and len(list(folder.glob("chunk-*.parquet"))) < 3 and proc.poll() is None:
         time.sleep(0.02)
-    proc.kill()
+    proc.kill()  # SIGKILL, like kill -9
     proc.wait()
+    written = len(list(folder.glob("chunk-*.parquet")))
+    print(f"killed with {written} chunks written, returncode {proc.returncode}")
     assert not run.verified.exists() or proc.returncode == 0
     verify.main(cfg, run)
     resumed = table(run.verified, "verified")
@@ -236,7 +253,9 @@ def test_incremental_rebuild_reuses_pairs_by_content(tmp_path: Path, images, cap
     verify.main(cfg, run2)
     after = table(run2.verified, "verified")
     assert "reused" in caplog.text
-    extra = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run2.verified).metadata[b"ulvn"])["extra"]
+    extra = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run2.verified).metadata[b"ulvn"])[
+        "extra"
+    ]
     assert extra["reused_pairs"] >= len(before) - 1 and extra["computed_pairs"] < len(after)
     fresh = write_run(tmp_path / "b", cfg, grown)
     shutil.copy(run2.candidates, fresh.candidates)

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+import torch.nn.functional as nnf
 from torch import nn
 
 from pipeline.errors import UserError
@@ -56,9 +56,7 @@ def build_backbone(name: str) -> Any:
     factory = getattr(torchvision.models, name)
     net = factory(weights=None)
     if name.startswith("resnet"):
-        return nn.Sequential(
-            net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4
-        )
+        return nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
     return net.features[:-1]  # vgg16: drop the last max-pool, as NetVLAD does
 
 
@@ -91,14 +89,14 @@ class NetVLAD(nn.Module):
         self.centroids = nn.Parameter(torch.randn(num_clusters, dim) * 0.1)
 
     def forward(self, x: Any) -> Any:
-        b, c = x.shape[:2]
-        x = F.normalize(x, dim=1)
-        weights = F.softmax(self.assignment(x).flatten(2), dim=1)  # B x K x N
+        b = x.shape[0]
+        x = nnf.normalize(x, dim=1)
+        weights = nnf.softmax(self.assignment(x).flatten(2), dim=1)  # B x K x N
         feats = x.flatten(2)  # B x C x N
         summed = weights @ feats.transpose(1, 2)  # B x K x C: sum_n a_kn x_n
         residual = summed - weights.sum(-1, keepdim=True) * self.centroids[None]
-        residual = F.normalize(residual, dim=2)
-        return F.normalize(residual.reshape(b, -1), dim=1)
+        residual = nnf.normalize(residual, dim=2)
+        return nnf.normalize(residual.reshape(b, -1), dim=1)
 
 
 class GlobalNet(nn.Module):
@@ -106,8 +104,8 @@ class GlobalNet(nn.Module):
 
     def __init__(self, backbone: str, aggregator: str, dim: int | None = None, num_clusters: int = 64) -> None:
         super().__init__()
-        channels = BACKBONES[backbone] if backbone in BACKBONES else 0
         self.backbone = build_backbone(backbone)
+        channels = BACKBONES[backbone]
         if aggregator == "gem":
             self.aggregator: Any = GeM()
             agg_dim = channels
@@ -123,7 +121,7 @@ class GlobalNet(nn.Module):
         y = self.aggregator(self.backbone(x))
         if self.fc is not None:
             y = self.fc(y)
-        return F.normalize(y, dim=1)
+        return nnf.normalize(y, dim=1)
 
 
 def build_net(arch: str, backbone: str, dim: int | None = None, num_clusters: int = 64) -> GlobalNet:
@@ -205,7 +203,10 @@ class NetEncoder:
         from pipeline.features.image import resize_long_side
 
         image = resize_long_side(np.ascontiguousarray(rgb[..., :3]), self.image_size)
-        x = torch.from_numpy(np.require(image, np.uint8, ["C", "W"])).to(self.device).permute(2, 0, 1)[None].float() / 255.0
+        x = (
+            torch.from_numpy(np.require(image, np.uint8, ["C", "W"])).to(self.device).permute(2, 0, 1)[None].float()
+            / 255.0
+        )
         x = (x - self.mean) / self.std
         with torch.no_grad():
             y = self.model(x)[0]

@@ -10,7 +10,8 @@ Encoders (``descriptors.encoder``):
   vocabulary ``RUN/vocabulary.npy`` is fitted once and then REUSED while its key (features hash +
   vocabulary settings) matches, so the descriptors of a nightly growing collection stay comparable
   from one night to the next; only a config change refits it.
-* ``checkpoint``: a user VPR checkpoint (:mod:`pipeline.descriptors.checkpoint`).
+* ``checkpoint``: a user VPR checkpoint (:mod:`pipeline.descriptors.checkpoint`). The network
+  encoders read the images themselves and ignore ``pca_dim`` (PCA-whitening is part of VLAD only).
 * ``cnn-gem``: torchvision CNN + GeM (:mod:`pipeline.descriptors.cnn`), random weights unless
   ``descriptors.checkpoint`` names a local torchvision state dict.
 
@@ -24,7 +25,7 @@ import logging
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -35,6 +36,9 @@ from pipeline.features.image import load_image, resize_long_side
 from pipeline.features.store import FeatureStore
 
 from .vlad import Vocabulary, fit_pca, fit_vocabulary, l2_normalise, sample_indices
+
+if TYPE_CHECKING:
+    from pipeline.artifacts import RunLayout
 
 __all__ = ["QueryEncoder", "descriptors_hash", "encode_collection", "main", "vocabulary_key"]
 
@@ -67,7 +71,7 @@ def descriptors_hash(cfg: BuildConfig) -> str:
         for unused in ("checkpoint", "cnn_arch", "image_size"):
             d.pop(unused, None)
         return config_hash("descriptors", d, features_hash(cfg.features))
-    for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points"):
+    for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points", "pca_dim"):  # VLAD only
         d.pop(unused, None)
     return config_hash("descriptors", d)
 
@@ -102,15 +106,17 @@ class _VladQuery:
 
 def _net_encoder(cfg: BuildConfig) -> Any:
     """The CNN/checkpoint encoder of ``cfg`` (a :class:`~pipeline.descriptors.cnn.NetEncoder`)."""
-    from .cnn import NetEncoder, build_cnn_gem
     from .checkpoint import load_checkpoint
+    from .cnn import NetEncoder, build_cnn_gem
 
     if cfg.descriptors.encoder == Encoder.CHECKPOINT:
         if not cfg.descriptors.checkpoint:
             raise UserError("descriptors.checkpoint", "encoder 'checkpoint' needs the path of a checkpoint file")
         model, meta = load_checkpoint(cfg.descriptors.checkpoint)
         return NetEncoder(model, image_size=int(meta["image_size"]), device=cfg.features.device, **meta["norm"])
-    model = build_cnn_gem(cfg.descriptors.cnn_arch, weights=cfg.descriptors.checkpoint or None, seed=cfg.descriptors.seed)
+    model = build_cnn_gem(
+        cfg.descriptors.cnn_arch, weights=cfg.descriptors.checkpoint or None, seed=cfg.descriptors.seed
+    )
     return NetEncoder(model, image_size=cfg.descriptors.image_size, device=cfg.features.device)
 
 
@@ -122,7 +128,7 @@ class QueryEncoder:
     normalisation as the map. ``dim`` is D.
     """
 
-    def __init__(self, run: Any) -> None:
+    def __init__(self, run: RunLayout | str | Path) -> None:
         from pipeline.artifacts import RunLayout
 
         self.run = run if isinstance(run, RunLayout) else RunLayout(Path(run))
@@ -227,14 +233,14 @@ class _StoreDescriptors:
 
 
 # -------------------------------------------------------------------------------------- the stage
-def _vocabulary_fingerprint(run: Any) -> str:
+def _vocabulary_fingerprint(run: RunLayout) -> str:
     from pipeline.artifacts import file_fingerprint
 
-    npy, sidecar, pca = Vocabulary.paths(run.vocabulary)
+    npy, _, pca = Vocabulary.paths(run.vocabulary)
     return ",".join(file_fingerprint(p) if p.is_file() else "-" for p in (npy, pca))
 
 
-def main(cfg: BuildConfig, run: Any) -> Path:
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Write ``run.descriptors`` for every accepted image of ``run``; returns its path (skips when fresh)."""
     import pyarrow as pa
 
@@ -316,4 +322,3 @@ def main(cfg: BuildConfig, run: Any) -> Path:
         run.descriptors, "descriptors", table, config_hash=cfg_hash, input_fingerprint=input_fp(), extra=extra
     )
     return Path(run.descriptors)
-

@@ -88,8 +88,9 @@ def vlad(desc: np.ndarray, centroids: np.ndarray) -> np.ndarray:
         return np.zeros(k * d, dtype=np.float32)
     x = l2_normalise(desc)
     words = assign(x, centroids)
-    v = np.zeros((k, d), dtype=np.float64)
-    np.add.at(v, words, x - centroids[words])
+    member = np.zeros((k, len(x)), dtype=np.float32)  # [K x M] hard-assignment indicator
+    member[words, np.arange(len(x))] = 1.0
+    v = member @ x - member.sum(axis=1, keepdims=True) * centroids  # sum over x -> k of (x - c_k)
     v = np.sign(v) * np.sqrt(np.abs(v))
     v = l2_normalise(v)  # intra-normalisation (row by row)
     return l2_normalise(v.reshape(-1))
@@ -217,7 +218,9 @@ class Vocabulary:
                 np.savez(tmp, matrix=self.pca.matrix, bias=self.pca.bias, mean=self.pca.mean)
         else:
             pca_path.unlink(missing_ok=True)
-        write_json(sidecar, {**self.info, "vocabulary_key": self.key, "pca": self.pca is not None}, config_hash=self.key)
+        write_json(
+            sidecar, {**self.info, "vocabulary_key": self.key, "pca": self.pca is not None}, config_hash=self.key
+        )
         return npy_path
 
     @classmethod

@@ -32,7 +32,7 @@ from pipeline.artifacts import (
 from pipeline.config import EvaluateConfig, config_hash, to_dict
 from pipeline.errors import UserError
 
-__all__ = ["main", "evaluate", "DEFINITIONS", "EVALUATION_VERSION"]
+__all__ = ["DEFINITIONS", "EVALUATION_VERSION", "evaluate", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -78,14 +78,14 @@ def _require(path: Path, what: str) -> None:
 
 def evaluate(cfg: EvaluateConfig, run: RunLayout, gt: DatasetLayout) -> dict[str, Any]:
     """Compute the evaluation (nothing written): the dict that goes into evaluation.json."""
-    from pipeline.evaluate import metrics as M
-    from pipeline.evaluate import structure as S
+    from pipeline.evaluate import metrics as em
+    from pipeline.evaluate import structure as es
 
     _require(run.edges, "the map; run build first")
     _require(run.images, "run build first")
     _require(gt.images, "dataset images table")
     _require(gt.gt_edges, "ground-truth topology; real collections get one from posegt")
-    universe = M.join_images(read_table(run.images, "images"), read_table(gt.images, "dataset_images"))
+    universe = em.join_images(read_table(run.images, "images"), read_table(gt.images, "dataset_images"))
     edges = read_table(run.edges, "edges", columns=["i", "j", "weight", "kind"])
     pi = edges.column("i").to_numpy().astype(np.int64)
     pj = edges.column("j").to_numpy().astype(np.int64)
@@ -93,24 +93,24 @@ def evaluate(cfg: EvaluateConfig, run: RunLayout, gt: DatasetLayout) -> dict[str
     ga = gte.column("node_a").to_numpy().astype(np.int64)
     gb = gte.column("node_b").to_numpy().astype(np.int64)
 
-    image_m, a, b, is_true = M.image_level(universe, ga, gb, pi, pj, cfg.true_edge)
-    node_m, pred_keys, true_keys = M.node_level(universe, ga, gb, pi, pj)
+    image_m, a, b, is_true = em.image_level(universe, ga, gb, pi, pj, cfg.true_edge)
+    node_m, pred_keys, true_keys = em.node_level(universe, ga, gb, pi, pj)
 
     observed = np.unique(universe.node)
     k = max(int(observed.size), 1)
     structure = {
-        "image_graph": S.graph_structure(universe.size, a, b),
-        "node_graph": S.graph_structure(int(observed.size), pred_keys // k, pred_keys % k),
-        "gt_node_graph": S.graph_structure(int(observed.size), true_keys // k, true_keys % k),
+        "image_graph": es.graph_structure(universe.size, a, b),
+        "node_graph": es.graph_structure(int(observed.size), pred_keys // k, pred_keys % k),
+        "gt_node_graph": es.graph_structure(int(observed.size), true_keys // k, true_keys % k),
     }
 
     walls: dict[str, Any] = {"available": False}
-    occ = S.load_occupancy(gt.occupancy, gt.occupancy_json)
+    occ = es.load_occupancy(gt.occupancy, gt.occupancy_json)
     if occ is not None:
         blocked, resolution, origin = occ
         p0, p1 = universe.xy_m[a], universe.xy_m[b]
         known = np.isfinite(p0).all(axis=1) & np.isfinite(p1).all(axis=1)
-        crossing = S.wall_crossings(p0[known], p1[known], blocked, resolution, origin)
+        crossing = es.wall_crossings(p0[known], p1[known], blocked, resolution, origin)
         n_cross = int(np.count_nonzero(crossing))
         n_eval = int(np.count_nonzero(known))
         walls = {

@@ -19,7 +19,7 @@ import numpy as np
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, read_table, write_json
 from pipeline.errors import UserError
 
-__all__ = ["similarity_from_distance", "pearson", "pair_samples", "pearson_descriptor_inliers", "run_label", "main"]
+__all__ = ["main", "pair_samples", "pearson", "pearson_descriptor_inliers", "run_label", "similarity_from_distance"]
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +57,9 @@ def pair_samples(run: RunLayout) -> dict[str, np.ndarray]:
         inl.append(t.column("inliers").to_numpy().astype(np.float64))
         src.append(np.full(t.num_rows, "verified", dtype=object))
     if run.calibration_samples.is_file():
-        t = read_table(run.calibration_samples, "calibration_samples", columns=["anchor", "image_id", "distance", "inliers"])
+        t = read_table(
+            run.calibration_samples, "calibration_samples", columns=["anchor", "image_id", "distance", "inliers"]
+        )
         a = t.column("anchor").to_numpy().astype(np.int64)
         b = t.column("image_id").to_numpy().astype(np.int64)
         keep = a != b
@@ -145,7 +147,10 @@ def main(runs: list[Path], out_dir: Path) -> Path:
     png = out_dir / "correlation.png"
     fig.savefig(png, dpi=110)
     plt.close(fig)
-    inputs = {res["path"]: [file_fingerprint(p) for p in (RunLayout(Path(res["path"])).verified,) if p.is_file()] for res in results}
+    inputs = {
+        res["path"]: [file_fingerprint(p) for p in (RunLayout(Path(res["path"])).verified,) if p.is_file()]
+        for res in results
+    }
     path = write_json(
         out_dir / "correlation.json",
         {"runs": results, "by_encoder": summary, "figure": png.name},

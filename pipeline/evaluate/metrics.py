@@ -29,13 +29,13 @@ from pipeline.errors import UserError
 __all__ = [
     "TRUE_EDGE_RULES",
     "Universe",
-    "join_images",
     "confusion",
-    "pair_keys",
-    "dedupe_pairs",
     "count_true_image_pairs",
+    "dedupe_pairs",
     "image_level",
+    "join_images",
     "node_level",
+    "pair_keys",
 ]
 
 log = logging.getLogger(__name__)
@@ -173,7 +173,9 @@ class _NodeIndex:
         return max(int(self.ids.size), 1)
 
 
-def count_true_image_pairs(node_of_image: np.ndarray, gt_a: np.ndarray, gt_b: np.ndarray, same_node: bool = True) -> int:
+def count_true_image_pairs(
+    node_of_image: np.ndarray, gt_a: np.ndarray, gt_b: np.ndarray, same_node: bool = True
+) -> int:
     """Number of true unordered image pairs: sum_v C(n_v, 2) + sum over GT edges n_a * n_b.
 
     node_of_image: [N] node id of each image; gt_a, gt_b: [G] ground-truth edges (deduplicated
@@ -182,11 +184,14 @@ def count_true_image_pairs(node_of_image: np.ndarray, gt_a: np.ndarray, gt_b: np
     nodes, counts = np.unique(np.asarray(node_of_image, dtype=np.int64), return_counts=True)
     counts = counts.astype(np.int64)
     total = int(np.sum(counts * (counts - 1) // 2)) if same_node else 0
-    if len(gt_a):
-        lookup = dict(zip(nodes.tolist(), counts.tolist()))
-        na = np.array([lookup.get(int(x), 0) for x in gt_a], dtype=np.int64)
-        nb = np.array([lookup.get(int(x), 0) for x in gt_b], dtype=np.int64)
-        total += int(np.sum(na * nb))
+    if len(gt_a) and nodes.size:
+
+        def images_at(ids: np.ndarray) -> np.ndarray:
+            ids = np.asarray(ids, dtype=np.int64)
+            pos = np.clip(np.searchsorted(nodes, ids), 0, nodes.size - 1)
+            return np.where(nodes[pos] == ids, counts[pos], 0)
+
+        total += int(np.sum(images_at(gt_a) * images_at(gt_b)))
     return total
 
 

@@ -40,14 +40,14 @@ from pipeline.errors import UserError
 
 __all__ = [
     "IMAGE_SUFFIXES",
-    "from_poses",
-    "shared_point_pairs",
     "floor_frame",
-    "read_kitti_poses",
-    "write_dataset",
-    "main_kitti",
+    "from_poses",
     "main_colmap",
     "main_csv",
+    "main_kitti",
+    "read_kitti_poses",
+    "shared_point_pairs",
+    "write_dataset",
 ]
 
 log = logging.getLogger(__name__)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["graph_structure", "wall_crossings", "load_occupancy"]
+__all__ = ["graph_structure", "load_occupancy", "wall_crossings"]
 
 _BLOCK = 64  # BFS sources per block, count
 

@@ -30,7 +30,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,9 @@ from pipeline.config import BuildConfig, Extractor, FeaturesConfig
 from pipeline.errors import UserError
 from pipeline.features.image import load_image
 from pipeline.features.store import FeatureStore, LocalFeatures
+
+if TYPE_CHECKING:
+    from pipeline.artifacts import RunLayout
 
 __all__ = ["MIN_PATCH_STD", "extract", "extract_image", "run_stage", "threads_from_env", "to_grey"]
 
@@ -227,7 +230,7 @@ def extract_image(cfg: FeaturesConfig, path: str | Path) -> LocalFeatures:
     )
 
 
-def run_stage(cfg: BuildConfig, run: Any) -> Path:
+def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     """Body of :func:`pipeline.features.main`: extract every distinct accepted image not yet stored."""
     from pipeline import artifacts
     from pipeline.features import features_hash

@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.errors import UserError
 
-__all__ = ["load_image", "resize_long_side", "to_rgb8", "resized_size"]
+__all__ = ["load_image", "resize_long_side", "resized_size", "to_rgb8"]
 
 _ALPHA_BACKGROUND = 128  # grey level that transparent pixels are composited over
 

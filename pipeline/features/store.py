@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["LocalFeatures", "FeatureStore"]
+__all__ = ["FeatureStore", "LocalFeatures"]
 
 
 @dataclass

@@ -13,7 +13,7 @@ name                what
 ``bpl-main``        the main text's variant: entropy fusion, fixed lambda = 5, squared L2
 ``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
-``seq-avg``         JIST-style: window-averaged query descriptor vs neighbourhood-averaged map
+``seq-avg[-wN]``    JIST-style: the mean of the last N query descriptors (default 3) vs the map
 ``placenav``        PlaceNav-style discrete Bayes filter with a 1-hop transition
 ==================  ===========================================================================
 
@@ -22,8 +22,9 @@ the graph. The score of vertex ``v`` at frame ``t`` is the smallest mean descrip
 along any graph walk that ends at ``v`` and moves at most one edge per frame over the last W
 frames (a min-sum dynamic programme, SeqSLAM's trajectory search with the graph in place of
 the constant-velocity line). ``seq-avg`` is the cheaper descriptor-window variant: the mean of
-the last W query descriptors is matched against map descriptors averaged over each vertex's
-closed 1-hop neighbourhood. ``placenav`` multiplies prediction and likelihood (``w_p = w_o = 1``,
+the last W query descriptors is matched against the single map descriptors (averaging map
+descriptors over graph neighbourhoods as well was tried and matched worse: a neighbourhood is
+symmetric, a trajectory window is not). ``placenav`` multiplies prediction and likelihood (``w_p = w_o = 1``,
 the textbook Bayes filter PlaceNav runs along its 1D route) with the transition restricted to
 one hop; a tiny uniform floor (1e-12 of the mass) keeps far vertices reachable after a jump.
 
@@ -89,7 +90,7 @@ DEFAULT_WINDOW = 5
 def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
     """The effective config of a method (BPL ablations override fields of ``cfg``)."""
     rep = dataclasses.replace
-    if method == "bpl" or method in ("vpr", "seq-avg", "placenav") or re.fullmatch(r"seq(-w\d+)?", method):
+    if method in ("bpl", "vpr", "placenav") or re.fullmatch(r"seq(-avg)?(-w\d+)?", method):
         return cfg
     m = re.fullmatch(r"bpl-k(\d)", method)
     if m:
@@ -102,7 +103,7 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, lambda_mode="fixed")
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
-    raise UserError("--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, bpl-kN)")
+    raise UserError("--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN)")
 
 
 def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
@@ -111,8 +112,9 @@ def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
         return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
     if method == "vpr":
         return VPRLocalizer(md.descriptors, cfg)
-    if method == "seq-avg":
-        return WindowAverageLocalizer(md.descriptors, md.n, md.edge_i, md.edge_j, cfg)
+    m = re.fullmatch(r"seq-avg(?:-w(\d+))?", method)
+    if m:
+        return WindowAverageLocalizer(md.descriptors, cfg, window=int(m.group(1)) if m.group(1) else 3)
     if method == "placenav":
         return PlaceNavFilter(TransitionModel.from_edges(md.n, md.edge_i, md.edge_j, hops=1), md.descriptors, cfg)
     m = re.fullmatch(r"seq(?:-w(\d+))?", method)
@@ -190,16 +192,12 @@ class GraphSeqLocalizer:
 
 
 class WindowAverageLocalizer:
-    """JIST-style: mean of the last W query descriptors vs neighbourhood-mean map descriptors."""
+    """JIST-style: the mean of the last W query descriptors vs the map descriptors [N x D]."""
 
-    def __init__(
-        self, map_descriptors: np.ndarray, n: int, i: np.ndarray, j: np.ndarray, cfg: LocalizeConfig, window: int = 5
-    ) -> None:
-        nb = _closed_neighbourhood(n, i, j)
-        deg = np.asarray(nb.sum(axis=1)).ravel()
-        smooth = (nb @ np.asarray(map_descriptors, dtype=np.float64)) / deg[:, None]
-        smooth /= np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-12)
-        self.z = np.ascontiguousarray(smooth, dtype=np.float32)
+    def __init__(self, map_descriptors: np.ndarray, cfg: LocalizeConfig, window: int = 3) -> None:
+        if window < 1:
+            raise UserError("--method", "sequence window must be >= 1")
+        self.z = np.ascontiguousarray(map_descriptors, dtype=np.float32)
         self.sq = np.einsum("ij,ij->i", self.z, self.z)
         self.cfg = cfg
         self._recent: deque[np.ndarray] = deque(maxlen=window)

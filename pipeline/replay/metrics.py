@@ -133,7 +133,8 @@ def kidnap_stream(
     """Write a kidnapped copy of a stream: frames ``first`` then ``second`` (a jump between them).
 
     Times are made continuous (the second segment keeps the first one's frame period); images are
-    hard-linked (or copied); ``kidnap.json`` records the frame index of the jump. Returns ``out_dir``.
+    hard-linked (or copied), shipped query descriptors and ``valid_nodes.json`` are spliced the same
+    way; ``kidnap.json`` records the frame index of the jump. Returns ``out_dir``.
     """
     stream_dir, out_dir = Path(stream_dir), Path(out_dir)
     frames = read_table(stream_dir / "frames.parquet", "frames").to_pydict()
@@ -143,9 +144,14 @@ def kidnap_stream(
     dt = float(np.median(np.diff(t))) if n > 1 else 1.0
     new = {key: [frames[key][r] for r in rows] for key in frames}
     new["t"] = (t[rows[0]] + dt * np.arange(rows.size)).tolist()
+    shipped = stream_dir / "descriptors.parquet"
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     for f in sorted(set(new["file"])):
         src, dst = stream_dir / "images" / f, out_dir / "images" / f
+        if not src.is_file():
+            if shipped.is_file():
+                continue  # a descriptor-only stream: frames need no image
+            raise UserError(src, "frame image listed in frames.parquet is missing")
         dst.parent.mkdir(parents=True, exist_ok=True)
         if dst.exists():
             continue
@@ -155,6 +161,17 @@ def kidnap_stream(
             os.link(src, dst)
         except OSError:
             shutil.copy2(src, dst)
+    if shipped.is_file():
+        d = read_table(shipped, "descriptors")
+        ids = d.column("image_id").to_numpy()
+        vec = d.column("descriptor").combine_chunks().flatten().to_numpy(zero_copy_only=False).reshape(ids.size, -1)
+        vec = vec[np.argsort(ids)][rows]
+        write_table(
+            out_dir / "descriptors.parquet",
+            "descriptors",
+            {"image_id": np.arange(rows.size, dtype=np.int32), "descriptor": vec},
+            vector_dim=vec.shape[1],
+        )
     write_table(out_dir / "frames.parquet", "frames", new, extra={"kidnap_of": str(stream_dir)})
     valid = stream_dir / "valid_nodes.json"
     if valid.is_file():

@@ -16,7 +16,7 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json, read_table
 
-__all__ = ["floorplan_graph", "calibration_histograms", "per_world_bars", "pr_scatter"]
+__all__ = ["calibration_histograms", "floorplan_graph", "per_world_bars", "pr_scatter"]
 
 log = logging.getLogger(__name__)
 
@@ -42,12 +42,12 @@ def floorplan_graph(
     """
     from matplotlib.collections import LineCollection
 
-    from pipeline.evaluate import metrics as M
-    from pipeline.evaluate import structure as S
+    from pipeline.evaluate import metrics as em
+    from pipeline.evaluate import structure as es
 
     if not (run.edges.is_file() and run.images.is_file() and gt.images.is_file() and gt.gt_edges.is_file()):
         return None
-    universe = M.join_images(read_table(run.images, "images"), read_table(gt.images, "dataset_images"))
+    universe = em.join_images(read_table(run.images, "images"), read_table(gt.images, "dataset_images"))
     if not np.isfinite(universe.xy_m).all():
         log.info("no camera positions in %s: no floor-plan figure", gt.images)
         return None
@@ -57,8 +57,8 @@ def floorplan_graph(
     gte = read_table(gt.gt_edges, "gt_edges", columns=["node_a", "node_b"])
     ga = gte.column("node_a").to_numpy().astype(np.int64)
     gb = gte.column("node_b").to_numpy().astype(np.int64)
-    _, a, b, is_true = M.image_level(universe, ga, gb, pi, pj, true_edge)
-    _, pred_keys, true_keys = M.node_level(universe, ga, gb, pi, pj)
+    _, a, b, is_true = em.image_level(universe, ga, gb, pi, pj, true_edge)
+    _, pred_keys, true_keys = em.node_level(universe, ga, gb, pi, pj)
     observed = np.unique(universe.node)
     k = max(int(observed.size), 1)
     node_xy = np.zeros((observed.size, 2))
@@ -75,7 +75,7 @@ def floorplan_graph(
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7.5, 6.0))
-    occ = S.load_occupancy(gt.occupancy, gt.occupancy_json)
+    occ = es.load_occupancy(gt.occupancy, gt.occupancy_json)
     if occ is not None:
         blocked, res, (x0, y0) = occ
         h, w = blocked.shape

@@ -19,16 +19,16 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "Section",
-    "PAPER",
     "METRICS",
-    "method_key",
+    "PAPER",
+    "Section",
+    "aggregate",
     "category_of",
     "fmt",
     "fmt_pm",
-    "render",
-    "aggregate",
+    "method_key",
     "paper_tables",
+    "render",
 ]
 
 METRICS = ("precision", "recall", "f1", "accuracy")
@@ -200,6 +200,25 @@ def render(title: str, sections: Sequence[Section]) -> str:
 # --- aggregation into the paper's tables -----------------------------------------------------------
 
 
+def _per_world(
+    records: Iterable[dict[str, Any]],
+) -> tuple[dict[tuple[str, str, bool], dict[str, float]], dict[str, str]]:
+    """Mean of each metric per (method key, world, noise) over repeated runs; and each world's category."""
+    values: dict[tuple[str, str, bool], dict[str, list[float]]] = {}
+    cat_of_world: dict[str, str] = {}
+    for r in records:
+        m = r.get("metrics")
+        if not m:
+            continue
+        key = (method_key(r["method"]), str(r["world"]), bool(r.get("noise", False)))
+        cat_of_world[str(r["world"])] = r.get("category") or category_of(r["world"])
+        values.setdefault(key, {k: [] for k in METRICS})
+        for k in METRICS:
+            values[key][k].append(float(m[k]))
+    means = {key: {k: float(np.mean(v[k])) for k in METRICS} for key, v in values.items()}
+    return means, cat_of_world
+
+
 def aggregate(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, bool], dict[str, dict[str, float]]]:
     """Mean of each metric per (method, world, noise) over repeated runs, then per category.
 
@@ -208,23 +227,13 @@ def aggregate(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, bool], 
     {(method_key, category, noise): {metric: {"mean", "std", "worlds"}}} with category in
     home / commercial / other / all; std is the sample standard deviation over worlds (0 for one).
     """
-    per_world: dict[tuple[str, str, bool], dict[str, list[list[float]]]] = {}
-    cat_of_world: dict[str, str] = {}
-    for r in records:
-        m = r.get("metrics")
-        if not m:
-            continue
-        key = (method_key(r["method"]), str(r["world"]), bool(r.get("noise", False)))
-        cat_of_world[str(r["world"])] = r.get("category") or category_of(r["world"])
-        per_world.setdefault(key, {k: [] for k in METRICS})
-        for k in METRICS:
-            per_world[key][k].append(float(m[k]))
+    per_world, cat_of_world = _per_world(records)
     grouped: dict[tuple[str, str, bool], dict[str, list[float]]] = {}
     for (method, world, noise), vals in per_world.items():
         for cat in (cat_of_world[world], "all"):
             g = grouped.setdefault((method, cat, noise), {k: [] for k in METRICS})
             for k in METRICS:
-                g[k].append(float(np.mean(vals[k])))
+                g[k].append(vals[k])
     out: dict[tuple[str, str, bool], dict[str, dict[str, float]]] = {}
     for key, vals in grouped.items():
         out[key] = {
@@ -252,6 +261,7 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     """
     records = list(records)
     agg = aggregate(records)
+    per_world, _ = _per_world(records)
     worlds = sorted({str(r["world"]) for r in records if r.get("metrics")})
     note = (
         f"Ours: mean over {len(worlds)} world(s) of the image-level metrics (repeated runs of one world "
@@ -303,13 +313,17 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     for method in ("ravel", "top2", "top5"):
         row_name = METHOD_ROWS[method]["noise"]
         values, change = PAPER["noise"][row_name]
-        noisy, clean = _ours(agg, method, noise=True), _ours(agg, method)
+        noisy = _ours(agg, method, noise=True)
+        # the clean reference: the same method on the worlds that have a noisy run
+        paired = [w for (mk, w, nz) in per_world if mk == method and nz and (mk, w, False) in per_world]
         row = [METHOD_ROWS[method]["label"] + "+noise", row_name]
         for n, k in enumerate(METRICS):
             if noisy:
                 cell = fmt(noisy[k]["mean"])
-                if clean and clean[k]["mean"]:
-                    cell += f" ({100.0 * (noisy[k]['mean'] / clean[k]['mean'] - 1.0):+.2f}%)"
+                clean = float(np.mean([per_world[(method, w, False)][k] for w in paired])) if paired else 0.0
+                if clean:
+                    noisy_paired = float(np.mean([per_world[(method, w, True)][k] for w in paired]))
+                    cell += f" ({100.0 * (noisy_paired / clean - 1.0):+.2f}%)"
             else:
                 cell = "—"
             row += [cell, f"{fmt(values[n])} ({change[n]:+.2f}%)"]
@@ -317,7 +331,7 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     sections.append(
         Section(
             "Paper table: robustness (+noise)",
-            ["Relative change against the clean runs of the same method (ours: same worlds)."],
+            ["Relative change against the clean runs of the same method; ours on the worlds that have both."],
             heads,
             noise_rows,
             level=3,

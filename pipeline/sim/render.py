@@ -38,7 +38,7 @@ import numpy as np
 
 from pipeline.sim.worlds import World
 
-__all__ = ["Camera", "Mesh", "Renderer", "build_mesh", "CAMERA_HEIGHT_M", "world_from_cam"]
+__all__ = ["Camera", "Mesh", "Renderer", "build_mesh", "load_renderer", "CAMERA_HEIGHT_M", "world_from_cam", "MESH_FILE", "TEXTURES_DIR"]
 
 CAMERA_HEIGHT_M = 0.9  # camera height above the floor, m
 _FALLOFF_M = 2.5  # light falloff distance, m
@@ -385,3 +385,32 @@ def _bilinear(texels: np.ndarray, offset: np.ndarray, side: np.ndarray, tex: np.
     top = c00 + (c01 - c00) * fs
     bot = c10 + (c11 - c10) * fs
     return top + (bot - top) * fr
+
+
+MESH_FILE = "world_mesh.npz"  # mesh file name inside a dataset directory
+TEXTURES_DIR = "textures"  # texture PNGs inside a dataset directory
+
+
+def load_renderer(root: str | Path, width: int | None = None, height: int | None = None) -> Renderer:
+    """Rebuild the renderer of a written dataset from its files (world.json, camera.json,
+    world_mesh.npz, textures/*.png); ``width``/``height`` override the dataset's image size."""
+    import cv2
+
+    from pipeline.artifacts import read_json
+    from pipeline.errors import UserError
+
+    root = Path(root)
+    world = read_json(root / "world.json")
+    cam = read_json(root / "camera.json")
+    mesh_path = root / MESH_FILE
+    if not mesh_path.is_file():
+        raise UserError(mesh_path, "missing: not a simulated dataset (or written by an older version)")
+    textures = []
+    for t in world["textures"]:
+        p = root / TEXTURES_DIR / f"{t['name']}.png"
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise UserError(p, "texture missing or unreadable")
+        textures.append(np.ascontiguousarray(img[..., ::-1]))
+    camera = Camera(int(width or cam["width"]), int(height or cam["height"]), float(cam["hfov_deg"]))
+    return Renderer(Mesh.load(mesh_path), textures, world["rooms"], camera)

@@ -38,6 +38,7 @@ __all__ = [
     "TextureSpec",
     "parse_scene",
     "default_seed",
+    "default_units",
     "generate",
     "WALL_THICKNESS_M",
 ]
@@ -320,9 +321,10 @@ class _Builder:
             length = b - a
             if kind == "open":
                 gaps = [(a, b)]
-            elif kind == "door" and length > 1.5:
-                w = float(rng.uniform(0.95, 1.1))
-                s = float(rng.uniform(a + 0.35, b - 0.35 - w))
+            elif kind == "door" and length > 1.1:
+                w = min(float(rng.uniform(0.95, 1.1)), length - 0.2)
+                m = min(0.35, 0.5 * (length - w))
+                s = a + m + float(rng.random()) * max(0.0, (b - m - w) - (a + m))
                 gaps = [(s, s + w)]
             elif kind == "wide" and length > 1.5:
                 w = min(length - 0.6, float(rng.uniform(0.55, 0.8)) * length, 4.0)
@@ -344,7 +346,7 @@ class _Builder:
                     self.box((c - t / 2, e0, 0.0), (c + t / 2, e1, H), (tl, tr, tl, tl, tl, tl), kind="wall")
                 else:
                     self.box((e0, c - t / 2, 0.0), (e1, c + t / 2, H), (tl, tl, tl, tr, tl, tl), kind="wall")
-                for rid, facing in ((left, "+"), (right, "-")):
+                for rid, facing in ((left, "-"), (right, "+")):  # the room lies on this side of the wall
                     if rid >= 0:
                         self.wall_spans[rid].append((axis + facing, c, s0, s1))
             if kind == "door":
@@ -518,10 +520,10 @@ _HOME_CLASSES = {  # size class -> (rooms per band, two corridors)
 }
 
 
-def _home(b: _Builder, size_class: int, scale: float) -> None:
+def _home(b: _Builder, size_class: int, scale: float, units: int | None) -> None:
     rng = b.rng
     per_band, two = _HOME_CLASSES[size_class % 5]
-    per_band = max(1, int(round(per_band * scale)))
+    per_band = units if units is not None else max(1, int(round(per_band * scale)))
     if scale < 0.75:
         two = False
     cw = float(rng.uniform(1.3, 1.6))
@@ -595,23 +597,26 @@ def _home(b: _Builder, size_class: int, scale: float) -> None:
 # commercial spaces
 
 _COMMERCIAL_CLASSES = {  # size class -> (offices per row, shops per row, hall width in office units)
-    0: (5, 4, 2),
-    1: (4, 3, 2),
-    2: (3, 3, 1),
-    3: (4, 4, 1),
-    4: (4, 3, 1),
+    0: (3, 2, 2),
+    1: (3, 2, 1),
+    2: (2, 1, 1),
+    3: (3, 2, 1),
+    4: (3, 2, 1),
 }
 
 
-def _commercial(b: _Builder, size_class: int, scale: float) -> None:
+def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -> None:
     rng = b.rng
     n_off, n_shop, hall_units = _COMMERCIAL_CLASSES[size_class % 5]
-    n_off = max(1, int(round(n_off * scale)))
-    n_shop = max(1, int(round(n_shop * scale)))
+    if units is not None:  # the size knob: offices = knob + 1 (always >= 2 identical offices), shops = knob
+        n_off, n_shop = units + 1, max(1, units)
+    else:
+        n_off = max(2, int(round(n_off * scale)))
+        n_shop = max(1, int(round(n_shop * scale)))
     cw = float(rng.uniform(2.0, 2.5))
     office_w = float(rng.uniform(3.0, 3.6))
     length = max(n_off * office_w, n_shop * 3.8)
-    d_off, d_mid, d_shop = float(rng.uniform(3.4, 4.0)), float(rng.uniform(5.5, 7.0)), float(rng.uniform(3.8, 4.6))
+    d_off, d_mid, d_shop = float(rng.uniform(3.2, 3.6)), float(rng.uniform(4.6, 5.6)), float(rng.uniform(3.4, 4.0))
     x_end = length + 2 * cw
     y_a0, y_a1 = d_off, d_off + cw
     y_b0, y_b1 = y_a1 + d_mid, y_a1 + d_mid + cw
@@ -624,18 +629,13 @@ def _commercial(b: _Builder, size_class: int, scale: float) -> None:
         b.link(c, corr_b, "open")
     # offices below corridor A: identical materials (aliasing); the ends filled by store rooms
     template: Room | None = None
-    x = 0.0
-    widths = [cw] + [length / n_off] * n_off + [cw]
+    x = cw  # the footprint corners beyond the corridor ends stay outside the building
     offices: list[Room] = []
-    for i, w in enumerate(widths):
-        if i in (0, len(widths) - 1):
-            r = b.room("store", x, 0.0, x + w, d_off)
-            b.link(r, corr_a, "door")
-        else:
-            r = b.room("office", x, 0.0, x + w, d_off, like=template)
-            template = template or r
-            b.link(r, corr_a, "door")
-            offices.append(r)
+    for w in [length / n_off] * n_off:
+        r = b.room("office", x, 0.0, x + w, d_off, like=template)
+        template = template or r
+        b.link(r, corr_a, "door")
+        offices.append(r)
         x += w
     for a, c in zip(offices[:-1], offices[1:], strict=False):
         if rng.random() < 0.25:
@@ -659,20 +659,16 @@ def _commercial(b: _Builder, size_class: int, scale: float) -> None:
         b.link(r, corr_a if rng.random() < 0.5 else corr_b, "door")
     # shops above corridor B with wide fronts and a sign
     shop_sets: list[Room] = []
-    widths = [cw] + _split(rng, length, n_shop, 3.2, 4.4) + [cw]
-    x = 0.0
+    widths = _split(rng, length, n_shop, 3.2, 4.4)
+    x = cw
     shops: list[Room] = []
     for i, w in enumerate(widths):
-        if i in (0, len(widths) - 1):
-            r = b.room("store", x, y_b1, x + w, y_b1 + d_shop)
-            b.link(r, corr_b, "door")
-        else:
-            like = shop_sets[i % 2] if len(shop_sets) == 2 else None
-            r = b.room("shop", x, y_b1, x + w, y_b1 + d_shop, like=like)
-            if like is None:
-                shop_sets.append(r)
-            b.link(r, corr_b, "wide")
-            shops.append(r)
+        like = shop_sets[i % 2] if len(shop_sets) == 2 else None
+        r = b.room("shop", x, y_b1, x + w, y_b1 + d_shop, like=like)
+        if like is None:
+            shop_sets.append(r)
+        b.link(r, corr_b, "wide")
+        shops.append(r)
         x += w
     b.build_structure()
     poster_pool = [b.photo() for _ in range(3)]
@@ -686,8 +682,6 @@ def _commercial(b: _Builder, size_class: int, scale: float) -> None:
         elif r.kind == "lobby":
             _furnish(b, r)
             b.decorate_pictures(r, 2)
-        elif r.kind == "store":
-            b.decorate_pictures(r, 1, fixed=poster_pool[2:])
         elif r.kind in ("corridor", "connector"):
             b.decorate_pictures(r, max(1, int(r.w // 5) + int(r.h // 5)))
         elif r.kind == "hall":
@@ -707,7 +701,7 @@ def _commercial(b: _Builder, size_class: int, scale: float) -> None:
             bx.kind, bx.picture_face = "picture", 2
     # pillars in the hall
     pillar_tex = b.material(("marble", "concrete", "photo_brick"))
-    step = float(rng.uniform(2.3, 2.8))
+    step = float(rng.uniform(2.8, 3.2))
     xs = np.arange(hall.x0 + 1.4, hall.x1 - 1.3, step)
     ys = np.arange(hall.y0 + 1.4, hall.y1 - 1.3, step)
     for px in xs:
@@ -715,8 +709,18 @@ def _commercial(b: _Builder, size_class: int, scale: float) -> None:
             b.box((px - 0.2, py - 0.2, 0.0), (px + 0.2, py + 0.2, b.H), pillar_tex, uv_m=1.0, kind="pillar")
 
 
-def generate(scene: str, seed: int = -1, scale: float = 1.0) -> World:
+def default_units(family: str, size_class: int, scale: float = 1.0) -> int:
+    """The size knob of a family and size class: rooms per band (homes) or offices per row (commercial)."""
+    if family == "home":
+        return max(1, int(round(_HOME_CLASSES[size_class % 5][0] * scale)))
+    return max(1, int(round((_COMMERCIAL_CLASSES[size_class % 5][0] - 1) * scale)))
+
+
+def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None = None) -> World:
     """Generate world ``scene`` (``home-K`` / ``commercial-K``) from ``seed`` (-1 = the scene default).
+
+    ``units`` overrides the size knob (rooms per band / offices per row, see :func:`default_units`);
+    the dataset writer uses it to land the benchmark worlds in the paper's image-count range.
 
     Returns:
         The :class:`World` (rooms, boxes, texture specs); deterministic in (scene, seed, scale).
@@ -730,9 +734,9 @@ def generate(scene: str, seed: int = -1, scale: float = 1.0) -> World:
     height = float(rng.uniform(2.5, 2.7)) if family == "home" else float(rng.uniform(2.9, 3.2))
     b = _Builder(rng, height)
     if family == "home":
-        _home(b, k, scale)
+        _home(b, k, scale, units)
     else:
-        _commercial(b, k, scale)
+        _commercial(b, k, scale, units)
     return World(
         name=scene,
         family=family,

@@ -1,0 +1,352 @@
+"""``report``: reports/<name>/README.md + index.html (+ PNG figures and report.json) from runs.
+
+For every run the report reads its evaluation (computing it when a ground-truth dataset is known
+and the evaluation is missing or was made against another dataset), calibration and graph
+statistics, and writes:
+
+* tables: image- and node-level P/R/F1/Acc per run, structural statistics (with the share of
+  wall-crossing edges), calibration (tau, d_VPR, fallback), and the paper's tables with our
+  aggregated numbers beside the paper's (:func:`pipeline.report.markdown.paper_tables`);
+* figures: each map on its floor plan (true positive / false positive / missed edges), the
+  calibration histograms with tau and d_VPR marked, F1 per world and a precision-recall scatter;
+* provenance: the command, git commit, machine (CPU count, RAM, CPU model) and wall time.
+
+Method, world, category and noise of a run come from its run.json (``preset``, ``dataset_root``)
+and can be overridden with ``meta["runs"][<run dir or name>] = {"method": ..., "world": ...,
+"category": ..., "noise": ...}``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from pipeline.artifacts import DatasetLayout, RunLayout, git_commit, read_json, write_json
+from pipeline.errors import UserError
+from pipeline.report.markdown import PAPER, Section, category_of, fmt, method_key, paper_tables
+
+__all__ = ["PAPER", "collect_run", "machine_info", "main", "paper_tables"]
+
+log = logging.getLogger(__name__)
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU count, RAM (GiB, from /proc/meminfo), CPU model and platform of this machine."""
+    info: dict[str, Any] = {"nproc": os.cpu_count(), "platform": platform.platform(), "ram_gib": None, "cpu": None}
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                info["ram_gib"] = round(int(line.split()[1]) / (1024 * 1024), 1)
+                break
+    except OSError:
+        pass
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                info["cpu"] = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return info
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_") or "run"
+
+
+def _resolve_gt(run: RunLayout, gt: Path | None) -> DatasetLayout | None:
+    if gt is not None:
+        return DatasetLayout(Path(gt))
+    if run.run_json.is_file():
+        root = run.dataset_root()
+        if root is not None and (root / "gt_edges.parquet").is_file():
+            return DatasetLayout(root)
+    return None
+
+
+def _evaluation(run: RunLayout, gt: DatasetLayout | None, explicit: bool) -> dict[str, Any] | None:
+    """The run's evaluation.json, (re)computed when needed and possible."""
+    from pipeline.config import EvaluateConfig, from_dict
+    from pipeline.evaluate import main as evaluate_main
+
+    existing = read_json(run.evaluation) if run.evaluation.is_file() else None
+    if existing is not None:
+        same = gt is None or Path(existing.get("dataset", "")).resolve() == Path(gt.root).resolve()
+        if same or not explicit:
+            return existing
+    if gt is None or not gt.gt_edges.is_file() or not run.edges.is_file():
+        return existing
+    cfg = from_dict(EvaluateConfig, (existing or {}).get("config"), "evaluate")
+    return read_json(evaluate_main(cfg, run, gt))
+
+
+def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Everything the report shows about one run, as a JSON-able record."""
+    run = RunLayout(Path(run_dir))
+    if not run.root.is_dir():
+        raise UserError(run.root, "run directory not found")
+    info = read_json(run.run_json) if run.run_json.is_file() else {}
+    dataset = _resolve_gt(run, gt)
+    ev = _evaluation(run, dataset, explicit=gt is not None)
+    world = (
+        dataset.root.name
+        if dataset is not None
+        else (Path(info["dataset_root"]).name if info.get("dataset_root") else "")
+    )
+    rec: dict[str, Any] = {
+        "run": run.root.name,
+        "path": str(run.root),
+        "method": info.get("preset", "unknown"),
+        "world": world or "unknown",
+        "gt": str(dataset.root) if dataset is not None else None,
+        "wall_time_s": info.get("wall_time_s"),
+        "stages": {k: v.get("wall_time_s") for k, v in (info.get("stages") or {}).items()},
+    }
+    o = dict(overrides or {})
+    rec.update({k: o[k] for k in ("method", "world", "category", "noise") if k in o})
+    rec.setdefault("category", category_of(rec["world"]))
+    rec.setdefault("noise", "noise" in rec["world"].lower() or "noise" in rec["run"].lower())
+    rec["method_key"] = method_key(rec["method"])
+    if ev is not None:
+        rec["metrics"] = {k: ev["image"][k] for k in ("precision", "recall", "f1", "accuracy")}
+        rec["image"] = ev["image"]
+        rec["node"] = ev["node"]
+        rec["structure"] = ev.get("structure", {})
+        rec["wall_crossing"] = ev.get("wall_crossing", {})
+        rec["true_edge"] = (ev.get("config") or {}).get("true_edge", "same-or-adjacent")
+    else:
+        rec["metrics"] = None
+    if run.graph_stats.is_file():
+        gs = read_json(run.graph_stats)
+        gs.pop("_meta", None)
+        rec["graph_stats"] = gs
+    if run.verified.is_file() or run.calibration_samples.is_file():
+        from pipeline.evaluate.correlation import pearson_descriptor_inliers
+
+        corr = pearson_descriptor_inliers(run)
+        rec["pearson_r"] = {"r": corr["r"], "pairs": corr["pairs"], "encoder": corr["encoder"]}
+    if run.calibration.is_file():
+        cal = read_json(run.calibration)
+        rec["calibration"] = {k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "anchors", "distance_metric")}
+    return rec
+
+
+def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
+    command = meta.get("command") or " ".join(["python", *sys.argv])
+    wall = meta.get("wall_time_s")
+    source = "given"
+    if wall is None:
+        times = [r["wall_time_s"] for r in records if r.get("wall_time_s") is not None]
+        wall = sum(times) if times else None
+        source = f"sum of {len(times)} run(s)' build wall time (run.json)" if times else "unknown"
+    text = [
+        f"Command: `{command}`",
+        f"Git commit: `{meta.get('git_commit') or git_commit() or 'unknown'}`",
+        f"Machine: {machine['nproc']} CPU(s), {fmt(machine['ram_gib'], 1)} GiB RAM, {machine['cpu'] or 'unknown CPU'}, "
+        f"{machine['platform']}",
+        f"Wall time: {fmt(wall, 1)} s ({source})",
+        f"Generated: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}",
+    ]
+    if meta.get("notes"):
+        text.append(str(meta["notes"]))
+    return Section("Provenance", text)
+
+
+def _level_table(records: list[dict[str, Any]], level: str) -> Section:
+    rows = []
+    for r in records:
+        m = r.get(level)
+        if not m:
+            rows.append([r["run"], r["method"], r["world"], "—", "—", "—", "—", "—", "—", "—", "—"])
+            continue
+        count = m.get("images" if level == "image" else "nodes")
+        rows.append(
+            [r["run"], r["method"], r["world"], fmt(count), fmt(m["tp"]), fmt(m["fp"]), fmt(m["fn"])]
+            + [fmt(m[k]) for k in ("precision", "recall", "f1", "accuracy")]
+        )
+    unit = "images" if level == "image" else "nodes"
+    text = (
+        [
+            "An image pair is true when its nodes are equal or adjacent in the ground truth; negatives are all other pairs."
+        ]
+        if level == "image"
+        else ["Predicted image edges mapped to node pairs (same-node edges dropped); true pairs are the GT edges."]
+    )
+    return Section(
+        f"Mapping, {level} level",
+        text,
+        ["Run", "Method", "World", unit, "TP", "FP", "FN", "P", "R", "F1", "Acc"],
+        rows,
+    )
+
+
+def _structure_table(records: list[dict[str, Any]]) -> Section:
+    rows = []
+    for r in records:
+        s = (r.get("structure") or {}).get("image_graph") or r.get("graph_stats") or {}
+        g = (r.get("structure") or {}).get("gt_node_graph") or {}
+        w = r.get("wall_crossing") or {}
+        share = fmt(w.get("share")) if w.get("available") else "—"
+        rows.append(
+            [
+                r["run"],
+                fmt(s.get("edges")),
+                fmt(s.get("components")),
+                fmt(s.get("largest_component_share")),
+                fmt(s.get("mean_degree"), 2),
+                fmt(s.get("diameter")),
+                fmt(s.get("avg_shortest_path"), 2),
+                fmt(g.get("diameter")),
+                share,
+            ]
+        )
+    return Section(
+        "Graph structure",
+        [
+            "Hop counts on the largest component of the predicted image graph (sampled above 2000 vertices); "
+            "GT diameter is that of the ground-truth node graph. Wall-crossing: share of predicted edges whose "
+            "straight segment between the camera positions crosses a blocked cell of the floor plan."
+        ],
+        [
+            "Run",
+            "Edges",
+            "Components",
+            "Largest share",
+            "Mean degree",
+            "Diameter",
+            "Avg path",
+            "GT diameter",
+            "Wall-crossing",
+        ],
+        rows,
+    )
+
+
+def _calibration_table(records: list[dict[str, Any]]) -> Section:
+    rows = []
+    for r in records:
+        c = r.get("calibration") or {}
+        pr = r.get("pearson_r") or {}
+        rows.append(
+            [
+                r["run"],
+                fmt(c.get("tau"), 1),
+                fmt(c.get("d_vpr"), 3),
+                fmt(c.get("fallback_used")),
+                fmt(pr.get("r"), 3),
+                fmt(pr.get("pairs")),
+            ]
+        )
+    p = PAPER["calibration"]
+    return Section(
+        "Calibration",
+        [
+            f"Paper (GRScenes, MegaLoc + LightGlue): mean tau {p['tau_mean']}, mean d_VPR {p['d_vpr_mean']}; "
+            "fallback values tau = 15, d_VPR = 1.7. Pearson r: descriptor similarity (1 - d^2/2) vs verified "
+            "inliers over the verified pairs and the calibration samples."
+        ],
+        ["Run", "tau (inliers)", "d_VPR (L2)", "Fallback", "Pearson r", "Pairs"],
+        rows,
+    )
+
+
+def main(
+    name: str,
+    runs: list[Path],
+    out_root: Path = Path("reports"),
+    title: str = "",
+    gt: list[Path] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> Path:
+    """Write reports/<name>/README.md and index.html (+ figures, report.json); return the folder.
+
+    gt: one dataset per run, or one for all runs, or None (each run's dataset_root from run.json).
+    """
+    from pipeline.report import figures
+    from pipeline.report import html as html_render
+    from pipeline.report import markdown as md_render
+
+    if not runs:
+        raise UserError(None, "report needs at least one run directory")
+    if not name or "/" in name or name in (".", ".."):
+        raise UserError(None, f"report name '{name}' must be a plain folder name")
+    meta = dict(meta or {})
+    gts: list[Path | None]
+    if gt is None:
+        gts = [None] * len(runs)
+    elif len(gt) == 1:
+        gts = [Path(gt[0])] * len(runs)
+    elif len(gt) == len(runs):
+        gts = [Path(g) for g in gt]
+    else:
+        raise UserError("--gt", f"give one dataset for all runs or one per run ({len(runs)}), got {len(gt)}")
+    for g in gts:
+        if g is not None and not (g / "images.parquet").is_file():
+            raise UserError(g / "images.parquet", "ground-truth dataset has no images.parquet")
+    out = Path(out_root) / name
+    out.mkdir(parents=True, exist_ok=True)
+    overrides = meta.get("runs") or {}
+    records = []
+    seen: dict[str, int] = {}
+    for run_dir, g in zip(runs, gts):
+        o = overrides.get(str(run_dir)) or overrides.get(Path(run_dir).name) or {}
+        rec = collect_run(Path(run_dir), g, o)
+        base = rec["run"]
+        if base in seen:  # two runs with the same folder name: make labels unique
+            seen[base] += 1
+            rec["run"] = f"{base}-{seen[base]}"
+        else:
+            seen[base] = 0
+        records.append(rec)
+
+    sections = [_provenance(meta, records, machine_info())]
+    sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
+    sections.append(_calibration_table(records))
+    summary_figs: list[tuple[str, str]] = []
+    if figures.pr_scatter(records, out / "pr_scatter.png"):
+        summary_figs.append(("pr_scatter.png", "Precision vs recall (image level), one point per run"))
+    if figures.per_world_bars(records, out / "per_world_f1.png"):
+        summary_figs.append(("per_world_f1.png", "Image-level F1 per world and method"))
+    if summary_figs:
+        sections.append(Section("Summary figures", figures=summary_figs))
+    paper = paper_tables(records)
+    sections.append(Section("Comparison with the paper", ["Image-level metrics, aggregated as in the paper."]))
+    sections += paper
+    per_run: list[tuple[str, str]] = []
+    for rec, run_dir in zip(records, runs):
+        run = RunLayout(Path(run_dir))
+        slug = _slug(rec["run"])
+        if rec.get("gt"):
+            try:
+                png = figures.floorplan_graph(
+                    run,
+                    DatasetLayout(Path(rec["gt"])),
+                    out / f"graph_{slug}.png",
+                    title=rec["run"],
+                    true_edge=rec.get("true_edge", "same-or-adjacent"),
+                )
+            except UserError as exc:
+                log.warning("no floor-plan figure for %s: %s", rec["run"], exc)
+                png = None
+            if png:
+                per_run.append(
+                    (png.name, f"{rec['run']}: true positive (green), false positive (red), missed (orange)")
+                )
+        png = figures.calibration_histograms(run, out / f"calibration_{slug}.png", title=rec["run"])
+        if png:
+            per_run.append((png.name, f"{rec['run']}: calibration samples with tau and d_VPR"))
+    if per_run:
+        sections.append(Section("Per-run figures", figures=per_run))
+
+    title = title or f"Report {name}"
+    (out / "README.md").write_text(md_render.render(title, sections))
+    (out / "index.html").write_text(html_render.render(title, sections))
+    write_json(out / "report.json", {"title": title, "runs": records, "meta": meta})
+    log.info("report written to %s", out)
+    return out

@@ -1,0 +1,187 @@
+"""Recorded streams: continuous camera trajectories through a world, away from the mapping poses.
+
+A stream follows a route on the ground-truth graph (shortest paths between random far-apart
+goals, so it crosses junctions and closes loops), smoothed into a curve, with a varying speed,
+a smooth lateral offset from the skeleton (bounded by the free space) and a smooth heading
+jitter around the direction of travel. Every frame records its pose, its nearest GT node
+(Euclidean, ties to the smaller id) and a ``difficult`` flag: near a junction node (< 0.75 m),
+on a loop closure (within 1 m of a place this stream passed >= 15 s earlier) or inside an
+aliasing zone (a room whose texture set is shared with another room).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["StreamPlan", "plan_stream", "nearest_node"]
+
+_JUNCTION_NEAR_M = 0.75
+_LOOP_NEAR_M = 1.0
+_LOOP_AGO_S = 15.0
+
+
+@dataclass
+class StreamPlan:
+    """Poses of one stream: ``t [T]`` s, ``xy [T x 2]`` m, ``yaw [T]`` rad, ``node_id [T]``, ``difficult [T]``."""
+
+    t: np.ndarray
+    xy: np.ndarray
+    yaw: np.ndarray
+    node_id: np.ndarray
+    difficult: np.ndarray
+
+
+def nearest_node(nodes_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Nearest node of each point (Euclidean; ties go to the smaller node id): ``[T]`` int.
+
+    Uses a KD-tree for candidates, then breaks exact ties by id.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(nodes_xy)
+    k = min(4, len(nodes_xy))
+    d, idx = tree.query(xy, k=k)
+    d = np.asarray(d).reshape(len(xy), k)
+    idx = np.asarray(idx).reshape(len(xy), k)
+    out = np.empty(len(xy), np.int64)
+    for i in range(len(xy)):
+        best = d[i].min()
+        out[i] = int(np.min(idx[i][d[i] <= best + 1e-12]))
+    return out
+
+
+def _lowpass_noise(rng: np.random.Generator, n: int, sigma_samples: float) -> np.ndarray:
+    """Smooth noise with unit-ish standard deviation, ``[n]``."""
+    x = ndimage.gaussian_filter1d(rng.standard_normal(n + 64), sigma_samples, mode="wrap")[32 : 32 + n]
+    return x / max(float(x.std()), 1e-9)
+
+
+def plan_stream(
+    rng: np.random.Generator,
+    nodes_xy: np.ndarray,
+    junction: np.ndarray,
+    edges: np.ndarray,
+    edge_len: np.ndarray,
+    free: np.ndarray,
+    origin_m: tuple[float, float],
+    resolution_m: float,
+    frames: int,
+    dt_s: float = 0.2,
+    room_alias: np.ndarray | None = None,
+    room_lookup: object | None = None,
+) -> StreamPlan:
+    """Plan one stream of ``frames`` poses (see the module docstring).
+
+    Args:
+        nodes_xy: ``[N x 2]`` GT node positions, m; junction: ``[N]`` bool.
+        edges: ``[E x 2]`` GT edges; edge_len: ``[E]`` their geodesic lengths, m.
+        free: ``[ny x nx]`` bool, cells where the robot centre may be (inflated free space).
+        room_alias / room_lookup: ``room_lookup(xy [T x 2]) -> room index [T]`` and a per-room bool
+            "in an aliasing zone" array, for the difficult flag.
+    """
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(len(nodes_xy)))
+    for (a, b), w in zip(edges.tolist(), edge_len.tolist(), strict=True):
+        G.add_edge(a, b, weight=w)
+    comp = max(nx.connected_components(G), key=len)
+    members = sorted(comp)
+    speed_mean = 0.5  # m/s
+    need = frames * dt_s * speed_mean * 1.3 + 2.0
+    cur = members[int(rng.integers(len(members)))]
+    route = [cur]
+    length = 0.0
+    tries = 0
+    while length < need and tries < 200:
+        tries += 1
+        dist = nx.single_source_dijkstra_path_length(G, cur, weight="weight")
+        far = [n for n in members if dist.get(n, 0.0) >= 4.0 and n != route[-1]]
+        if not far:
+            far = [n for n in members if n != cur]
+        if not far:
+            break
+        goal = far[int(rng.integers(len(far)))]
+        path = nx.dijkstra_path(G, cur, goal, weight="weight")
+        for a, b in zip(path[:-1], path[1:], strict=False):
+            length += float(np.hypot(*(nodes_xy[b] - nodes_xy[a])))
+        route += path[1:]
+        cur = goal
+    poly = nodes_xy[route]
+    # resample the polyline every 5 cm, smooth it, keep smoothed points only where free
+    seg = np.hypot(*np.diff(poly, axis=0).T)
+    keep = np.concatenate([[True], seg > 1e-9])
+    poly = poly[keep]
+    seg = np.hypot(*np.diff(poly, axis=0).T)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    if arc[-1] <= 0.0:
+        poly = np.vstack([poly[0], poly[0] + 1e-3])
+        arc = np.array([0.0, 1e-3])
+    s = np.arange(0.0, arc[-1], 0.05)
+    path = np.stack([np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1])], axis=1)
+
+    def is_free(p: np.ndarray) -> np.ndarray:
+        c = np.floor((p[:, 0] - origin_m[0]) / resolution_m).astype(np.int64)
+        r = np.floor((p[:, 1] - origin_m[1]) / resolution_m).astype(np.int64)
+        ok = (r >= 0) & (r < free.shape[0]) & (c >= 0) & (c < free.shape[1])
+        out = np.zeros(len(p), bool)
+        out[ok] = free[r[ok], c[ok]]
+        return out
+
+    smooth = ndimage.gaussian_filter1d(path, 6.0, axis=0, mode="nearest")
+    bad = ~is_free(smooth)
+    smooth[bad] = path[bad]
+    # tangent and a smooth lateral offset (<= 0.15 m), halved until the point is free
+    tang = np.gradient(smooth, axis=0)
+    tn = np.linalg.norm(tang, axis=1, keepdims=True)
+    tang = tang / np.maximum(tn, 1e-9)
+    normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    offset = 0.12 * _lowpass_noise(rng, len(smooth), 40.0)
+    offset = np.clip(offset, -0.15, 0.15)
+    moved = smooth + normal * offset[:, None]
+    for _ in range(4):
+        bad = ~is_free(moved)
+        if not bad.any():
+            break
+        offset[bad] *= 0.5
+        moved = smooth + normal * offset[:, None]
+    moved[~is_free(moved)] = smooth[~is_free(moved)]
+    s2 = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(moved, axis=0).T))])
+    # speed varies smoothly in [0.25, 0.75] m/s
+    speed = np.clip(speed_mean + 0.15 * _lowpass_noise(rng, frames, 8.0), 0.25, 0.75)
+    pos = np.concatenate([[0.0], np.cumsum(speed[:-1] * dt_s)])
+    pos = np.minimum(pos, s2[-1])
+    xy = np.stack([np.interp(pos, s2, moved[:, 0]), np.interp(pos, s2, moved[:, 1])], axis=1)
+    # heading: direction of travel (looked ahead 0.3 m) + smooth jitter (std ~ 8 deg, <= 20 deg)
+    ahead = np.minimum(pos + 0.3, s2[-1])
+    xa = np.stack([np.interp(ahead, s2, moved[:, 0]), np.interp(ahead, s2, moved[:, 1])], axis=1)
+    d = xa - xy
+    yaw = np.arctan2(d[:, 1], d[:, 0])
+    still = np.hypot(d[:, 0], d[:, 1]) < 1e-6
+    if still.any():
+        yaw[still] = yaw[~still][-1] if (~still).any() else 0.0
+    jitter = np.clip(math.radians(8.0) * _lowpass_noise(rng, frames, 5.0), -math.radians(20), math.radians(20))
+    yaw = np.arctan2(np.sin(yaw + jitter), np.cos(yaw + jitter))
+    t = np.arange(frames) * dt_s
+    node_id = nearest_node(nodes_xy, xy)
+    # difficult flags
+    jn = nodes_xy[junction]
+    difficult = np.zeros(frames, bool)
+    if len(jn):
+        from scipy.spatial import cKDTree
+
+        dj, _ = cKDTree(jn).query(xy)
+        difficult |= dj < _JUNCTION_NEAR_M
+    lag = int(round(_LOOP_AGO_S / dt_s))
+    for i in range(lag, frames):
+        past = xy[: i - lag + 1]
+        if np.min(np.hypot(past[:, 0] - xy[i, 0], past[:, 1] - xy[i, 1])) < _LOOP_NEAR_M:
+            difficult[i] = True
+    if room_alias is not None and room_lookup is not None:
+        rooms = room_lookup(xy)  # type: ignore[operator]
+        difficult |= room_alias[rooms]
+    return StreamPlan(t=t, xy=xy, yaw=yaw, node_id=node_id, difficult=difficult)

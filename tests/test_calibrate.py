@@ -1,0 +1,102 @@
+"""Calibration of tau and d_VPR: synthetic inlier distributions, fallbacks, anchors, the stage end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.calibrate import choose_anchors, derive_thresholds, two_means
+from pipeline.config import CalibrationConfig, build_config
+
+
+def test_two_well_separated_groups_give_midpoint_tau_and_max_distance() -> None:
+    rng = np.random.default_rng(0)
+    low = rng.integers(0, 12, 40)
+    high = rng.integers(80, 200, 10)
+    d_low = rng.uniform(0.9, 1.4, 40)
+    d_high = rng.uniform(0.2, 0.6, 10)
+    th = derive_thresholds(np.r_[low, high], np.r_[d_low, d_high], CalibrationConfig())
+    assert not th["fallback_used"]
+    assert th["tau"] == pytest.approx((high.min() + low.max()) / 2)
+    assert th["d_vpr"] == pytest.approx(d_high.max())
+    assert th["cluster_sizes"] == {"high": 10, "low": 40}
+    assert list(th["labels"]) == [0] * 40 + [1] * 10
+
+
+def test_two_means_is_seeded_and_orders_centroids() -> None:
+    v = np.r_[np.zeros(5), np.full(5, 100.0)]
+    a = two_means(v, seed=3)
+    b = two_means(v, seed=3)
+    assert np.array_equal(a[0], b[0]) and np.allclose(a[1], [0, 100])
+
+
+@pytest.mark.parametrize(
+    ("inliers", "cc", "why"),
+    [
+        (np.full(20, 7), CalibrationConfig(), "same inlier count"),
+        (np.r_[np.zeros(19), 90], CalibrationConfig(), "smaller than min_cluster_size"),
+        (np.r_[np.zeros(10), np.ones(10)], CalibrationConfig(), "closer than min_cluster_gap"),
+        (np.array([0, 50]), CalibrationConfig(), "too few samples"),
+        (np.r_[np.zeros(10), np.full(10, 90)], CalibrationConfig(enabled=False), "disabled"),
+    ],
+)
+def test_degenerate_clustering_falls_back(inliers: np.ndarray, cc: CalibrationConfig, why: str) -> None:
+    th = derive_thresholds(inliers, np.linspace(0.1, 1.5, len(inliers)), cc)
+    assert th["fallback_used"] and why in th["fallback_reason"]
+    assert th["tau"] == 15.0 and th["d_vpr"] == 1.7
+
+
+def test_high_cluster_of_anchor_copies_falls_back() -> None:
+    inl = np.r_[np.zeros(10), np.full(3, 500)]
+    dist = np.r_[np.full(10, 1.2), np.zeros(3)]  # the strong matches are byte-identical copies (distance 0)
+    th = derive_thresholds(inl, dist, CalibrationConfig())
+    assert th["fallback_used"] and "copies" in th["fallback_reason"]
+
+
+def test_anchors_farthest_neighbour_matches_brute_force() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(40, 8)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    ids = np.arange(100, 140)
+    q0, qf = choose_anchors(ids, x, CalibrationConfig(anchor=117))
+    assert q0 == 117
+    d = np.linalg.norm(x - x[17], axis=1)
+    assert qf == ids[np.argmax(d)]
+    r0, _ = choose_anchors(ids, x, CalibrationConfig(seed=5))
+    assert r0 == choose_anchors(ids, x, CalibrationConfig(seed=5))[0]
+    from pipeline.errors import UserError
+
+    with pytest.raises(UserError):
+        choose_anchors(ids, x, CalibrationConfig(anchor=3))
+
+
+def test_stage_writes_json_samples_and_plot(tmp_path: Path) -> None:
+    from pipeline import calibrate
+    from tests.test_verify import mnn_cfg, table, warped_images, write_run
+
+    cfg = mnn_cfg()
+    imgs = warped_images(per_group=3)
+    run = write_run(tmp_path, cfg, imgs)
+    calibrate.main(cfg, run)
+    c = json.loads(run.calibration.read_text())
+    assert c["distance_metric"] == "l2" and not c["fallback_used"] and len(c["anchors"]) == 2
+    s = table(run.calibration_samples, "calibration_samples")
+    assert len(s) == c["num_samples"] == 2 * (len(imgs) - 1)
+    assert not ((s["anchor"] == s["image_id"]).any())
+    groups = [g for g, _ in imgs]
+    high = s[s["cluster"] == "high"]
+    assert all(groups[a] == groups[b] for a, b in zip(high["anchor"], high["image_id"]))
+    assert c["d_vpr"] == pytest.approx(float(high["distance"].max()), rel=1e-6)
+    low_max, high_min = s.loc[s["cluster"] == "low", "inliers"].max(), high["inliers"].min()
+    assert c["tau"] == pytest.approx((low_max + high_min) / 2)
+    assert run.calibration_png.read_bytes()[:4] == b"\x89PNG"
+    before = run.calibration.stat().st_mtime_ns
+    calibrate.main(cfg, run)  # fresh: skipped
+    assert run.calibration.stat().st_mtime_ns == before
+    off = build_config("sift+no-msf-avp", {"verify": {"workers": 1}})
+    calibrate.main(off, run)
+    c = json.loads(run.calibration.read_text())
+    assert c["fallback_used"] and c["tau"] == 15.0 and c["d_vpr"] == 1.7 and c["num_samples"] == 0

@@ -1,0 +1,210 @@
+"""COLMAP export read back with pycolmap, and incremental mapping on a synthetic rigid scene.
+
+The scene: random 3D points seen by cameras on an arc; each image's features are the projections
+(plus noise) with a per-point random descriptor (plus noise), shuffled and mixed with clutter, so MNN +
+MAGSAC verification and COLMAP's SfM see a well-posed problem without any image content.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.artifacts import RunLayout, read_table, write_json, write_table
+from pipeline.config import build_config
+from pipeline.features.store import LocalFeatures
+
+W, H, F = 640, 480, 420.0
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def scene_run(root: Path, n_cams: int = 6, known_camera: bool = True, seed: int = 0) -> tuple[RunLayout, object]:
+    from PIL import Image
+
+    cfg = build_config("sift", {"verify": {"workers": 1, "chunk_size": 8}, "graph": {"fixed_tau": 15, "msf": False}})
+    rng = np.random.default_rng(seed)
+    pts = np.c_[rng.uniform(-2, 2, 400), rng.uniform(-1.5, 1.5, 400), rng.uniform(5, 8, 400)]
+    desc = rng.normal(size=(400, 32))
+    dataset = root / "dataset"
+    img_dir = dataset / "images"
+    img_dir.mkdir(parents=True)
+    if known_camera:
+        (dataset / "camera.json").write_text(
+            json.dumps({"width": W, "height": H, "fx": F, "fy": F, "cx": W / 2, "cy": H / 2})
+        )
+    run = RunLayout(root / "run")
+    run.root.mkdir()
+    run.run_json.write_text(json.dumps({"images_root": str(img_dir), "dataset_root": str(dataset)}))
+    from pipeline.matching import feature_store
+
+    store = feature_store(cfg, run.features_dir)
+    rows: dict[str, list] = {
+        k: [] for k in ("image_id", "path", "sha256", "width", "height", "status", "reason", "duplicate_of")
+    }
+    for k in range(n_cams):
+        a = np.radians(-12 + 24 * k / max(n_cams - 1, 1))
+        centre = np.array([6.5 * np.sin(a), 0.0, 6.5 - 6.5 * np.cos(a)])  # on a circle around the point cloud
+        R = rot_y(-a)  # cam_from_world rotation, looking at the cloud centre
+        pc = (pts - centre) @ R.T
+        uv = F * pc[:, :2] / pc[:, 2:3] + np.array([W / 2, H / 2])
+        vis = (pc[:, 2] > 0) & (uv[:, 0] > 1) & (uv[:, 0] < W - 1) & (uv[:, 1] > 1) & (uv[:, 1] < H - 1)
+        kp = uv[vis] + rng.normal(scale=0.3, size=(vis.sum(), 2))
+        d = desc[vis] + 0.05 * rng.normal(size=(vis.sum(), 32))
+        clutter = 60
+        kp = np.r_[kp, rng.uniform([0, 0], [W, H], (clutter, 2))]
+        d = np.r_[d, rng.normal(size=(clutter, 32))]
+        order = rng.permutation(len(kp))
+        kp, d = kp[order].astype(np.float32), d[order]
+        d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+        name = f"cam_{k:02d}.png"
+        Image.fromarray(np.full((H, W, 3), 40 * k % 255, np.uint8)).save(img_dir / name)
+        sha = hashlib.sha256((img_dir / name).read_bytes()).hexdigest()
+        store.write(sha, LocalFeatures(kp, np.ones(len(kp), np.float32), d, (W, H), (W, H), "sift"))
+        for key, v in zip(rows, (k, name, sha, W, H, "ok", None, None)):
+            rows[key].append(v)
+    write_table(run.images, "images", rows)
+    g = np.ones((n_cams, 8), np.float32) / np.sqrt(8)
+    write_table(run.descriptors, "descriptors", {"image_id": np.arange(n_cams, dtype=np.int32), "descriptor": g})
+    ii, jj = np.triu_indices(n_cams, 1)
+    write_table(
+        run.candidates,
+        "candidates",
+        {"i": ii.astype(np.int32), "j": jj.astype(np.int32), "distance": np.zeros(len(ii), np.float32)},
+    )
+    write_json(run.calibration, {"tau": 15.0, "d_vpr": 1.0})
+    return run, cfg
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory):
+    from pipeline import colmap_export, graph, verify
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    run, cfg = scene_run(tmp_path_factory.mktemp("colmap"))
+    verify.main(cfg, run)
+    graph.main(cfg, run)
+    colmap_export.main(cfg, run)
+    return run, cfg
+
+
+def test_database_reads_back(exported) -> None:
+    import pycolmap
+
+    run, cfg = exported
+    edges = read_table(run.edges, "edges").to_pandas()
+    assert len(edges) == 15
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        assert db.num_images() == 6 and db.num_frames() == 6 and db.num_rigs() >= 1
+        assert db.num_cameras() == 1  # camera.json: one shared camera with a prior focal
+        cam = db.read_all_cameras()[0]
+        assert cam.has_prior_focal_length and cam.focal_length_x == pytest.approx(F)
+        images = {im.name: im.image_id for im in db.read_all_images()}
+        from pipeline.matching import feature_store
+
+        store = feature_store(cfg, run.features_dir)
+        meta = read_table(run.images, "images").to_pandas()
+        for name, sha in zip(meta["path"], meta["sha256"]):
+            kp = db.read_keypoints(images[name])
+            np.testing.assert_allclose(kp[:, :2], store.read(sha).keypoints, atol=1e-4)
+        assert db.num_matched_image_pairs() == 15 and db.num_verified_image_pairs() == 15
+        ver = read_table(run.verified, "verified").to_pandas()
+        a, b = images["cam_00.png"], images["cam_01.png"]
+        m = db.read_matches(a, b)
+        assert len(m) == int(ver.loc[(ver["i"] == 0) & (ver["j"] == 1), "inliers"].iloc[0])
+        geom = db.read_two_view_geometry(a, b)
+        assert len(geom.inlier_matches) > 100
+    finally:
+        db.close()
+
+
+def test_incremental_mapping_registers_images(exported) -> None:
+    from pipeline import colmap_export
+
+    run, _ = exported
+    colmap_export.reconstruct(run)
+    summary = json.loads((run.sparse_dir / "summary.json").read_text())
+    assert summary["registered_images"] >= 3
+    assert summary["points"] > 100 and summary["mean_reprojection_error_px"] < 2.0
+
+
+def test_unknown_camera_gives_one_camera_per_image(tmp_path: Path) -> None:
+    import pycolmap
+
+    from pipeline import colmap_export, graph, verify
+
+    run, cfg = scene_run(tmp_path, n_cams=3, known_camera=False)
+    verify.main(cfg, run)
+    graph.main(cfg, run)
+    # drop the stored matches: the export matches the pairs again from the feature store
+    for p in run.verify_chunks.rglob("*.npz"):
+        p.unlink()
+    colmap_export.main(cfg, run)
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        cams = db.read_all_cameras()
+        assert len(cams) == 3 and not any(c.has_prior_focal_length for c in cams)
+        assert db.num_verified_image_pairs() == 3
+    finally:
+        db.close()
+    stamp = json.loads((run.colmap_dir / "export.json").read_text())
+    assert stamp["rematched_pairs"] == 3
+
+
+@pytest.mark.slow
+@pytest.mark.shared_data
+def test_sacre_coeur_real_photos(tmp_path: Path) -> None:
+    """Optional: SIFT + MNN + MAGSAC + COLMAP on the real photos in ../shared/data (skipped when absent)."""
+    import cv2
+
+    from tests.test_verify import sift_features
+
+    src = (
+        Path(os.environ.get("ULVN_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+        / "sacre_coeur"
+    )
+    files = sorted(src.glob("*.jpg"))[:8]
+    if len(files) < 5:
+        pytest.skip("../shared/data/sacre_coeur is not available")
+    from pipeline import colmap_export, graph, verify
+    from pipeline.matching import feature_store
+
+    cfg = build_config("sift", {"verify": {"workers": 1}, "graph": {"fixed_tau": 30, "msf": False}})
+    run = RunLayout(tmp_path / "run")
+    run.root.mkdir()
+    run.run_json.write_text(json.dumps({"images_root": str(src), "dataset_root": None}))
+    store = feature_store(cfg, run.features_dir)
+    rows: dict[str, list] = {
+        k: [] for k in ("image_id", "path", "sha256", "width", "height", "status", "reason", "duplicate_of")
+    }
+    for k, p in enumerate(files):
+        img = cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)
+        sha = hashlib.sha256(p.read_bytes()).hexdigest()
+        store.write(sha, sift_features(img, n=2000))
+        for key, v in zip(rows, (k, p.name, sha, img.shape[1], img.shape[0], "ok", None, None)):
+            rows[key].append(v)
+    write_table(run.images, "images", rows)
+    ii, jj = np.triu_indices(len(files), 1)
+    write_table(
+        run.candidates,
+        "candidates",
+        pd.DataFrame(
+            {"i": ii.astype(np.int32), "j": jj.astype(np.int32), "distance": np.zeros(len(ii), np.float32)}
+        ).to_dict("list"),
+    )
+    verify.main(cfg, run)
+    graph.main(cfg, run)
+    colmap_export.main(cfg, run)
+    colmap_export.reconstruct(run)
+    summary = json.loads((run.sparse_dir / "summary.json").read_text())
+    assert summary["registered_images"] >= 3

@@ -1,0 +1,222 @@
+"""Replay main, baselines, metrics, kidnapped streams and the real-stream adapters."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline import localize
+from pipeline.artifacts import RunLayout, read_table, write_table
+from pipeline.config import LocalizeConfig
+from pipeline.errors import UserError
+from pipeline.replay import metrics
+from pipeline.replay.baselines import METHODS, method_config
+from pipeline.replay.sources import corridor, folder_csv, kitti
+from pipeline.replay.sources.sim import make_world, write_synthetic
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    world = make_world("loop", size=30, steps=80, query_noise=2.2, seed=11, alias_share=0.3)
+    run, ds = write_synthetic(world, tmp_path_factory.mktemp("syn"))
+    return world, run, ds
+
+
+def _summary(out: Path) -> dict:
+    return json.loads(out.with_suffix(".json").read_text())
+
+
+def test_main_writes_table_and_summary_and_skips_when_fresh(synthetic) -> None:
+    world, run, ds = synthetic
+    out = localize.main(LocalizeConfig(), run, ds.stream("walk"))
+    assert out == run.localization_dir / "walk.parquet"
+    t = read_table(out, "localization").to_pydict()
+    assert len(t["frame"]) == 80
+    assert all(len(x) == 5 for x in t["top5"])
+    assert t["true_node"] == world.walk.tolist()
+    assert t["correct"] == [e == n for e, n in zip(t["estimate_node"], t["true_node"])]
+    s = _summary(out)
+    assert s["frames"] == 80 and s["accuracy"] > 0.6
+    assert s["accuracy_within_1_hop"] >= s["accuracy"]
+    assert s["mean_update_ms"] > 0
+    mtime = out.stat().st_mtime_ns
+    localize.main(LocalizeConfig(), run, ds.stream("walk"))
+    assert out.stat().st_mtime_ns == mtime  # fresh: skipped
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_beats_chance(synthetic, method: str) -> None:
+    world, run, ds = synthetic
+    out = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method)
+    assert out.name == ("walk.parquet" if method == "bpl" else f"walk-{method}.parquet")
+    acc = _summary(out)["accuracy"]
+    assert acc > 3.0 / 30, (method, acc)  # chance is 1/30
+
+
+def test_method_configs() -> None:
+    cfg = LocalizeConfig()
+    assert method_config("bpl-k2", cfg).hops == 2
+    assert method_config("bpl-fixed", cfg).fusion == "fixed"
+    assert method_config("bpl-lambda-fixed", cfg).lambda_mode == "fixed"
+    main = method_config("bpl-main", cfg)
+    assert (main.fusion, main.lambda_mode, main.lambda_fixed) == ("entropy", "fixed", 5.0)
+    assert method_config("seq-w3", cfg) == cfg
+
+
+def test_user_errors(synthetic, tmp_path) -> None:
+    world, run, ds = synthetic
+    with pytest.raises(UserError, match="unknown method"):
+        localize.main(LocalizeConfig(), run, ds.stream("walk"), method="magic")
+    with pytest.raises(UserError, match="frames.parquet"):
+        localize.main(LocalizeConfig(), run, tmp_path / "nostream")
+    with pytest.raises(UserError, match="not a map run"):
+        localize.main(LocalizeConfig(), RunLayout(tmp_path / "norun"), ds.stream("walk"))
+    empty = tmp_path / "empty"
+    cols = {"t": [], "file": [], "x_m": [], "y_m": [], "yaw_rad": [], "node_id": [], "difficult": []}
+    write_table(empty / "frames.parquet", "frames", cols)
+    with pytest.raises(UserError, match="no frames") as info:
+        localize.main(LocalizeConfig(), run, empty)
+    assert "\n" not in str(info.value)
+    bad = tmp_path / "baddim"
+    frames = read_table(ds.stream("walk") / "frames.parquet", "frames")
+    write_table(bad / "frames.parquet", "frames", frames)
+    q = np.ones((frames.num_rows, 7), np.float32)
+    write_table(bad / "descriptors.parquet", "descriptors", {"image_id": np.arange(frames.num_rows), "descriptor": q}, vector_dim=7)
+    with pytest.raises(UserError, match="7 dims"):
+        localize.main(LocalizeConfig(), run, bad)
+
+
+def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch) -> None:
+    world, run, ds = synthetic
+    stream = tmp_path / "cam"
+    frames = read_table(ds.stream("walk") / "frames.parquet", "frames")
+    write_table(stream / "frames.parquet", "frames", frames)
+    (stream / "images").mkdir()
+    for f in frames.column("file").to_pylist():
+        Image.new("RGB", (8, 6)).save(stream / "images" / f)
+    calls = []
+
+    def fake_encode(run_, files, condition, seed):
+        calls.append(condition)
+        return world.queries[: len(files)]
+
+    monkeypatch.setattr(localize, "_encode_frames", fake_encode)
+    localize.main(LocalizeConfig(), run, stream, condition="rotation")
+    localize.main(LocalizeConfig(), run, stream, condition="rotation", method="vpr")
+    assert calls == ["rotation"]  # the second method reused the cached descriptors
+    assert (run.localization_dir / "queries" / "cam-rotation.parquet").is_file()
+    assert (run.localization_dir / "cam-rotation-vpr.parquet").is_file()
+
+
+def test_kidnapped_stream_reports_reconvergence(synthetic, tmp_path) -> None:
+    world, run, ds = synthetic
+    src = ds.stream("walk")
+    # kidnap: frames 0..40 then 60..80 (the stream ships descriptors: they are spliced too)
+    out_dir = ds.streams_dir / "walk-kidnap"
+    metrics.kidnap_stream(src, out_dir, (0, 40), (60, 80))
+    rows, k = metrics.kidnap_indices(80, (0, 40), (60, 80))
+    assert k == 40
+    _, q = localize._read_descriptor_table(out_dir / "descriptors.parquet")
+    np.testing.assert_array_equal(q, world.queries[rows])
+    f = read_table(out_dir / "frames.parquet", "frames").to_pydict()
+    assert len(f["t"]) == 60 and np.all(np.diff(f["t"]) > 0)
+    assert f["node_id"][40] == world.walk[60]
+    out = localize.main(LocalizeConfig(), run, out_dir)
+    s = _summary(out)
+    assert len(s["reconverge_frames"]) == 1
+    assert s["reconverge_frames"][0] is not None and s["reconverge_frames"][0] <= 5
+
+
+def test_metrics_by_hand() -> None:
+    est = np.array([1, 2, 5, -1])
+    true = [1, 1, 1, 1]
+    assert metrics.correct_frames(est, true) == [True, False, False, False]
+    assert metrics.correct_frames(est, true, valid=[{1}, {1, 2}, {9}, {1}]) == [True, True, False, False]
+    adj = {1: {2}, 2: {1, 3}, 3: {2}}
+    assert metrics.within_hops(est, true, adj, 1) == [True, True, False, False]
+    assert metrics.within_hops(np.array([3]), [1], adj, 2) == [True]
+    s = metrics.summarize(est, true, [True, False, False, None], gt_adjacency=adj, difficult=[True, True, False, False])
+    assert s["accuracy"] == pytest.approx(1 / 3) and s["accuracy_difficult"] == 0.5
+    assert metrics.reconverge_frames([True, False, False, True], 1) == 2
+    assert metrics.reconverge_frames([True, False], 1) is None
+
+
+def _png(path: Path, value: int, size=(24, 16)) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(np.full(size[::-1], value, np.uint8)).save(path)
+
+
+def test_kitti_adapter(tmp_path) -> None:
+    src = tmp_path / "drive"
+    lines = []
+    for k in range(9):
+        _png(src / "image_l" / f"{k:06d}.png", k * 20)
+        pose = np.hstack([np.eye(3), [[0.1 * k], [0.0], [1.0 * k]]])
+        lines.append(" ".join(f"{v:e}" for v in pose.ravel()))
+    (src / "poses.txt").write_text("\n".join(lines) + "\n")
+    ds = kitti.convert(src, tmp_path / "out", map_every=3)
+    imgs = read_table(ds.images, "dataset_images").to_pydict()
+    assert imgs["file"] == ["000000.png", "000003.png", "000006.png"]
+    assert imgs["y_m"] == pytest.approx([0.0, 3.0, 6.0])  # KITTI z -> y_m
+    assert imgs["yaw_rad"] == pytest.approx([np.pi / 2] * 3)  # optical axis +z -> +y_m
+    fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
+    assert fr["file"][:2] == ["000001.png", "000002.png"]
+    assert fr["node_id"] == [0, 1, 1, 2, 2, 2]
+    ge = read_table(ds.gt_edges, "gt_edges").to_pydict()
+    assert list(zip(ge["node_a"], ge["node_b"])) == [(0, 1), (1, 2)]
+    assert (ds.images_dir / "000003.png").is_file()
+
+
+def test_corridor_adapter(tmp_path) -> None:
+    src = tmp_path / "corr"
+    for k in range(6):
+        _png(src / "ref" / f"{k:07d}.jpg".replace(".jpg", ".png"), k)
+        _png(src / "query" / f"{k:07d}.png", k)
+    gt = np.empty((6, 2), dtype=object)
+    for k in range(6):
+        gt[k, 0] = k
+        gt[k, 1] = [v for v in (k - 1, k, k + 1) if 0 <= v < 6]
+    np.save(src / "ground_truth_new.npy", gt, allow_pickle=True)
+    ds = corridor.convert(src, tmp_path / "out")
+    fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
+    assert fr["node_id"] == [0, 1, 2, 3, 4, 5]
+    valid = json.loads((ds.stream("query") / "valid_nodes.json").read_text())["valid"]
+    assert valid[0] == [0, 1] and valid[3] == [2, 3, 4]
+
+
+def test_folder_csv_adapter_and_errors(tmp_path) -> None:
+    src = tmp_path / "photos"
+    rows = ["file,x_m,y_m,yaw_rad"]
+    for k in range(5):
+        _png(src / f"m{k}.png", k)
+        rows.append(f"m{k}.png,{k * 1.0},0,0")
+    (tmp_path / "map.csv").write_text("\n".join(rows) + "\n")
+    (tmp_path / "q.csv").write_text("file,x_m,y_m\nm1.png,1.2,0.1\nm3.png,3.9,0\n")
+    ds = folder_csv.convert(src, tmp_path / "map.csv", tmp_path / "out", query_csv=tmp_path / "q.csv", edge_radius_m=1.5)
+    fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
+    assert fr["node_id"] == [1, 4] and fr["t"] == [0.0, 1.0]
+    ge = read_table(ds.gt_edges, "gt_edges").to_pydict()
+    assert sorted(zip(ge["node_a"], ge["node_b"])) == [(0, 1), (1, 2), (2, 3), (3, 4)]
+    (tmp_path / "bad.csv").write_text("name,x\nm0.png,1\n")
+    with pytest.raises(UserError, match="missing column"):
+        folder_csv.convert(src, tmp_path / "bad.csv", tmp_path / "o2", query_csv=tmp_path / "q.csv")
+    (tmp_path / "gone.csv").write_text("file,x_m,y_m\nnothere.png,1,2\n")
+    with pytest.raises(UserError, match="not found"):
+        folder_csv.convert(src, tmp_path / "gone.csv", tmp_path / "o3", query_csv=tmp_path / "q.csv")
+    assert folder_csv.main([str(src), str(tmp_path / "bad.csv"), str(tmp_path / "o4"), "--query-csv", str(tmp_path / "q.csv")]) == 2
+
+
+@pytest.mark.shared_data
+@pytest.mark.skipif(not (SHARED / "kitti_seq1" / "poses.txt").is_file(), reason="shared data absent")
+def test_kitti_adapter_on_shared_data(tmp_path) -> None:
+    ds = kitti.convert(SHARED / "kitti_seq1", tmp_path / "kitti")
+    imgs = read_table(ds.images, "dataset_images").to_pydict()
+    fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
+    assert len(imgs["file"]) + len(fr["file"]) == len(os.listdir(SHARED / "kitti_seq1" / "image_l"))

@@ -1,0 +1,205 @@
+"""report: README.md + index.html + figures from tiny hand-written runs; paper tables aggregation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.artifacts import DatasetLayout, RunLayout, read_json, write_json, write_table
+from pipeline.errors import UserError
+from pipeline.report import PAPER, main, paper_tables
+from pipeline.report.markdown import aggregate, category_of, method_key, render
+
+# 3 nodes in an L (0 at (1,1), 1 at (3,1), 2 at (3,3)), 2 images each; GT edges 0-1, 1-2.
+NODE_XY = [(1.0, 1.0), (3.0, 1.0), (3.0, 3.0)]
+
+
+def make_world(root: Path) -> DatasetLayout:
+    gt = DatasetLayout(root)
+    files = [f"img{k}.png" for k in range(6)]
+    write_table(
+        gt.images,
+        "dataset_images",
+        {
+            "image_id": list(range(6)),
+            "file": files,
+            "node_id": [k // 2 for k in range(6)],
+            "x_m": [NODE_XY[k // 2][0] for k in range(6)],
+            "y_m": [NODE_XY[k // 2][1] for k in range(6)],
+            "yaw_rad": [0.0] * 6,
+        },
+    )
+    write_table(
+        gt.nodes,
+        "nodes",
+        {"node_id": [0, 1, 2], "x_m": [p[0] for p in NODE_XY], "y_m": [p[1] for p in NODE_XY], "junction": [False] * 3},
+    )
+    write_table(gt.gt_edges, "gt_edges", {"node_a": [0, 1], "node_b": [1, 2], "geodesic_m": [2.0, 2.0]})
+    occ = np.zeros((40, 40), dtype=np.uint8)  # 0.1 m cells over [0, 4) x [0, 4)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
+    occ[20, 0:25] = 1  # an inner wall at y = 2 m that the diagonal 0 -> 2 crosses
+    np.save(gt.occupancy, occ)
+    gt.occupancy_json.write_text(json.dumps({"resolution_m": 0.1, "origin_m": [0.0, 0.0]}))
+    return gt
+
+
+def make_run(root: Path, gt: DatasetLayout, preset: str, edges: list[tuple[int, int]]) -> RunLayout:
+    run = RunLayout(root)
+    write_json(
+        run.run_json,
+        {
+            "images_root": str(gt.images_dir),
+            "dataset_root": str(gt.root),
+            "preset": preset,
+            "config": {"descriptors": {"encoder": "vlad"}, "features": {"extractor": "aliked"}},
+            "wall_time_s": 12.5,
+            "stages": {"ingest": {"wall_time_s": 0.5}},
+        },
+    )
+    write_table(
+        run.images,
+        "images",
+        {
+            "image_id": list(range(6)),
+            "path": [f"img{k}.png" for k in range(6)],
+            "sha256": ["0" * 64] * 6,
+            "width": [32] * 6,
+            "height": [24] * 6,
+            "status": ["ok"] * 6,
+            "reason": [None] * 6,
+            "duplicate_of": [None] * 6,
+        },
+    )
+    write_table(
+        run.edges,
+        "edges",
+        {
+            "i": [a for a, _ in edges],
+            "j": [b for _, b in edges],
+            "weight": [80.0] * len(edges),
+            "kind": ["msf"] * len(edges),
+        },
+    )
+    rng = np.random.default_rng(0)
+    write_table(
+        run.calibration_samples,
+        "calibration_samples",
+        {
+            "anchor": [0] * 6,
+            "image_id": list(range(6)),
+            "distance": rng.uniform(0.3, 1.4, size=6).astype(np.float32),
+            "num_matches": [300, 200, 150, 40, 20, 10],
+            "inliers": [250, 180, 120, 12, 8, 3],
+            "cluster": ["high", "high", "high", "low", "low", "low"],
+        },
+    )
+    write_json(run.calibration, {"tau": 120.0, "d_vpr": 1.12, "fallback_used": False, "anchors": [0, 3]})
+    return run
+
+
+def test_report_files_hold_the_numbers(tmp_path: Path) -> None:
+    gt = make_world(tmp_path / "home-0")
+    # ravel: edges 0-1 (same node), 1-2 (node 0-1), 3-4 (node 1-2): all true; one false 0-5 (node 0-2)
+    ravel = make_run(tmp_path / "ravel", gt, "paper", [(0, 1), (1, 2), (3, 4), (0, 5)])
+    top2 = make_run(tmp_path / "top2", gt, "top2", [(0, 1), (0, 4), (1, 5), (2, 3)])
+    out = main(
+        "tiny",
+        [ravel.root, top2.root],
+        out_root=tmp_path / "reports",
+        title="Tiny report",
+        meta={"command": "python -m pipeline report tiny ..."},
+    )
+    assert out == tmp_path / "reports" / "tiny"
+    md = (out / "README.md").read_text()
+    html = (out / "index.html").read_text()
+    ev = read_json(ravel.evaluation)  # computed by the report from run.json's dataset_root
+    # 6 images -> 15 pairs; positives: 3 same-node + 2 GT edges x 4 = 11; tp 3, fp 1
+    assert (ev["image"]["tp"], ev["image"]["fp"], ev["image"]["fn"], ev["image"]["tn"]) == (3, 1, 8, 3)
+    p = f"{ev['image']['precision']:.4f}"
+    assert p == "0.7500"
+    for text in (md, html):
+        assert "Tiny report" in text
+        assert "python -m pipeline report tiny" in text
+        assert "0.7500" in text  # ravel image-level precision
+        assert f"{ev['image']['f1']:.4f}" in text
+        assert "home-0" in text
+        assert "120.0" in text and "1.120" in text  # calibration tau and d_VPR
+        assert "0.7104" in text  # the paper's RAVEL precision beside ours
+        assert "Wall time: 25.0 s" in text  # sum of the two run.json wall times
+        assert "CPU(s)" in text
+    assert "| Run |" in md and "<table>" in html
+    wc = ev["wall_crossing"]
+    assert wc["available"] and wc["crossing"] == 1  # 0 -> 5 crosses the inner wall at y = 2 m
+    for png in ("pr_scatter.png", "per_world_f1.png", "graph_ravel.png", "calibration_ravel.png", "graph_top2.png"):
+        assert (out / png).stat().st_size > 2000, png
+        assert png in md and png in html
+    rep = read_json(out / "report.json")
+    assert [r["method"] for r in rep["runs"]] == ["paper", "top2"]
+    assert rep["runs"][0]["category"] == "home"
+
+
+def test_report_gt_argument_and_errors(tmp_path: Path) -> None:
+    gt = make_world(tmp_path / "commercial-1")
+    run = make_run(tmp_path / "r", gt, "fast+no-msf", [(0, 2)])
+    out = main("g", [run.root], out_root=tmp_path / "rep", gt=[gt.root], meta={"wall_time_s": 3.0, "command": "x"})
+    md = (out / "README.md").read_text()
+    assert "Wall time: 3.0 s (given)" in md
+    assert "RAVEL w/o MSF" in md
+    with pytest.raises(UserError):
+        main("g", [run.root], out_root=tmp_path / "rep", gt=[gt.root, gt.root, gt.root])
+    with pytest.raises(UserError):
+        main("g", [], out_root=tmp_path / "rep")
+    with pytest.raises(UserError):
+        main("a/b", [run.root], out_root=tmp_path / "rep")
+
+
+def test_report_without_ground_truth(tmp_path: Path) -> None:
+    run = RunLayout(tmp_path / "plain")
+    write_json(run.run_json, {"images_root": str(tmp_path), "dataset_root": None, "preset": "paper"})
+    write_json(run.graph_stats, {"components": 2, "largest_component": 5, "mean_degree": 1.5, "diameter": 3})
+    out = main("nogt", [run.root], out_root=tmp_path / "rep", meta={"command": "c"})
+    md = (out / "README.md").read_text()
+    assert "plain" in md and "Wall time: — s (unknown)" in md
+    assert "| plain | — | 2 |" in md  # structure row from graph_stats.json
+
+
+def _rec(method: str, world: str, f1: float, noise: bool = False) -> dict:
+    return {
+        "method": method,
+        "world": world,
+        "noise": noise,
+        "metrics": {"precision": f1, "recall": f1, "f1": f1, "accuracy": 0.99},
+    }
+
+
+def test_paper_tables_aggregate_by_world_and_category() -> None:
+    recs = [
+        _rec("paper", "home-0", 0.6),
+        _rec("paper", "home-0", 0.8),  # repeated run of one world: averaged first -> 0.7
+        _rec("paper", "home-1", 0.9),
+        _rec("paper", "commercial-0", 0.5),
+        _rec("paper", "home-0", 0.35, noise=True),
+        _rec("top2", "home-0", 0.4),
+        _rec("fast+topk-ann", "home-1", 0.2),
+    ]
+    agg = aggregate(recs)
+    home = agg[("ravel", "home", False)]["f1"]
+    assert home["mean"] == pytest.approx(0.8) and home["worlds"] == 2
+    assert home["std"] == pytest.approx(np.std([0.7, 0.9], ddof=1))
+    assert agg[("ravel", "all", False)]["f1"]["mean"] == pytest.approx((0.7 + 0.9 + 0.5) / 3)
+    assert ("topk-ann", "home", False) in agg
+    sections = paper_tables(recs)
+    titles = [s.title for s in sections]
+    assert any("ablation" in t for t in titles) and any("noise" in t for t in titles)
+    text = render("t", sections)
+    assert f"{(0.7 + 0.9 + 0.5) / 3:.4f}" in text  # ours, RAVEL over all worlds
+    assert "0.7365" in text and "0.2156" in text  # paper RAVEL F1 and Top-k ANN F1
+    assert "-6.56%" in text  # paper RAVEL+noise change
+    # ours +noise: 0.35 against the clean RAVEL runs of the same world (home-0: 0.7)
+    assert "0.3500 (-50.00%)" in text
+    assert PAPER["ravel"]["RAVEL (Ours)"][2] == 0.7365
+    assert method_key("fast+no-msf") == "no-msf" and method_key("sift") == "ravel"
+    assert category_of("commercial-3") == "commercial" and category_of("kitti") == "other"

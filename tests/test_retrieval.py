@@ -1,0 +1,91 @@
+"""Radius and top-k retrieval against brute force (the brute force N x N lives only in the test)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.artifacts import write_json
+from pipeline.retrieval import degree_stats, radius_pairs, topk_pairs
+
+
+@pytest.fixture
+def x() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(50, 8)).astype(np.float32)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def brute(x: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(x[:, None] - x[None], axis=2)
+
+
+def as_set(a, b) -> set[tuple[int, int]]:
+    return set(zip(a.tolist(), b.tolist()))
+
+
+@pytest.mark.parametrize("index", ["flat", "hnsw"])
+def test_radius_equals_brute_force(x: np.ndarray, index: str) -> None:
+    d = brute(x)
+    r = float(np.quantile(d[np.triu_indices(50, 1)], 0.2))
+    a, b, dist = radius_pairs(x, r, max_per_image=0 if index == "flat" else 49, index=index)
+    ii, jj = np.nonzero(np.triu(d <= r, 1))
+    assert as_set(a, b) == as_set(ii, jj)
+    assert np.all(a < b)
+    np.testing.assert_allclose(dist, d[a, b], atol=1e-5)
+    assert len(as_set(a, b)) == len(a)  # deduplicated
+    assert list(zip(a, b)) == sorted(zip(a, b))
+
+
+def test_radius_is_inclusive_at_the_boundary(x: np.ndarray) -> None:
+    d = brute(x)
+    r = float(d[3, 7])
+    a, b, _ = radius_pairs(x, r)
+    assert (3, 7) in as_set(a, b)
+
+
+def test_cap_per_image_keeps_nearest_and_union(x: np.ndarray) -> None:
+    d = brute(x)
+    np.fill_diagonal(d, np.inf)
+    r, cap = 1.2, 3
+    expected = set()
+    for q in range(50):
+        nb = [j for j in np.argsort(d[q], kind="stable") if d[q, j] <= r][:cap]
+        expected |= {(min(q, j), max(q, j)) for j in nb}
+    a, b, _ = radius_pairs(x, r, max_per_image=cap)
+    assert as_set(a, b) == expected
+    deg = degree_stats(50, a, b)
+    assert deg["min"] <= cap <= deg["max"]  # union of both directions: some images exceed the cap
+
+
+def test_topk_union(x: np.ndarray) -> None:
+    d = brute(x)
+    np.fill_diagonal(d, np.inf)
+    expected = set()
+    for q in range(50):
+        expected |= {(min(q, j), max(q, j)) for j in np.argsort(d[q], kind="stable")[:2]}
+    a, b, _ = topk_pairs(x, 2)
+    assert as_set(a, b) == expected
+
+
+def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
+    from pipeline import retrieval
+    from pipeline.config import build_config
+    from tests.test_verify import table, warped_images, write_run
+
+    cfg = build_config("sift", {"retrieval": {"max_per_image": 1}})
+    run = write_run(tmp_path, cfg, warped_images(per_group=3))
+    write_json(run.calibration, {"tau": 20.0, "d_vpr": 0.2})
+    retrieval.main(cfg, run)
+    c = table(run.candidates, "candidates")
+    assert len(c) > 0 and (c["i"] < c["j"]).all() and (c["distance"] <= 0.2 + 1e-6).all()
+    assert (c["j"] // 3 == c["i"] // 3).all()  # only images of the same picture are within the radius
+    write_json(run.calibration, {"tau": 20.0, "d_vpr": 2.0})
+    wide = build_config("sift", {"retrieval": {"max_per_image": 0}})
+    retrieval.main(wide, run)
+    assert len(table(run.candidates, "candidates")) == 9 * 8 // 2
+    meta = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run.candidates).metadata[b"ulvn"])
+    assert meta["extra"]["per_image"]["max"] == 8
