@@ -15,7 +15,8 @@ d_VPR with ||.||_2 but picks qf with the squared norm; the arg-max is the same e
 plain L2 throughout, so the paper's fallback radius 1.7 is applied as an L2 distance (were it meant as
 squared L2 it would be sqrt(1.7) = 1.30 in our units).
 
-Degenerate cases fall back to the paper's tau = 15 and d_VPR = 1.7 (``fallback_used`` is recorded and a
+Top-k retrieval without verification (the ANN baselines) needs neither value: calibration then matches
+nothing and records the fallback values with that reason. Degenerate cases fall back to the paper's tau = 15 and d_VPR = 1.7 (``fallback_used`` is recorded and a
 warning logged): calibration disabled, fewer than 2 * min_cluster_size samples, a cluster smaller than
 min_cluster_size, centroids closer than min_cluster_gap inliers, or an S_h made only of copies of the
 anchors (d_VPR = 0). The anchor-vs-itself pair is never a sample.
@@ -35,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, write_json, write_table
-from pipeline.config import BuildConfig, CalibrationConfig, config_hash
+from pipeline.config import BuildConfig, CalibrationConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 
 __all__ = ["Thresholds", "choose_anchors", "derive_thresholds", "main", "two_means"]
@@ -169,7 +170,9 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     from pipeline.verify import verify_hash
 
     cc = cfg.calibration
-    cfg_hash = config_hash("calibration", cc, verify_hash(cfg) if cc.enabled else "")
+    cfg_hash = config_hash(
+        "calibration", cc, verify_hash(cfg) if cc.enabled else "", cfg.verify.enabled, str(cfg.retrieval.mode)
+    )
     fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.descriptors))
     if is_fresh(run.calibration, cfg_hash, fp) and run.calibration_samples.exists():
         log.info("calibration.json is up to date; skipping")
@@ -184,7 +187,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         }
     )
     anchors: list[int] = []
-    if cc.enabled:
+    unused = not cfg.verify.enabled and cfg.retrieval.mode == RetrievalMode.TOPK
+    if cc.enabled and not unused:
         from pipeline.verify import verify_pairs
 
         q0, qf = choose_anchors(ids, x, cc)
@@ -211,6 +215,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         samples["num_matches"] = pd.Series(dtype=np.int32)
         samples["inliers"] = pd.Series(dtype=np.int32)
     th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
+    if unused and cc.enabled:
+        th["fallback_reason"] = "not needed: top-k retrieval without verification uses neither tau nor d_VPR"
     samples["cluster"] = np.where(th["labels"] == 1, "high", np.where(th["labels"] == 0, "low", "none"))
     if th["fallback_used"]:
         log.warning("calibration fell back to tau = %g, d_VPR = %g: %s", th["tau"], th["d_vpr"], th["fallback_reason"])

@@ -213,8 +213,9 @@ class LocalizeConfig:
     shortlist: int = 0  # FAISS top-M likelihood shortlist (0 = exact over all vertices)
     shortlist_fill: str = "sample"  # log-lik. outside the shortlist: sample (median sampled distance) | floor
     floor_log_likelihood: float = -50.0  # fill = floor: shortlist's worst log-likelihood plus this
-    shortlist_index: str = "auto"  # faiss index of the shortlist: flat | hnsw | auto (hnsw from 5000 vertices)
+    shortlist_index: str = "auto"  # faiss shortlist index: flat | ivf (PCA-64) | hnsw | auto (ivf from 5000 vertices)
     lambda_sample: int = 1024  # shortlist mode: seeded vertex sample for the adaptive-lambda quantiles, count
+    belief_support: int = 0  # shortlist mode: S explicit belief entries + a uniform rest (0 = dense belief), count
     seed: int = 0  # seed of the query perturbations and of the lambda sample
 
 
@@ -224,6 +225,10 @@ class NavigateConfig:
     deviation_hops: int = 3  # D_thres: replan when the MAP node is this far from the subgoal
     on_path_min_prob: float = 0.05  # replan when the belief mass on the path drops below this
     success_prob: float = 0.5  # success when the belief on the goal node exceeds this
+    success_radius_m: float = 1.0  # ... and the robot is within this geodesic distance of the goal image, m
+    dt_s: float = 0.5  # control period: one observation + belief update per step, s
+    max_speed_mps: float = 0.5  # oracle controller top speed, m/s
+    min_start_goal_m: float = 2.0  # sampled episodes start at least this geodesic distance from the goal, m
     max_steps: int = 400  # episode step budget
     robot_radius_m: float = 0.2  # collision radius, m
     seed: int = 0  # episode sampling seed

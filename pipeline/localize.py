@@ -62,25 +62,27 @@ if TYPE_CHECKING:
     import faiss
 
 __all__ = [
-    "TransitionModel",
     "BPLFilter",
-    "StepResult",
     "Localizer",
     "MapData",
-    "load_map",
-    "distances_to",
+    "StepResult",
+    "TransitionModel",
     "adaptive_lambda",
-    "piecewise_w_p",
-    "normalized_entropy",
-    "replay",
-    "query_descriptors",
-    "output_path",
+    "distances_to",
+    "load_map",
     "main",
+    "normalized_entropy",
+    "output_path",
+    "piecewise_w_p",
+    "query_descriptors",
+    "replay",
 ]
 
 log = logging.getLogger(__name__)
 
-HNSW_FROM = 5000  # 'auto' shortlist index: exact flat search below this many vertices
+IVF_FROM = 5000  # 'auto' shortlist index: exact flat search below this many vertices, IVF above
+IVF_PCA_DIM = 64  # the IVF shortlist searches PCA-reduced descriptors (exact distances follow)
+IVF_PROBES = 16  # inverted lists visited per query
 
 
 # --------------------------------------------------------------------------------------------
@@ -232,6 +234,21 @@ def distances_to(
     return d
 
 
+def _quantiles(d: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """Quantiles with linear interpolation (numpy's default method) from one ``np.partition``."""
+    n = d.size
+    pos = [q * (n - 1) for q in qs]
+    ks = sorted({k for p in pos for k in (math.floor(p), min(math.floor(p) + 1, n - 1))})
+    part = np.partition(d, ks)
+    out = []
+    for p in pos:
+        k = math.floor(p)
+        frac = p - k
+        lo = float(part[k])
+        out.append(lo if frac == 0.0 else lo + frac * (float(part[min(k + 1, n - 1)]) - lo))
+    return out
+
+
 def adaptive_lambda(d: np.ndarray, delta: float, fallback: float) -> float:
     """Appendix: ``lambda = ln(delta) / (q_0.975(d) - q_0.025(d))``.
 
@@ -240,7 +257,7 @@ def adaptive_lambda(d: np.ndarray, delta: float, fallback: float) -> float:
     """
     if d.size < 2:
         return float(fallback)
-    lo, hi = np.quantile(d, [0.025, 0.975])
+    lo, hi = _quantiles(d, (0.025, 0.975))
     spread = float(hi - lo)
     if not math.isfinite(spread) or spread <= 1e-12:
         return float(fallback)
@@ -299,9 +316,20 @@ class Localizer(Protocol):
 
 
 def _top(values: np.ndarray, k: int = 5) -> np.ndarray:
+    """Indices of the k largest values, largest first (k argmax passes: cheaper than a partition)."""
     k = min(k, values.size)
-    idx = np.argpartition(-values, k - 1)[:k]
-    return idx[np.argsort(-values[idx], kind="stable")]
+    if values.size <= 4096:
+        idx = np.argpartition(-values, k - 1)[:k]
+        return idx[np.argsort(-values[idx], kind="stable")]
+    work = values.copy() if not values.flags.writeable else values
+    picked, saved = [], []
+    for _ in range(k):
+        i = int(np.argmax(work))
+        picked.append(i)
+        saved.append(work[i])
+        work[i] = -np.inf
+    work[picked] = saved  # restore
+    return np.array(picked, dtype=np.int64)
 
 
 class BPLFilter:
@@ -344,6 +372,7 @@ class BPLFilter:
         self.n, self.dim = z.shape
         self.sq_norms = np.einsum("ij,ij->i", z, z)
         self.use_shortlist = 0 < cfg.shortlist < self.n
+        self.sparse = self.use_shortlist and 0 < cfg.belief_support < self.n
         self._index: faiss.Index | None = None
         self._sample: np.ndarray | None = None
         if self.use_shortlist:
@@ -356,19 +385,29 @@ class BPLFilter:
         self.reset()
 
     def _build_index(self) -> faiss.Index:
+        """The shortlist index: exact flat search, or IVF (PCA to 64 dims first) / HNSW for large maps."""
         import faiss
 
         kind = self.cfg.shortlist_index
         if kind == "auto":
-            kind = "hnsw" if self.n >= HNSW_FROM else "flat"
+            kind = "ivf" if self.n >= IVF_FROM else "flat"
         if kind == "flat":
             index = faiss.IndexFlatL2(self.dim)
+        elif kind == "ivf":
+            nlist = int(min(4096, max(16, 2 ** round(math.log2(4 * math.sqrt(self.n))))))
+            pca = f"PCA{IVF_PCA_DIM}," if self.dim > IVF_PCA_DIM else ""
+            index = faiss.index_factory(self.dim, f"{pca}IVF{nlist},Flat")
+            rng = np.random.default_rng(self.cfg.seed)
+            take = min(self.n, 40 * nlist)
+            train = self.descriptors[np.sort(rng.choice(self.n, size=take, replace=False))]
+            index.train(train)
+            faiss.extract_index_ivf(index).nprobe = IVF_PROBES
         elif kind == "hnsw":
             index = faiss.IndexHNSWFlat(self.dim, 32)
             index.hnsw.efConstruction = 64
             index.hnsw.efSearch = max(2 * self.cfg.shortlist, 64)
         else:
-            raise UserError("localize.shortlist_index", f"'{kind}' is not one of: auto, flat, hnsw")
+            raise UserError("localize.shortlist_index", f"'{kind}' is not one of: auto, flat, ivf, hnsw")
         index.add(self.descriptors)
         return index
 
@@ -388,6 +427,13 @@ class BPLFilter:
         self._b = b
         self._entropy = normalized_entropy(b, self._log_b)
         self._top5 = np.zeros(0, np.int64)
+        if self.sparse:  # explicit vertices + uniform background (a given belief: its top S)
+            s = self.cfg.belief_support
+            keep = np.sort(np.argpartition(-b, s - 1)[:s]) if belief is not None else np.zeros(0, np.int64)
+            self._rows, self._vals = keep, b[keep]
+            rest = self.n - keep.size
+            self._bg = max(1.0 - float(self._vals.sum()), 0.0) / rest if rest else 0.0
+            return
         self._log_pred = np.empty(self.n)  # work buffers, reused by every update
         self._log_l = np.empty(self.n)
 
@@ -422,26 +468,30 @@ class BPLFilter:
             lam = self._lambda(d)
             np.multiply(d, -lam, out=out)
             return out, lam
+        cand, ll_cand, fill, lam = self._shortlist_terms(q, self._support())
+        out.fill(fill)
+        out[cand] = ll_cand
+        return out, lam
+
+    def _shortlist_terms(self, q: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """Shortlist likelihood: candidates [C] (may repeat), their log-likelihoods [C], fill, lambda."""
         assert self._index is not None
         _, ids = self._index.search(q[None, :], self.cfg.shortlist)
         short = ids[0][ids[0] >= 0]
-        cand = np.union1d(short, self._support())
+        cand = np.concatenate([short, support])  # duplicates are harmless
         d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance)
         if self._sample is None:
             d_sample = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
         else:
             d_sample = distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance)
         lam = self._lambda(d_sample)
-        in_short = np.isin(cand, short, assume_unique=True)
-        d_worst = float(d_cand[in_short].max()) if in_short.any() else float(d_cand.max())
+        d_worst = float(d_cand[: short.size].max()) if short.size else float(d_cand.max())
         beyond = d_sample[d_sample > d_worst]
         if self.cfg.shortlist_fill == "sample" and beyond.size:
-            fill = -lam * float(np.median(beyond))
+            fill = -lam * _quantiles(beyond, (0.5,))[0]
         else:
             fill = -lam * d_worst + self.cfg.floor_log_likelihood
-        out.fill(fill)
-        out[cand] = -lam * d_cand
-        return out, lam
+        return cand, -lam * d_cand, fill, lam
 
     # -- update -----------------------------------------------------------------------------
 
@@ -454,6 +504,8 @@ class BPLFilter:
 
     def update(self, descriptor: np.ndarray) -> StepResult:
         """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
+        if self.sparse:
+            return self._update_sparse(descriptor)
         pred = self.transition.predict(self._b)
         log_pred = self._log_pred
         with np.errstate(divide="ignore"):
@@ -483,6 +535,81 @@ class BPLFilter:
         est = int(np.argmax(b))
         self._top5 = _top(b)
         return StepResult(est, float(b[est]), float(eta), float(w_p), self._top5, b)
+
+    # -- sparse belief (large maps) ----------------------------------------------------------
+
+    def _ball(self, rows: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``T[rows].T @ weights`` as (sorted support [G], values [G]), without any [N] vector."""
+        t = self.transition.matrix
+        starts = t.indptr[rows]
+        lens = t.indptr[rows + 1] - starts
+        total = int(lens.sum())
+        offs = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(total)
+        cols = t.indices[offs]
+        vals = t.data[offs] * np.repeat(weights, lens)
+        support, inv = np.unique(cols, return_inverse=True)
+        return support, np.bincount(inv, weights=vals, minlength=support.size)
+
+    def _update_sparse(self, descriptor: np.ndarray) -> StepResult:
+        """Update with the belief kept as S explicit vertices plus one uniform background value.
+
+        The prediction of the background is approximated as staying uniform (exact when T is
+        doubly stochastic, e.g. on regular graphs); vertices dropped from the S explicit ones
+        merge into the background. Cost per update depends on S, K and M, not on N.
+        """
+        q = np.asarray(descriptor, dtype=np.float32).ravel()
+        if q.size != self.dim:
+            raise ValueError(f"query descriptor has {q.size} dims, the map {self.dim}")
+        n, rows, vals, bg = self.n, self._rows, self._vals, self._bg
+        # prediction: bbar = bg + T.T (f - bg) on the K-hop ball of the explicit vertices
+        if rows.size:
+            ball, excess = self._ball(rows, vals - bg)
+        else:
+            ball, excess = rows, vals
+        cand, ll_cand, fill, _ = self._shortlist_terms(q, self._support())
+        g = np.union1d(ball, cand)
+        pred = np.full(g.size, bg)
+        pred[np.searchsorted(g, ball)] += excess
+        np.maximum(pred, 1e-300, out=pred)
+        log_pred = np.log(pred)
+        n_bg = n - g.size
+        log_bg = math.log(bg) if bg > 0 else -math.inf
+        bg_plogp = n_bg * bg * log_bg if bg > 0 else 0.0
+        eta_pred = 0.0
+        if n > 1 and self.cfg.fusion != "entropy":
+            eta_pred = min(max(-(float(np.dot(pred, log_pred)) + bg_plogp) / math.log(n), 0.0), 1.0)
+        w_p, eta = self._w_p(self._entropy, eta_pred)
+        w_o = 1.0 - w_p
+        ll = np.full(g.size, fill)
+        ll[np.searchsorted(g, cand)] = ll_cand
+        post = w_o * ll + (w_p * log_pred if w_p > 0 else 0.0)
+        post_bg = w_o * fill + (w_p * log_bg if w_p > 0 else 0.0)
+        top = max(float(post.max()), post_bg if n_bg else -math.inf)
+        e = np.exp(post - top)
+        e_bg = math.exp(post_bg - top) if n_bg and math.isfinite(post_bg) else 0.0
+        z = float(e.sum()) + n_bg * e_bg
+        e /= z
+        e_bg /= z
+        # keep the S most probable vertices explicit; the rest becomes the new background
+        s = min(self.cfg.belief_support, g.size)
+        keep = np.argpartition(-e, s - 1)[:s] if s < g.size else np.arange(g.size)
+        keep.sort()
+        self._rows, self._vals = g[keep], e[keep]
+        rest = n - keep.size
+        self._bg = max(1.0 - float(self._vals.sum()), 0.0) / rest if rest else 0.0
+        if self.cfg.fusion == "entropy" and n > 1:
+            v = self._vals[self._vals > 0]
+            h = -float(np.dot(v, np.log(v)))
+            if self._bg > 0:
+                h -= rest * self._bg * math.log(self._bg)
+            self._entropy = min(max(h / math.log(n), 0.0), 1.0)
+        order = _top(e)
+        self._top5 = g[order]
+        est = int(self._top5[0])
+        belief = np.full(n, self._bg)
+        belief[self._rows] = self._vals
+        self._b = belief
+        return StepResult(est, float(e[order[0]]), float(eta), float(w_p), self._top5, belief)
 
 
 # --------------------------------------------------------------------------------------------
@@ -653,7 +780,9 @@ def _read_descriptor_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return ids, np.ascontiguousarray(flat.reshape(ids.size, -1) if ids.size else flat.reshape(0, 0), np.float32)
 
 
-def query_descriptors(md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int) -> np.ndarray:
+def query_descriptors(
+    md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int
+) -> np.ndarray:
     """Query descriptors [F x D] of a stream under a condition, cached per stream + condition.
 
     A stream may ship ``descriptors.parquet`` (table 'descriptors', image_id = frame row), used

@@ -29,7 +29,7 @@ import math
 
 import numpy as np
 
-__all__ = ["CONDITIONS", "mapping_noise", "apply_condition", "motion_blur_kernel", "rotate_shift"]
+__all__ = ["CONDITIONS", "apply_condition", "mapping_noise", "motion_blur_kernel", "rotate_shift"]
 
 CONDITIONS: tuple[str, ...] = ("clean", "rotation", "rot+gauss", "rot+poisson", "rot+crop")
 
@@ -46,14 +46,14 @@ def _check(img: np.ndarray) -> np.ndarray:
 
 def motion_blur_kernel(length: int, angle_deg: float) -> np.ndarray:
     """Normalised line kernel ``[L x L]`` float32 of ``length`` px along ``angle_deg``."""
-    import cv2
-
     k = np.zeros((length, length), np.float32)
     c = (length - 1) / 2.0
-    dx, dy = math.cos(math.radians(angle_deg)), -math.sin(math.radians(angle_deg))
-    p0 = (int(round(c - dx * c)), int(round(c - dy * c)))
-    p1 = (int(round(c + dx * c)), int(round(c + dy * c)))
-    cv2.line(k, p0, p1, 1.0, 1)
+    dx, dy = math.cos(math.radians(angle_deg)), -math.sin(math.radians(angle_deg))  # image rows go down
+    m = max(abs(dx), abs(dy))  # the line spans the whole kernel box (diagonals too)
+    t = np.linspace(-c / m, c / m, 4 * length)
+    cols = np.clip(np.rint(c + t * dx).astype(int), 0, length - 1)
+    rows = np.clip(np.rint(c + t * dy).astype(int), 0, length - 1)
+    k[rows, cols] = 1.0
     return k / k.sum()
 
 
@@ -89,7 +89,7 @@ def rotate_shift(img: np.ndarray, angle_deg: float, shift_frac: float, keep: flo
     M = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), angle_deg, 1.0)
     M[0, 2] += shift_frac * w
     rot = cv2.warpAffine(a, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
-    cw, ch = int(round(w * keep)), int(round(h * keep))
+    cw, ch = round(w * keep), round(h * keep)
     x0, y0 = (w - cw) // 2, (h - ch) // 2
     return cv2.resize(rot[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
 
@@ -116,7 +116,7 @@ def apply_condition(img: np.ndarray, condition: str, rng: np.random.Generator) -
     elif condition == "rot+crop":
         h, w = out.shape[:2]
         keep = float(rng.uniform(0.6, 0.8))
-        cw, ch = max(2, int(round(w * keep))), max(2, int(round(h * keep)))
+        cw, ch = max(2, round(w * keep)), max(2, round(h * keep))
         x0 = int(rng.integers(0, w - cw + 1))
         y0 = int(rng.integers(0, h - ch + 1))
         out = cv2.resize(out[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)

@@ -11,7 +11,8 @@ relative 1e-5 so the bound is inclusive, ``distance <= r``, despite float32 roun
 distances are square-rooted before they are stored. Queries run in batches so memory stays
 O(batch * N) even when the radius covers everything; no N x N array is ever built. ``index = 'hnsw'``
 (approximate, for large collections) searches ``IndexHNSWFlat`` with k = cap + 1 and keeps the hits
-within the radius.
+within the radius; its graph is built by several threads, so its (approximate) result may vary
+slightly between runs: use ``flat`` where tables must be bit-for-bit reproducible.
 
 Output ``candidates.parquet``: i < j, deduplicated, sorted by (i, j), with the L2 ``distance``.
 """

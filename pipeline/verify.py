@@ -29,7 +29,7 @@ The folder only grows; delete it to reclaim space (the next run then re-matches 
 
 Parallelism: a local ``distributed.LocalCluster`` with ``cfg.verify.workers`` processes and one thread
 each; ``cfg.verify.scheduler`` connects to an existing scheduler instead (its workers must see the run
-folder at the same path). With one worker or one chunk the work runs in this process.
+folder at the same path). With one worker, or fewer than two chunks per worker, the work runs in this process.
 """
 
 from __future__ import annotations
@@ -118,7 +118,12 @@ def _init_worker() -> None:
 
 
 def _match_chunk(
-    cfg: BuildConfig, features_dir: str, rows: list[tuple[int, int, str, str, float]], out_stem: str, vhash: str
+    cfg: BuildConfig,
+    features_dir: str,
+    rows: list[tuple[int, int, str, str, float]],
+    out_stem: str,
+    vhash: str,
+    in_worker: bool = False,
 ) -> dict[str, Any]:
     """Verify one chunk of pairs and write its two cache files; runs on a Dask worker.
 
@@ -128,7 +133,8 @@ def _match_chunk(
     from pipeline.features.store import LocalFeatures
     from pipeline.matching import feature_store, match_pair
 
-    _init_worker()
+    if in_worker:
+        _init_worker()
     t0 = time.perf_counter()
     store = feature_store(cfg, features_dir)
     feats: dict[str, LocalFeatures] = {}
@@ -193,14 +199,14 @@ def _match_chunk(
 
 
 def _executor(cfg: BuildConfig, n_tasks: int) -> Any:
-    """A dask.distributed Client, or None to run in-process (one worker or one task)."""
+    """A dask.distributed Client, or None to run in-process (one worker, or fewer than 2 chunks per worker)."""
     if cfg.verify.scheduler:
         from distributed import Client
 
         log.info("connecting to dask scheduler %s", cfg.verify.scheduler)
         return Client(cfg.verify.scheduler)
-    if cfg.verify.workers <= 1 or n_tasks <= 1:
-        return None
+    if cfg.verify.workers <= 1 or n_tasks < 2 * cfg.verify.workers:
+        return None  # starting worker processes costs seconds: not worth it for a handful of chunks
     from distributed import Client, LocalCluster
 
     cluster = LocalCluster(
@@ -226,7 +232,8 @@ def _run_chunks(
 
     try:
         futures = [
-            client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, pure=False) for rows, stem in tasks
+            client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, True, pure=False)
+            for rows, stem in tasks
         ]
         for fut in progress(as_completed(futures), desc=desc, total=len(futures), unit="chunk"):
             yield fut.result()

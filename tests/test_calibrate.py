@@ -100,3 +100,7 @@ def test_stage_writes_json_samples_and_plot(tmp_path: Path) -> None:
     calibrate.main(off, run)
     c = json.loads(run.calibration.read_text())
     assert c["fallback_used"] and c["tau"] == 15.0 and c["d_vpr"] == 1.7 and c["num_samples"] == 0
+    ann = build_config("sift+topk-ann", {"verify": {"workers": 1}})
+    calibrate.main(ann, run)
+    c = json.loads(run.calibration.read_text())
+    assert c["fallback_used"] and c["num_samples"] == 0 and "not needed" in c["fallback_reason"]

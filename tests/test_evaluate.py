@@ -284,3 +284,13 @@ def test_pearson_descriptor_inliers_known_r(tmp_path: Path) -> None:
     assert "unknown" in data["by_encoder"]
     assert (tmp_path / "corr" / "correlation.png").stat().st_size > 1000
     assert ec.pearson(np.ones(5), np.arange(5))["r"] is None
+
+
+def test_empty_map(tmp_path: Path) -> None:
+    gt = make_dataset(tmp_path / "ds")
+    run = make_run(tmp_path / "run", [])
+    ev = read_json(evaluate_main(EvaluateConfig(), run, gt))
+    assert (ev["image"]["tp"], ev["image"]["fp"], ev["image"]["fn"], ev["image"]["tn"]) == (0, 0, 16, 12)
+    assert ev["image"]["precision"] == 0.0 and ev["image"]["f1"] == 0.0
+    assert ev["structure"]["image_graph"]["components"] == 8
+    assert ev["wall_crossing"]["edges_tested"] == 0 and ev["wall_crossing"]["share"] == 0.0

@@ -87,8 +87,10 @@ def test_none_rule_and_no_msf() -> None:
     assert (raw["kind"] == "raw").all() and len(raw) == 6
 
 
-def test_stats_against_networkx() -> None:
+def test_stats_against_networkx(monkeypatch: pytest.MonkeyPatch) -> None:
     import pandas as pd
+
+    from pipeline import graph
 
     e = pd.DataFrame({"i": [0, 1, 2, 5], "j": [1, 2, 3, 6]})
     s = graph_stats(np.arange(8), e)
@@ -97,9 +99,12 @@ def test_stats_against_networkx() -> None:
     path = nx.path_graph(4)
     assert s["avg_shortest_path"] == pytest.approx(nx.average_shortest_path_length(path))
     assert s["diameter"] == nx.diameter(path) and s["mean_degree"] == pytest.approx(1.0)
-    big = nx.path_graph(2050)
-    s = graph_stats(np.arange(2050), pd.DataFrame({"i": [a for a, _ in big.edges()], "j": [b for _, b in big.edges()]}))
-    assert s["paths_estimated"] and 0 < s["diameter"] <= 2049 and s["avg_shortest_path"] > 100
+    monkeypatch.setattr(graph, "_EXACT_PATHS_MAX", 200)
+    monkeypatch.setattr(graph, "_PATH_SAMPLES", 20)
+    big = nx.path_graph(300)
+    s = graph_stats(np.arange(300), pd.DataFrame({"i": [a for a, _ in big.edges()], "j": [b for _, b in big.edges()]}))
+    assert s["paths_estimated"] and 150 <= s["diameter"] <= 299 and s["avg_shortest_path"] > 50
+    assert "estimated from 20" in s["paths_note"]
 
 
 def test_stage_image_without_keypoints_is_isolated(tmp_path: Path) -> None:

@@ -218,3 +218,26 @@ def test_bad_configs_and_inputs() -> None:
         f.update(np.ones(5, np.float32))
     with pytest.raises(ValueError):
         TransitionModel.from_edges(2, np.array([0]), np.array([2]))
+
+
+@pytest.mark.parametrize("lambda_mode", ["adaptive", "fixed"])
+def test_sparse_belief_mode_tracks_like_the_exact_filter(lambda_mode: str) -> None:
+    world = make_world("grid", size=10, steps=150, query_noise=2.0, seed=5, shortcuts=4, kidnap_at=75)
+    n = world.descriptors.shape[0]
+    cfg = LocalizeConfig(lambda_mode=lambda_mode)
+    exact = _track(world, cfg)
+    sparse = _track(world, dataclasses.replace(cfg, shortlist=n // 4, belief_support=n // 8))
+    assert (sparse == exact).mean() > 0.9
+    assert (sparse == world.walk).mean() >= (exact == world.walk).mean() - 0.05
+
+
+def test_sparse_belief_state_is_a_distribution() -> None:
+    world = make_world("loop", size=50, steps=20, seed=2)
+    tm = TransitionModel.from_edges(50, world.map_edges[:, 0], world.map_edges[:, 1], 3)
+    f = BPLFilter(tm, world.descriptors, LocalizeConfig(shortlist=10, belief_support=8))
+    assert f.sparse
+    for q in world.queries:
+        r = f.update(q)
+        assert r.belief.sum() == pytest.approx(1.0)
+        assert r.belief[r.estimate] == pytest.approx(r.map_prob)
+        assert 0.0 <= r.entropy <= 1.0

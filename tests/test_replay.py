@@ -53,7 +53,7 @@ def test_main_writes_table_and_summary_and_skips_when_fresh(synthetic) -> None:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_beats_chance(synthetic, method: str) -> None:
-    world, run, ds = synthetic
+    _world, run, ds = synthetic
     out = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method)
     assert out.name == ("walk.parquet" if method == "bpl" else f"walk-{method}.parquet")
     acc = _summary(out)["accuracy"]
@@ -71,10 +71,10 @@ def test_method_configs() -> None:
 
 
 def test_user_errors(synthetic, tmp_path) -> None:
-    world, run, ds = synthetic
+    _world, run, ds = synthetic
     with pytest.raises(UserError, match="unknown method"):
         localize.main(LocalizeConfig(), run, ds.stream("walk"), method="magic")
-    with pytest.raises(UserError, match="frames.parquet"):
+    with pytest.raises(UserError, match=r"frames\.parquet"):
         localize.main(LocalizeConfig(), run, tmp_path / "nostream")
     with pytest.raises(UserError, match="not a map run"):
         localize.main(LocalizeConfig(), RunLayout(tmp_path / "norun"), ds.stream("walk"))
@@ -88,7 +88,12 @@ def test_user_errors(synthetic, tmp_path) -> None:
     frames = read_table(ds.stream("walk") / "frames.parquet", "frames")
     write_table(bad / "frames.parquet", "frames", frames)
     q = np.ones((frames.num_rows, 7), np.float32)
-    write_table(bad / "descriptors.parquet", "descriptors", {"image_id": np.arange(frames.num_rows), "descriptor": q}, vector_dim=7)
+    write_table(
+        bad / "descriptors.parquet",
+        "descriptors",
+        {"image_id": np.arange(frames.num_rows), "descriptor": q},
+        vector_dim=7,
+    )
     with pytest.raises(UserError, match="7 dims"):
         localize.main(LocalizeConfig(), run, bad)
 
@@ -199,7 +204,9 @@ def test_folder_csv_adapter_and_errors(tmp_path) -> None:
         rows.append(f"m{k}.png,{k * 1.0},0,0")
     (tmp_path / "map.csv").write_text("\n".join(rows) + "\n")
     (tmp_path / "q.csv").write_text("file,x_m,y_m\nm1.png,1.2,0.1\nm3.png,3.9,0\n")
-    ds = folder_csv.convert(src, tmp_path / "map.csv", tmp_path / "out", query_csv=tmp_path / "q.csv", edge_radius_m=1.5)
+    ds = folder_csv.convert(
+        src, tmp_path / "map.csv", tmp_path / "out", query_csv=tmp_path / "q.csv", edge_radius_m=1.5
+    )
     fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
     assert fr["node_id"] == [1, 4] and fr["t"] == [0.0, 1.0]
     ge = read_table(ds.gt_edges, "gt_edges").to_pydict()
@@ -210,7 +217,12 @@ def test_folder_csv_adapter_and_errors(tmp_path) -> None:
     (tmp_path / "gone.csv").write_text("file,x_m,y_m\nnothere.png,1,2\n")
     with pytest.raises(UserError, match="not found"):
         folder_csv.convert(src, tmp_path / "gone.csv", tmp_path / "o3", query_csv=tmp_path / "q.csv")
-    assert folder_csv.main([str(src), str(tmp_path / "bad.csv"), str(tmp_path / "o4"), "--query-csv", str(tmp_path / "q.csv")]) == 2
+    assert (
+        folder_csv.main(
+            [str(src), str(tmp_path / "bad.csv"), str(tmp_path / "o4"), "--query-csv", str(tmp_path / "q.csv")]
+        )
+        == 2
+    )
 
 
 @pytest.mark.shared_data

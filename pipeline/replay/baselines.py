@@ -60,12 +60,12 @@ if TYPE_CHECKING:
 
 __all__ = [
     "METHODS",
-    "method_config",
-    "make_localizer",
-    "VPRLocalizer",
     "GraphSeqLocalizer",
-    "WindowAverageLocalizer",
     "PlaceNavFilter",
+    "VPRLocalizer",
+    "WindowAverageLocalizer",
+    "make_localizer",
+    "method_config",
 ]
 
 METHODS = (

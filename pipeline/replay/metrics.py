@@ -25,11 +25,11 @@ from pipeline.errors import UserError
 
 __all__ = [
     "correct_frames",
-    "within_hops",
-    "summarize",
-    "reconverge_frames",
     "kidnap_indices",
     "kidnap_stream",
+    "reconverge_frames",
+    "summarize",
+    "within_hops",
 ]
 
 

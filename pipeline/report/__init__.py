@@ -71,17 +71,20 @@ def _resolve_gt(run: RunLayout, gt: Path | None) -> DatasetLayout | None:
 
 
 def _evaluation(run: RunLayout, gt: DatasetLayout | None, explicit: bool) -> dict[str, Any] | None:
-    """The run's evaluation.json, (re)computed when needed and possible."""
+    """The run's evaluation.json, brought up to date when its dataset is known.
+
+    Without ``explicit`` (dataset from run.json) an evaluation made against another dataset is kept.
+    """
     from pipeline.config import EvaluateConfig, from_dict
     from pipeline.evaluate import main as evaluate_main
 
     existing = read_json(run.evaluation) if run.evaluation.is_file() else None
-    if existing is not None:
-        same = gt is None or Path(existing.get("dataset", "")).resolve() == Path(gt.root).resolve()
-        if same or not explicit:
-            return existing
     if gt is None or not gt.gt_edges.is_file() or not run.edges.is_file():
         return existing
+    other = existing is not None and Path(existing.get("dataset", "")).resolve() != Path(gt.root).resolve()
+    if other and not explicit:
+        return existing  # evaluated on purpose against another dataset: keep it
+    # (re)evaluate with the recorded settings; skipped by evaluate itself when still fresh
     cfg = from_dict(EvaluateConfig, (existing or {}).get("config"), "evaluate")
     return read_json(evaluate_main(cfg, run, gt))
 
@@ -94,6 +97,8 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     info = read_json(run.run_json) if run.run_json.is_file() else {}
     dataset = _resolve_gt(run, gt)
     ev = _evaluation(run, dataset, explicit=gt is not None)
+    if ev is not None and ev.get("dataset"):  # figures and labels follow the dataset actually scored
+        dataset = DatasetLayout(Path(ev["dataset"]))
     world = (
         dataset.root.name
         if dataset is not None

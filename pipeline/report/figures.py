@@ -102,9 +102,9 @@ def floorplan_graph(
         Line2D([], [], color=COLOURS["fp"], label=f"false positive ({int((~is_true).sum())})"),
         Line2D([], [], color=COLOURS["missed"], ls="--", label=f"missed GT node edge ({missed.size})"),
     ]
-    ax.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9)
-    ax.set_aspect("equal")
+    ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.9)
     ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="datalim")  # widen the short side rather than shrink the axes
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title(title or run.root.name, fontsize=10)

@@ -36,7 +36,7 @@ from pipeline.log import progress
 from pipeline.sim import groundtruth
 from pipeline.sim.worlds import World, default_seed, default_units, generate, parse_scene
 
-__all__ = ["main", "build_world", "PAPER_IMAGES", "GENERATOR_VERSION", "room_lookup"]
+__all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_lookup"]
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,9 @@ PAPER_IMAGES = {
 PAPER_RANGE = (216, 540)
 
 
-def build_world(scene: str, seed: int, scale: float, images_per_node: int = 2, robot_radius_m: float = 0.2) -> tuple[World, groundtruth.GroundTruth]:
+def build_world(
+    scene: str, seed: int, scale: float, images_per_node: int = 2, robot_radius_m: float = 0.2
+) -> tuple[World, groundtruth.GroundTruth]:
     """Generate the world and its ground truth; at scale 1 search the size knob so the image count
     lands near the paper's count for the size class (and inside 216..540)."""
     family, k = parse_scene(scene)
@@ -299,7 +301,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
             extra={"dt_s": cfg.stream_dt_s, "difficult_fraction": float(plan.difficult.mean())},
         )
         stream_xy.append(plan.xy)
-        stream_counts[name] = int(len(plan.t))
+        stream_counts[name] = len(plan.t)
     # figures
     if cfg.figures:
         from pipeline.sim import figures
@@ -328,13 +330,13 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
             "counts": {
                 "nodes": n,
                 "junction_nodes": int(gt.junction.sum()),
-                "gt_edges": int(len(gt.edges)),
+                "gt_edges": len(gt.edges),
                 "images": len(rows["file"]),
                 "streams": len(stream_counts),
                 "frames": stream_counts,
                 "rooms": len(world.rooms),
                 "boxes": len(world.boxes),
-                "triangles": int(len(mesh.triangles)),
+                "triangles": len(mesh.triangles),
                 "textures": len(world.textures),
             },
             "aliasing_texture_sets": sorted(world.aliasing_sets()),
@@ -343,5 +345,13 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
         }
     )
     write_json(layout.world_json, wj, config_hash=chash, input_fingerprint=fp)
-    log.info("%s: %d nodes, %d GT edges, %d images, %d streams -> %s", scene, n, len(gt.edges), len(rows["file"]), len(stream_counts), out)
+    log.info(
+        "%s: %d nodes, %d GT edges, %d images, %d streams -> %s",
+        scene,
+        n,
+        len(gt.edges),
+        len(rows["file"]),
+        len(stream_counts),
+        out,
+    )
     return out

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["floorplan", "contact_sheet"]
+__all__ = ["contact_sheet", "floorplan"]
 
 
 def floorplan(
@@ -78,7 +78,7 @@ def contact_sheet(path: str | Path, images: list[np.ndarray], labels: list[str] 
     if not images:
         raise ValueError("no images for the contact sheet")
     h, w = images[0].shape[:2]
-    rows = int(math.ceil(len(images) / cols))
+    rows = math.ceil(len(images) / cols)
     sheet = np.full((rows * (h + 4), cols * (w + 4), 3), 255, np.uint8)
     for i, im in enumerate(images):
         r, c = divmod(i, cols)

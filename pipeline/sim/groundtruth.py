@@ -42,14 +42,14 @@ from pipeline.sim.worlds import World
 __all__ = [
     "GTParams",
     "GroundTruth",
-    "occupancy_3d",
-    "height_slice",
+    "compute",
     "esdf",
     "flux",
-    "medial_axis_mask",
-    "prune_branches",
-    "compute",
+    "height_slice",
     "line_of_sight",
+    "medial_axis_mask",
+    "occupancy_3d",
+    "prune_branches",
 ]
 
 log = logging.getLogger(__name__)
@@ -125,27 +125,27 @@ def occupancy_3d(world: World, params: GTParams) -> tuple[np.ndarray, tuple[floa
     res = params.resolution_m
     x0, y0, x1, y1 = world.bounds
     ox, oy = x0 - params.margin_m, y0 - params.margin_m
-    nx = int(math.ceil((x1 + params.margin_m - ox) / res))
-    ny = int(math.ceil((y1 + params.margin_m - oy) / res))
-    nz = int(math.ceil(world.wall_height_m / res))
+    nx = math.ceil((x1 + params.margin_m - ox) / res)
+    ny = math.ceil((y1 + params.margin_m - oy) / res)
+    nz = math.ceil(world.wall_height_m / res)
     occ = np.zeros((nz, ny, nx), bool)
     eps = 1e-6
     for b in world.boxes:
         if b.kind in ("floor", "ceiling"):
             continue
-        i0 = max(int(math.floor((b.lo[0] - ox) / res + eps)), 0)
-        i1 = min(int(math.ceil((b.hi[0] - ox) / res - eps)), nx)
-        j0 = max(int(math.floor((b.lo[1] - oy) / res + eps)), 0)
-        j1 = min(int(math.ceil((b.hi[1] - oy) / res - eps)), ny)
-        k0 = max(int(math.floor(b.lo[2] / res + eps)), 0)
-        k1 = min(int(math.ceil(b.hi[2] / res - eps)), nz)
+        i0 = max(math.floor((b.lo[0] - ox) / res + eps), 0)
+        i1 = min(math.ceil((b.hi[0] - ox) / res - eps), nx)
+        j0 = max(math.floor((b.lo[1] - oy) / res + eps), 0)
+        j1 = min(math.ceil((b.hi[1] - oy) / res - eps), ny)
+        k0 = max(math.floor(b.lo[2] / res + eps), 0)
+        k1 = min(math.ceil(b.hi[2] / res - eps), nz)
         if i1 > i0 and j1 > j0 and k1 > k0:
             occ[k0:k1, j0:j1, i0:i1] = True
     # outside the building footprint counts as blocked (the robot never leaves the building)
     inside = np.zeros((ny, nx), bool)
     for r in world.rooms:
-        j0, j1 = int(round((r.y0 - oy) / res)), int(round((r.y1 - oy) / res))
-        i0, i1 = int(round((r.x0 - ox) / res)), int(round((r.x1 - ox) / res))
+        j0, j1 = round((r.y0 - oy) / res), round((r.y1 - oy) / res)
+        i0, i1 = round((r.x0 - ox) / res), round((r.x1 - ox) / res)
         inside[j0:j1, i0:i1] = True
     occ[:, ~inside] = True
     return occ, (ox, oy)
@@ -180,7 +180,7 @@ def flux(sdf: np.ndarray, resolution_m: float) -> np.ndarray:
 
 def medial_axis_mask(F: np.ndarray, free: np.ndarray, tau_flux: float) -> np.ndarray:
     """Coarse medial axis: free cells with ``F > tau_flux`` (see the module doc for the sign)."""
-    return (F > tau_flux) & free
+    return (tau_flux < F) & free
 
 
 # ----------------------------------------------------------------------------------------------
@@ -270,9 +270,7 @@ def _pixel_graph(skel: np.ndarray, res: float) -> tuple[np.ndarray, sparse.csr_m
         rows.append(np.nonzero(m)[0])
         cols.append(j[m])
         w.append(np.full(m.sum(), math.hypot(dr, dc) * res))
-    A = sparse.csr_matrix(
-        (np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(len(pix), len(pix))
-    )
+    A = sparse.csr_matrix((np.concatenate(w), (np.concatenate(rows), np.concatenate(cols))), shape=(len(pix), len(pix)))
     return pix, A
 
 
@@ -321,21 +319,21 @@ def compute(world: World, params: GTParams | None = None) -> GroundTruth:
     slab, ns = ndimage.label(skel, structure=np.ones((3, 3)))
     ssize = np.bincount(slab.ravel(), minlength=ns + 1)
     skel = skel & (ssize[slab] >= 3)
-    nodes_px, junction, branch_of = _sample_nodes(skel, free_kept, p)
+    nodes_px, junction, _branch_of = _sample_nodes(skel, free_kept, p)
     pix, A = _pixel_graph(skel, res)
     edges, geod, fallback = _edges(nodes_px, pix, A, blocked, p)
     tangent = _tangents(sdf, nodes_px, p)
-    xy = np.stack(
-        [origin[0] + (nodes_px[:, 1] + 0.5) * res, origin[1] + (nodes_px[:, 0] + 0.5) * res], axis=1
-    ).astype(np.float64)
+    xy = np.stack([origin[0] + (nodes_px[:, 1] + 0.5) * res, origin[1] + (nodes_px[:, 0] + 0.5) * res], axis=1).astype(
+        np.float64
+    )
     stats = {
         "grid_shape": list(G.shape),
         "free_components": int(keep.sum()),
         "medial_mask_fraction_of_free": raw_fraction,
         "skeleton_px": int(skel.sum()),
-        "nodes": int(len(xy)),
+        "nodes": len(xy),
         "junction_nodes": int(junction.sum()),
-        "edges": int(len(edges)),
+        "edges": len(edges),
         "fallback_edges": int(fallback),
     }
     log.info("ground truth: %d nodes (%d junctions), %d edges", len(xy), junction.sum(), len(edges))
@@ -451,7 +449,7 @@ def _sample_nodes(skel: np.ndarray, free: np.ndarray, p: GTParams) -> tuple[np.n
         for e in (end_a, end_b):
             q = pix[ids[e]]
             end_j.append(bool(len(jarr) > 0 and np.min(np.abs(jarr - q).max(axis=1)) <= 3))
-        n_reg = max(1, int(round(length / p.node_spacing_m)))
+        n_reg = max(1, round(length / p.node_spacing_m))
         s_reg = np.linspace(0.0, length, n_reg + 1)
         s_all = list(s_reg)
         zone = p.junction_zone_m
@@ -487,6 +485,9 @@ def _sample_nodes(skel: np.ndarray, free: np.ndarray, p: GTParams) -> tuple[np.n
             for k in np.nonzero(d < p.nms_radius_m - 1e-9)[0]:
                 kr = kept[k]
                 if br >= 0 and kr[3] == br:
+                    if d[k] < 0.8 * p.junction_spacing_m:  # same branch: only true duplicates
+                        bad = True
+                        break
                     continue
                 radius = p.junction_nms_m if (zone_c and kr[4] and kr[3] >= 0 and br >= 0) else p.nms_radius_m
                 if d[k] < radius - 1e-9 and line_of_sight(blocked, np.array([r, c]), np.array([kr[1], kr[2]])):
@@ -556,13 +557,17 @@ def _edges(
                 found[(a, b)] = float(dist[q])
     # fallback: keep each skeleton component connected
     fallback = 0
-    dist_all, _, sources = csgraph.dijkstra(A, directed=False, indices=node_pix, min_only=True, return_predecessors=True)
+    dist_all, _, sources = csgraph.dijkstra(
+        A, directed=False, indices=node_pix, min_only=True, return_predecessors=True
+    )
     owner = np.where(sources >= 0, pix_to_node[np.maximum(sources, 0)], -1)
     coo = A.tocoo()
     n = len(nodes_px)
     gi = [a for a, _ in found]
     gj = [b for _, b in found]
-    ng, lab = csgraph.connected_components(sparse.coo_matrix((np.ones(len(gi)), (gi, gj)), shape=(n, n)), directed=False)
+    ng, lab = csgraph.connected_components(
+        sparse.coo_matrix((np.ones(len(gi)), (gi, gj)), shape=(n, n)), directed=False
+    )
     if ng > 1:
         cand: dict[tuple[int, int], float] = {}
         for u, v in zip(coo.row, coo.col, strict=True):

@@ -38,7 +38,17 @@ import numpy as np
 
 from pipeline.sim.worlds import World
 
-__all__ = ["Camera", "Mesh", "Renderer", "build_mesh", "load_renderer", "CAMERA_HEIGHT_M", "world_from_cam", "MESH_FILE", "TEXTURES_DIR"]
+__all__ = [
+    "CAMERA_HEIGHT_M",
+    "MESH_FILE",
+    "TEXTURES_DIR",
+    "Camera",
+    "Mesh",
+    "Renderer",
+    "build_mesh",
+    "load_renderer",
+    "world_from_cam",
+]
 
 CAMERA_HEIGHT_M = 0.9  # camera height above the floor, m
 _FALLOFF_M = 2.5  # light falloff distance, m

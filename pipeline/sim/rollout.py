@@ -58,7 +58,11 @@ class Agent:
 
     @classmethod
     def from_dataset(
-        cls, layout: DatasetLayout | str | Path, width: int | None = None, height: int | None = None, robot_radius_m: float = 0.2
+        cls,
+        layout: DatasetLayout | str | Path,
+        width: int | None = None,
+        height: int | None = None,
+        robot_radius_m: float = 0.2,
     ) -> Agent:
         """Agent for a dataset written by ``simulate`` (renderer at ``width x height``, default the dataset's)."""
         from pipeline.sim.render import load_renderer
@@ -69,7 +73,9 @@ class Agent:
         occ = np.load(layout.occupancy, allow_pickle=False)
         meta = read_json(layout.occupancy_json)
         nodes = read_table(layout.nodes, "nodes").to_pydict()
-        xy = np.stack([np.asarray(nodes["x_m"]), np.asarray(nodes["y_m"])], axis=1) if nodes["x_m"] else np.zeros((0, 2))
+        xy = (
+            np.stack([np.asarray(nodes["x_m"]), np.asarray(nodes["y_m"])], axis=1) if nodes["x_m"] else np.zeros((0, 2))
+        )
         renderer = load_renderer(layout.root, width, height)
         return cls(renderer, occ, tuple(meta["origin_m"]), float(meta["resolution_m"]), xy, robot_radius_m)
 
@@ -80,8 +86,8 @@ class Agent:
         return self._pose
 
     def _cell(self, x_m: float, y_m: float) -> tuple[int, int] | None:
-        c = int(math.floor((x_m - self.origin_m[0]) / self.resolution_m))
-        r = int(math.floor((y_m - self.origin_m[1]) / self.resolution_m))
+        c = math.floor((x_m - self.origin_m[0]) / self.resolution_m)
+        r = math.floor((y_m - self.origin_m[1]) / self.resolution_m)
         if 0 <= r < self.occupancy.shape[0] and 0 <= c < self.occupancy.shape[1]:
             return r, c
         return None
@@ -105,7 +111,7 @@ class Agent:
         at the pose it had before this call."""
         x, y, yaw = self._pose
         dist = abs(v_mps * dt_s)
-        n = max(1, int(math.ceil(dist / (0.5 * self.resolution_m))))
+        n = max(1, math.ceil(dist / (0.5 * self.resolution_m)))
         h = dt_s / n
         for _ in range(n):
             if abs(omega_radps) > 1e-9:

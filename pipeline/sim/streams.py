@@ -11,13 +11,14 @@ aliasing zone (a room whose texture set is shared with another room).
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["StreamPlan", "plan_stream", "nearest_node"]
+__all__ = ["StreamPlan", "nearest_node", "plan_stream"]
 
 _JUNCTION_NEAR_M = 0.75
 _LOOP_NEAR_M = 1.0
@@ -107,7 +108,7 @@ def plan_stream(
             break
         goal = far[int(rng.integers(len(far)))]
         path = nx.dijkstra_path(G, cur, goal, weight="weight")
-        for a, b in zip(path[:-1], path[1:], strict=False):
+        for a, b in itertools.pairwise(path):
             length += float(np.hypot(*(nodes_xy[b] - nodes_xy[a])))
         route += path[1:]
         cur = goal
@@ -176,7 +177,7 @@ def plan_stream(
 
         dj, _ = cKDTree(jn).query(xy)
         difficult |= dj < _JUNCTION_NEAR_M
-    lag = int(round(_LOOP_AGO_S / dt_s))
+    lag = round(_LOOP_AGO_S / dt_s)
     for i in range(lag, frames):
         past = xy[: i - lag + 1]
         if np.min(np.hypot(past[:, 0] - xy[i, 0], past[:, 1] - xy[i, 1])) < _LOOP_NEAR_M:

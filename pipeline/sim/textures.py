@@ -20,13 +20,13 @@ import numpy as np
 from scipy import ndimage
 
 __all__ = [
-    "TEXTURE_SIZE",
-    "PHOTO_NAMES",
     "MATERIAL_KINDS",
-    "make_material",
-    "photo",
-    "mip_levels",
+    "PHOTO_NAMES",
+    "TEXTURE_SIZE",
     "draw",
+    "make_material",
+    "mip_levels",
+    "photo",
 ]
 
 TEXTURE_SIZE = 256  # side of every texture, px

@@ -22,6 +22,7 @@ small world is still walkable by a 0.2 m robot.
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from dataclasses import dataclass, field
@@ -32,15 +33,15 @@ import numpy as np
 from pipeline.errors import UserError
 
 __all__ = [
-    "Room",
+    "WALL_THICKNESS_M",
     "Box",
-    "World",
+    "Room",
     "TextureSpec",
-    "parse_scene",
+    "World",
     "default_seed",
     "default_units",
     "generate",
-    "WALL_THICKNESS_M",
+    "parse_scene",
 ]
 
 WALL_THICKNESS_M = 0.12  # interior and exterior walls, m
@@ -331,7 +332,9 @@ class _Builder:
                 s = a + 0.5 * (length - w)
                 gaps = [(s, s + w)]
             for g0, g1 in gaps:
-                self.openings.append({"kind": kind, "axis": axis, "coord_m": c, "span_m": [g0, g1], "rooms": [left, right]})
+                self.openings.append(
+                    {"kind": kind, "axis": axis, "coord_m": c, "span_m": [g0, g1], "rooms": [left, right]}
+                )
             solid = _subtract((a, b), gaps)
             tl = self.rooms[left].wall_tex if left >= 0 else 0
             tr = self.rooms[right].wall_tex if right >= 0 else 0
@@ -352,9 +355,13 @@ class _Builder:
             if kind == "door":
                 for g0, g1 in gaps:
                     if axis == "x":
-                        self.box((c - t / 2, g0, DOOR_HEIGHT_M), (c + t / 2, g1, H), (tl, tr, tl, tl, tl, tl), kind="lintel")
+                        self.box(
+                            (c - t / 2, g0, DOOR_HEIGHT_M), (c + t / 2, g1, H), (tl, tr, tl, tl, tl, tl), kind="lintel"
+                        )
                     else:
-                        self.box((g0, c - t / 2, DOOR_HEIGHT_M), (g1, c + t / 2, H), (tl, tl, tl, tr, tl, tl), kind="lintel")
+                        self.box(
+                            (g0, c - t / 2, DOOR_HEIGHT_M), (g1, c + t / 2, H), (tl, tl, tl, tr, tl, tl), kind="lintel"
+                        )
 
     # decoration ---------------------------------------------------------------------------------
     def free_spans(self, r: Room, margin: float = 0.6) -> list[tuple[str, float, float, float]]:
@@ -369,7 +376,14 @@ class _Builder:
         return out
 
     def against_wall(
-        self, span: tuple[str, float, float, float], u0: float, width: float, depth: float, z0: float, z1: float, tex: int
+        self,
+        span: tuple[str, float, float, float],
+        u0: float,
+        width: float,
+        depth: float,
+        z0: float,
+        z1: float,
+        tex: int,
     ) -> Box:
         """A box standing against a wall span: ``u0..u0+width`` along it, ``depth`` into the room."""
         facing, c, _, _ = span
@@ -382,7 +396,9 @@ class _Builder:
             return self.box((u0, c + off, z0), (u0 + width, c + off + depth, z1), tex, uv_m=0.8)
         return self.box((u0, c - off - depth, z0), (u0 + width, c - off, z1), tex, uv_m=0.8)
 
-    def picture(self, span: tuple[str, float, float, float], u0: float, width: float, z0: float, z1: float, tex: int, frame: int) -> None:
+    def picture(
+        self, span: tuple[str, float, float, float], u0: float, width: float, z0: float, z1: float, tex: int, frame: int
+    ) -> None:
         """A picture / poster hung on a wall span, its front face showing ``tex`` once."""
         facing = span[0]
         b = self.against_wall(span, u0, width, 0.03, z0, z1, frame)
@@ -402,7 +418,9 @@ class _Builder:
                 lx, ly = x + sx * (w / 2 - leg), y + sy * (d / 2 - leg)
                 self.box((lx - leg / 2, ly - leg / 2, 0.0), (lx + leg / 2, ly + leg / 2, h - 0.05), tex, uv_m=0.8)
 
-    def decorate_pictures(self, r: Room, count: int, pool: tuple[str, ...] | None = None, fixed: list[int] | None = None) -> list[int]:
+    def decorate_pictures(
+        self, r: Room, count: int, pool: tuple[str, ...] | None = None, fixed: list[int] | None = None
+    ) -> list[int]:
         """Hang ``count`` pictures on the free wall spans of ``r``; returns the photo texture ids used."""
         rng = self.rng
         spans = [s for s in self.free_spans(r, 0.3) if s[3] - s[2] > 1.0]
@@ -500,8 +518,20 @@ def _furnish(b: _Builder, r: Room) -> None:
             for _ in range(int(rng.integers(2, 5))):
                 cw = float(rng.uniform(0.1, 0.25))
                 u = float(rng.uniform(start, start + max(w - cw, 0.01)))
-                clutter = b.tex(TextureSpec(("tiles", "dots", "stripes", "marble")[int(rng.integers(4))], 100 + int(rng.integers(4))))
-                bx = b.against_wall(span, u, cw, float(rng.uniform(0.1, depth - 0.05)), height, height + float(rng.uniform(0.1, 0.4)), clutter)
+                clutter = b.tex(
+                    TextureSpec(
+                        ("tiles", "dots", "stripes", "marble")[int(rng.integers(4))], 100 + int(rng.integers(4))
+                    )
+                )
+                bx = b.against_wall(
+                    span,
+                    u,
+                    cw,
+                    float(rng.uniform(0.1, depth - 0.05)),
+                    height,
+                    height + float(rng.uniform(0.1, 0.4)),
+                    clutter,
+                )
                 bx.uv_m = 0.3
     if kind in ("living", "dining", "kitchen", "office", "lobby") and min(r.w, r.h) > 3.4:
         tw, td = float(rng.uniform(0.8, 1.4)), float(rng.uniform(0.6, 0.9))
@@ -523,7 +553,7 @@ _HOME_CLASSES = {  # size class -> (rooms per band, two corridors)
 def _home(b: _Builder, size_class: int, scale: float, units: int | None) -> None:
     rng = b.rng
     per_band, two = _HOME_CLASSES[size_class % 5]
-    per_band = units if units is not None else max(1, int(round(per_band * scale)))
+    per_band = units if units is not None else max(1, round(per_band * scale))
     if scale < 0.75:
         two = False
     cw = float(rng.uniform(1.3, 1.6))
@@ -571,7 +601,7 @@ def _home(b: _Builder, size_class: int, scale: float, units: int | None) -> None
                     b.link(r, c, "door")
             else:
                 b.link(r, options[int(rng.integers(len(options)))], "door")
-        for a, c in zip(row[:-1], row[1:], strict=False):
+        for a, c in itertools.pairwise(row):
             if rng.random() < 0.3:
                 b.link(a, c, "door")
         if rng.random() < 0.7:
@@ -611,8 +641,8 @@ def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -
     if units is not None:  # the size knob: offices = knob + 1 (always >= 2 identical offices), shops = knob
         n_off, n_shop = units + 1, max(1, units)
     else:
-        n_off = max(2, int(round(n_off * scale)))
-        n_shop = max(1, int(round(n_shop * scale)))
+        n_off = max(2, round(n_off * scale))
+        n_shop = max(1, round(n_shop * scale))
     cw = float(rng.uniform(2.0, 2.5))
     office_w = float(rng.uniform(3.0, 3.6))
     length = max(n_off * office_w, n_shop * 3.8)
@@ -637,7 +667,7 @@ def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -
         b.link(r, corr_a, "door")
         offices.append(r)
         x += w
-    for a, c in zip(offices[:-1], offices[1:], strict=False):
+    for a, c in itertools.pairwise(offices):
         if rng.random() < 0.25:
             b.link(a, c, "door")
     # middle block: a hall with pillars and a lobby or more offices
@@ -694,7 +724,9 @@ def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -
             c = op["coord_m"]
             sign = b.photo()
             frame = b.tex(TextureSpec("concrete", 5))
-            bx = b.box((g0 + 0.2, c - WALL_THICKNESS_M / 2 - 0.04, 2.2), (g1 - 0.2, c - WALL_THICKNESS_M / 2, 2.75), frame)
+            bx = b.box(
+                (g0 + 0.2, c - WALL_THICKNESS_M / 2 - 0.04, 2.2), (g1 - 0.2, c - WALL_THICKNESS_M / 2, 2.75), frame
+            )
             faces = list(bx.tex)
             faces[2] = sign
             bx.tex = tuple(faces)  # type: ignore[assignment]
@@ -712,8 +744,8 @@ def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -
 def default_units(family: str, size_class: int, scale: float = 1.0) -> int:
     """The size knob of a family and size class: rooms per band (homes) or offices per row (commercial)."""
     if family == "home":
-        return max(1, int(round(_HOME_CLASSES[size_class % 5][0] * scale)))
-    return max(1, int(round((_COMMERCIAL_CLASSES[size_class % 5][0] - 1) * scale)))
+        return max(1, round(_HOME_CLASSES[size_class % 5][0] * scale))
+    return max(1, round((_COMMERCIAL_CLASSES[size_class % 5][0] - 1) * scale))
 
 
 def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None = None) -> World:

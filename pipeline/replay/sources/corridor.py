@@ -27,7 +27,7 @@ from pipeline.artifacts import DatasetLayout
 from pipeline.errors import UserError
 from pipeline.replay.sources.folder_csv import write_dataset
 
-__all__ = ["read_ground_truth", "convert", "main"]
+__all__ = ["convert", "main", "read_ground_truth"]
 
 _EXT = (".jpg", ".jpeg", ".png")
 

@@ -29,7 +29,7 @@ import numpy as np
 from pipeline.artifacts import DatasetLayout, write_json, write_table
 from pipeline.errors import UserError
 
-__all__ = ["read_positions_csv", "write_dataset", "nearest", "radius_edges", "convert", "main"]
+__all__ = ["convert", "main", "nearest", "radius_edges", "read_positions_csv", "write_dataset"]
 
 
 def read_positions_csv(path: Path, root: Path) -> dict[str, list]:
@@ -158,7 +158,11 @@ def write_dataset(
     write_table(
         ds.gt_edges,
         "gt_edges",
-        {"node_a": e[:, 0].astype(np.int32), "node_b": e[:, 1].astype(np.int32), "geodesic_m": np.nan_to_num(geo, nan=1.0)},
+        {
+            "node_a": e[:, 0].astype(np.int32),
+            "node_b": e[:, 1].astype(np.int32),
+            "geodesic_m": np.nan_to_num(geo, nan=1.0),
+        },
         extra={"source": source},
     )
     qx = None if query_xy is None else np.asarray(query_xy, dtype=np.float64).reshape(f, 2)
@@ -222,7 +226,9 @@ def convert(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m pipeline.replay.sources.folder_csv", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m pipeline.replay.sources.folder_csv", description=__doc__.splitlines()[0]
+    )
     p.add_argument("map_dir", type=Path)
     p.add_argument("map_csv", type=Path)
     p.add_argument("out", type=Path, help="dataset directory to write")
@@ -233,7 +239,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--copy", action="store_true", help="copy images instead of hard-linking")
     args = p.parse_args(argv)
     try:
-        ds = convert(args.map_dir, args.map_csv, args.out, args.query_dir, args.query_csv, args.edge_radius_m, args.stream, not args.copy)
+        ds = convert(
+            args.map_dir,
+            args.map_csv,
+            args.out,
+            args.query_dir,
+            args.query_csv,
+            args.edge_radius_m,
+            args.stream,
+            not args.copy,
+        )
     except UserError as exc:
         print(f"error: {exc.one_line()}")
         return 2

@@ -30,7 +30,7 @@ from pipeline.artifacts import DatasetLayout
 from pipeline.errors import UserError
 from pipeline.replay.sources.folder_csv import nearest, write_dataset
 
-__all__ = ["read_poses", "floor_pose", "convert", "main"]
+__all__ = ["convert", "floor_pose", "main", "read_poses"]
 
 log = logging.getLogger(__name__)
 FRAME_RATE_HZ = 10.0  # KITTI odometry

@@ -27,15 +27,15 @@ from pipeline.artifacts import DatasetLayout, RunLayout, write_json, write_table
 from pipeline.errors import UserError
 
 __all__ = [
-    "streams",
-    "kidnapped",
     "SyntheticWorld",
-    "synthetic_graph",
-    "synthetic_descriptors",
-    "synthetic_walk",
-    "make_world",
-    "write_synthetic",
+    "kidnapped",
     "main",
+    "make_world",
+    "streams",
+    "synthetic_descriptors",
+    "synthetic_graph",
+    "synthetic_walk",
+    "write_synthetic",
 ]
 
 
@@ -79,7 +79,9 @@ class SyntheticWorld:
         return [by_node[int(n)] for n in self.walk]
 
 
-def synthetic_graph(kind: str, size: int, rng: np.random.Generator, shortcuts: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def synthetic_graph(
+    kind: str, size: int, rng: np.random.Generator, shortcuts: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """GT node graph: ``loop`` of ``size`` nodes or ``grid`` of size x size; plus random shortcuts.
 
     Returns (edges [E x 2] int64 with a < b, positions [Nn x 2] float64 in m, 1 m spacing).
@@ -123,7 +125,7 @@ def synthetic_descriptors(
     """
     app = rng.normal(size=(n_nodes, dim))
     app /= np.linalg.norm(app, axis=1, keepdims=True)
-    n_alias = int(round(alias_share * n_nodes))
+    n_alias = round(alias_share * n_nodes)
     if n_alias:
         src = rng.choice(n_nodes, n_alias, replace=False)
         dst = rng.choice(n_nodes, n_alias, replace=False)
@@ -217,12 +219,22 @@ def write_synthetic(world: SyntheticWorld, root: Path, stream: str = "walk") -> 
             "duplicate_of": [None] * n,
         },
     )
-    write_table(run.descriptors, "descriptors", {"image_id": np.arange(n, dtype=np.int32), "descriptor": world.descriptors}, vector_dim=world.descriptors.shape[1])
+    write_table(
+        run.descriptors,
+        "descriptors",
+        {"image_id": np.arange(n, dtype=np.int32), "descriptor": world.descriptors},
+        vector_dim=world.descriptors.shape[1],
+    )
     e = world.map_edges
     write_table(
         run.edges,
         "edges",
-        {"i": e[:, 0].astype(np.int32), "j": e[:, 1].astype(np.int32), "weight": np.full(len(e), 50.0), "kind": ["msf"] * len(e)},
+        {
+            "i": e[:, 0].astype(np.int32),
+            "j": e[:, 1].astype(np.int32),
+            "weight": np.full(len(e), 50.0),
+            "kind": ["msf"] * len(e),
+        },
     )
     write_json(run.run_json, {"images_root": str(ds.images_dir), "dataset_root": str(ds.root)})
     xy = world.node_xy
@@ -242,7 +254,12 @@ def write_synthetic(world: SyntheticWorld, root: Path, stream: str = "walk") -> 
     write_table(
         ds.nodes,
         "nodes",
-        {"node_id": np.arange(len(xy), dtype=np.int32), "x_m": xy[:, 0], "y_m": xy[:, 1], "junction": np.zeros(len(xy), bool)},
+        {
+            "node_id": np.arange(len(xy), dtype=np.int32),
+            "x_m": xy[:, 0],
+            "y_m": xy[:, 1],
+            "junction": np.zeros(len(xy), bool),
+        },
     )
     ne = world.node_edges
     write_table(
@@ -270,7 +287,12 @@ def write_synthetic(world: SyntheticWorld, root: Path, stream: str = "walk") -> 
             "difficult": np.zeros(f, bool),
         },
     )
-    write_table(sdir / "descriptors.parquet", "descriptors", {"image_id": np.arange(f, dtype=np.int32), "descriptor": world.queries}, vector_dim=world.queries.shape[1])
+    write_table(
+        sdir / "descriptors.parquet",
+        "descriptors",
+        {"image_id": np.arange(f, dtype=np.int32), "descriptor": world.queries},
+        vector_dim=world.queries.shape[1],
+    )
     return run, ds
 
 
