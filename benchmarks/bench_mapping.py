@@ -146,14 +146,14 @@ def build_measured(
     """
     import psutil
 
-    cmd = [sys.executable, "-m", "pipeline", "--log-file", str(log_path), "build", str(source)]
+    cmd = [sys.executable, "-m", "pipeline", "build", str(source)]
     cmd += ["--out", str(run_dir), "--preset", preset, "--feature-cache", str(feature_cache)]
     for s in sets or []:
         cmd += ["--set", s]
     env = dict(os.environ, PIPELINE_NO_PROGRESS="1")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     peak = 0
-    with open(log_path.with_suffix(".out"), "w") as out:
+    with open(log_path, "w") as out:
         t0 = time.perf_counter()
         child = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
         stop = threading.Event()
@@ -181,7 +181,7 @@ def build_measured(
         "process_wall_s": round(wall, 3),
         "peak_tree_rss_mib": round(peak / 2**20, 1),
         "max_process_rss_mib": round(usage.ru_maxrss / 1024, 1),  # ru_maxrss is in KiB on Linux
-        "log": _rel(log_path.with_suffix(".out")),
+        "log": _rel(log_path),
     }
 
 
@@ -470,7 +470,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         "engineers, so absolute times are noisy; both methods ran back to back under similar load.",
         f"- started {report['started_at']}, benchmark wall time {report['wall_time_s']:.0f} s",
         f"- settings: world `{s['world_scene']}` at scale {s['scale']:g}, {s['width']}x{s['height']} px, no streams; "
-        f"verify workers {s['verify_workers']}; extra overrides: {', '.join(s['sets']) or 'none'}",
+        f"features on the world at {'the rendered size' if s['world_long_side'] < 0 else s['world_long_side']}; "
+        f"{s['extractor']} {s['max_keypoints']} keypoints, matcher {s['matcher']}; verify workers {s['verify_workers']}",
         "",
         "## Targets",
         "",
@@ -485,6 +486,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         if d.get("ground_truth"):
             lines[-1] += f"; ground truth `{d['ground_truth']}`"
         lines[-1] += f". {ra['images_ok']} images ok of {ra['images_total']}."
+        lines[-1] += f" Overrides for both methods: {', '.join(f'`{x}`' for x in d.get('sets', [])) or 'none'}."
         lines += ["", "Wall time per stage (s, from RUN/run.json):", ""]
         lines += ["| stage | RAVEL | baseline | ratio |", "|---|---:|---:|---:|"]
         for st in STAGE_ORDER:
@@ -592,6 +594,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="reports/bench", help="report folder (mapping.json, mapping.md)")
     p.add_argument("--work", default="data/bench/mapping", help="where worlds and run directories go")
+    p.add_argument(
+        "--world-long-side",
+        type=int,
+        default=-1,
+        help="feature resolution (long side, px) on the world; -1 = the rendered size (no resampling), "
+        "0 = the preset's resize_long_side",
+    )
     p.add_argument("--workers", type=int, default=None, help="override build.verify.workers for both methods")
     p.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE", help="extra build override for both methods"
@@ -625,7 +634,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     datasets: dict[str, dict[str, Any]] = {}
     if args.world_scene.lower() != "none":
         world, gen_s = _prepare_world(args.world_scene, args.scale, args.width, args.height, work)
-        d = bench_dataset(args.world_scene, world, work, args.preset, world, sets, args.reuse)
+        world_sets = list(sets)
+        long_side = max(args.width, args.height) if args.world_long_side < 0 else args.world_long_side
+        if long_side > 0:
+            world_sets.append(f"build.features.resize_long_side={long_side}")
+        d = bench_dataset(args.world_scene, world, work, args.preset, world, world_sets, args.reuse)
+        d["sets"] = world_sets
         d["generation_time_s"] = gen_s
         datasets[args.world_scene] = d
     if args.sacre_coeur.lower() != "none":
@@ -633,6 +647,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if not sc.is_dir():
             raise UserError(sc, "sacre_coeur folder not found (pass --sacre-coeur none to skip it)")
         datasets["sacre_coeur"] = bench_dataset("sacre_coeur", sc, work, args.preset, None, sets, args.reuse)
+        datasets["sacre_coeur"]["sets"] = list(sets)
 
     workers = ravel_cfg.verify.workers
     for s in sets:
@@ -658,6 +673,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "matcher": ravel_cfg.verify.matcher.value,
             "extractor": ravel_cfg.features.extractor.value,
             "max_keypoints": ravel_cfg.features.max_keypoints,
+            "world_long_side": args.world_long_side,
             "sets": sets,
         },
         "targets": {"pairs_per_image": TARGET_PAIRS_PER_IMAGE, "time_ratio": TARGET_TIME_RATIO},

@@ -143,7 +143,61 @@ def main() -> int:
     fps = {"320x240": render_fps(320, 240), "640x360": render_fps(640, 360)}
     print("render fps", fps, flush=True)
     cfg = SimConfig(width=args.width, height=args.height, streams=args.streams, stream_frames=args.stream_frames)
-    rows = []
+
+    def write_report() -> None:
+        """Write worlds.json and README.md with the worlds done so far (a killed run keeps them)."""
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+        report = {
+            "command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "git_commit": commit,
+            "machine": {"nproc": os.cpu_count(), "ram_gb": round(mem_gb, 1), "platform": platform.platform()},
+            "settings": {
+                "width": args.width,
+                "height": args.height,
+                "streams": args.streams,
+                "stream_frames": args.stream_frames,
+                "pairs": args.pairs,
+            },
+            "render_fps": fps,
+            "worlds": rows,
+            "wall_s": round(time.perf_counter() - t_all, 1),
+        }
+        (out / "worlds.json").write_text(json.dumps(report, indent=2) + "\n")
+        lines = [
+            "# Simulated worlds: benchmark report",
+            "",
+            f"Command: `{report['command']}`  ",
+            f"Commit: `{commit}`  ",
+            f"Machine: {report['machine']['nproc']} CPUs, {report['machine']['ram_gb']} GiB RAM (shared with other jobs)  ",
+            f"Wall time: {report['wall_s']} s",
+            "",
+            f"Render speed (home-1, textured + lit), wall clock on the shared machine: {fps['320x240']['wall_fps']} frames/s "
+            f"at 320x240, {fps['640x360']['wall_fps']} frames/s at 640x360; per CPU-second of this process: "
+            f"{fps['320x240']['cpu_fps']} and {fps['640x360']['cpu_fps']} (open3d uses both cores).",
+            "",
+            f"Worlds written at {args.width}x{args.height} px, {args.streams} stream(s) x {args.stream_frames} frames each.",
+            "",
+            "| world | seed | images (paper) | nodes | junctions | GT edges | rooms | frames | generate s | inliers adjacent (median) | non-adjacent (median / max) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            m = r.get("matching", {})
+            lines.append(
+                f"| {r['scene']} | {r['seed']} | {r['images']} ({r['paper_images']}) | {r['nodes']} | {r['junction_nodes']} | "
+                f"{r['gt_edges']} | {r['rooms']} | {r['frames']} | {r['generate_s']} | {m.get('adjacent_median', '-')} | "
+                f"{m.get('non_adjacent_median', '-')} / {m.get('non_adjacent_max', '-')} |"
+            )
+        lines += [
+            "",
+            f"Matching: {args.pairs} GT-adjacent pairs (same heading index on two GT-adjacent nodes) and as many random "
+            "non-adjacent pairs per world; ALIKED aliked-n16 (512 keypoints) + LightGlue, inliers of "
+            "cv2.findFundamentalMat(USAC_MAGSAC, 1.5 px, 0.999).",
+            "",
+        ]
+        (out / "README.md").write_text("\n".join(lines))
+
+    rows: list[dict] = []
     for scene in args.worlds.split(","):
         ds = Path(args.data) / scene
         t0 = time.perf_counter()
@@ -168,56 +222,7 @@ def main() -> int:
             row["matching"] = match_pairs(ds, args.pairs, np.random.default_rng(0))
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "matching"}), flush=True)
-    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    report = {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "git_commit": commit,
-        "machine": {"nproc": os.cpu_count(), "ram_gb": round(mem_gb, 1), "platform": platform.platform()},
-        "settings": {
-            "width": args.width,
-            "height": args.height,
-            "streams": args.streams,
-            "stream_frames": args.stream_frames,
-            "pairs": args.pairs,
-        },
-        "render_fps": fps,
-        "worlds": rows,
-        "wall_s": round(time.perf_counter() - t_all, 1),
-    }
-    (out / "worlds.json").write_text(json.dumps(report, indent=2) + "\n")
-    lines = [
-        "# Simulated worlds: benchmark report",
-        "",
-        f"Command: `{report['command']}`  ",
-        f"Commit: `{commit}`  ",
-        f"Machine: {report['machine']['nproc']} CPUs, {report['machine']['ram_gb']} GiB RAM (shared with other jobs)  ",
-        f"Wall time: {report['wall_s']} s",
-        "",
-        f"Render speed (home-1, textured + lit), wall clock on the shared machine: {fps['320x240']['wall_fps']} frames/s "
-        f"at 320x240, {fps['640x360']['wall_fps']} frames/s at 640x360; per CPU-second of this process: "
-        f"{fps['320x240']['cpu_fps']} and {fps['640x360']['cpu_fps']} (open3d uses both cores).",
-        "",
-        f"Worlds written at {args.width}x{args.height} px, {args.streams} stream(s) x {args.stream_frames} frames each.",
-        "",
-        "| world | seed | images (paper) | nodes | junctions | GT edges | rooms | frames | generate s | inliers adjacent (median) | non-adjacent (median / max) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        m = r.get("matching", {})
-        lines.append(
-            f"| {r['scene']} | {r['seed']} | {r['images']} ({r['paper_images']}) | {r['nodes']} | {r['junction_nodes']} | "
-            f"{r['gt_edges']} | {r['rooms']} | {r['frames']} | {r['generate_s']} | {m.get('adjacent_median', '-')} | "
-            f"{m.get('non_adjacent_median', '-')} / {m.get('non_adjacent_max', '-')} |"
-        )
-    lines += [
-        "",
-        f"Matching: {args.pairs} GT-adjacent pairs (same heading index on two GT-adjacent nodes) and as many random "
-        "non-adjacent pairs per world; ALIKED aliked-n16 (512 keypoints) + LightGlue, inliers of "
-        "cv2.findFundamentalMat(USAC_MAGSAC, 1.5 px, 0.999).",
-        "",
-    ]
-    (out / "README.md").write_text("\n".join(lines))
+        write_report()
     print("wrote", out / "README.md")
     return 0
 

@@ -111,7 +111,7 @@ def derive_thresholds(inliers: np.ndarray, distances: np.ndarray, cc: Calibratio
     if not cc.enabled:
         reason = "calibration disabled (calibration.enabled = false)"
     elif n < 2 * max(1, cc.min_cluster_size):
-        reason = f"too few samples ({n} < 2 x min_cluster_size {cc.min_cluster_size})"
+        reason = f"too few samples ({n} < {2 * max(1, cc.min_cluster_size)} = 2 x min_cluster_size)"
     elif len(np.unique(c)) < 2:
         reason = f"all {n} samples have the same inlier count ({c[0]:g})"
     else:
@@ -188,7 +188,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     anchors: list[int] = []
     unused = not cfg.verify.enabled and cfg.retrieval.mode == RetrievalMode.TOPK
-    if cc.enabled and not unused:
+    if cc.enabled and not unused and len(ids) >= 2:
         from pipeline.verify import verify_pairs
 
         q0, qf = choose_anchors(ids, x, cc)

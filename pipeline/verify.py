@@ -356,30 +356,43 @@ def verify_pairs(
     )
 
     t0 = time.perf_counter()
+    store_dir = Path(run.features_dir)
+    busy = 0.0  # seconds spent inside the chunk tasks, summed over workers
+    fresh: list[pd.DataFrame] = []
     if tasks:
-        from pipeline.matching import feature_store
-
-        store_dir = Path(run.features_dir)
-        feature_store(cfg, store_dir)  # resolve the feature hash once here (fails early when broken)
-        done = 0
-        for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify{(' ' + tag) if tag else ''}"):
-            done += len(res["i"])
+        for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify {tag.rstrip('-')}".rstrip()):
+            busy += float(res["seconds"][0])
+            fresh.append(pd.DataFrame({k: res[k] for k in ("i", "j", "num_matches", "inliers", "model")}))
     wall = time.perf_counter() - t0
     rate = todo / wall if todo and wall > 0 else 0.0
     if todo:
-        log.info("verification: matched %d pairs in %.1f s (%.1f pairs/s)", todo, wall, rate)
+        log.info(
+            "verification: matched %d pairs in %.1f s wall (%.2f pairs/s; %.3f s per pair inside a worker)",
+            todo,
+            wall,
+            rate,
+            busy / todo,
+        )
 
-    cache = _load_cache(folder)
-    merged = df.merge(cache[["lo", "hi", "num_matches", "inliers", "model"]], on=["lo", "hi"], how="left")
-    if merged["model"].isna().any():  # pragma: no cover - every pair was just written
+    res_cols = ["num_matches", "inliers", "model"]
+    df["_order"] = np.arange(len(df))
+    old = df[known].merge(cache[["lo", "hi", *res_cols]], on=["lo", "hi"], how="left")
+    parts = [old]
+    if fresh:
+        new = pd.concat(fresh, ignore_index=True).drop_duplicates(["i", "j"])
+        parts.append(df[~known].merge(new, on=["i", "j"], how="left"))
+    merged = pd.concat(parts, ignore_index=True).sort_values("_order", kind="stable")
+    if len(merged) != len(df) or merged["model"].isna().any():  # pragma: no cover - every pair was just matched
         raise RuntimeError("verification results are missing for some pairs")
-    out = merged[["i", "j", "distance", "num_matches", "inliers", "model"]].copy()
+    out = merged[["i", "j", "distance", *res_cols]].reset_index(drop=True)
+    out[["num_matches", "inliers"]] = out[["num_matches", "inliers"]].astype(np.int32)
     stats = {
         "pairs": len(df),
         "reused_pairs": reused,
         "computed_pairs": todo,
         "seconds": round(wall, 3),
         "pairs_per_s": round(rate, 2),
+        "worker_seconds_per_pair": round(busy / todo, 4) if todo else None,
     }
     return out, stats
 

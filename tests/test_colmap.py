@@ -179,7 +179,9 @@ def test_sacre_coeur_real_photos(tmp_path: Path) -> None:
     from pipeline import colmap_export, graph, verify
     from pipeline.matching import feature_store
 
-    cfg = build_config("sift", {"verify": {"workers": 1, "mnn_max_ratio": 0.95}, "graph": {"fixed_tau": 20, "msf": False}})
+    cfg = build_config(
+        "sift", {"verify": {"workers": 1, "mnn_max_ratio": 0.95}, "graph": {"fixed_tau": 20, "msf": False}}
+    )
     run = RunLayout(tmp_path / "run")
     run.root.mkdir()
     run.run_json.write_text(json.dumps({"images_root": str(src), "dataset_root": None}))

@@ -263,8 +263,17 @@ def test_incremental_rebuild_reuses_pairs_by_content(tmp_path: Path, images, cap
     pd.testing.assert_frame_equal(after, table(fresh.verified, "verified"))
 
 
-def test_dask_two_workers_equal_in_process(tmp_path: Path, images) -> None:
+def test_dask_two_workers_equal_in_process(tmp_path: Path, images, monkeypatch: pytest.MonkeyPatch) -> None:
     from pipeline import retrieval, verify
+
+    used: list[object] = []
+    real = verify._executor
+
+    def spy(cfg, n_tasks):
+        used.append(client := real(cfg, n_tasks))
+        return client
+
+    monkeypatch.setattr(verify, "_executor", spy)
 
     topk = build_config("sift", {"retrieval": {"mode": "topk", "k": 3}})
     one = mnn_cfg(chunk_size=3)
@@ -275,6 +284,7 @@ def test_dask_two_workers_equal_in_process(tmp_path: Path, images) -> None:
     run2 = write_run(tmp_path / "two", two, images)
     shutil.copy(run.candidates, run2.candidates)
     verify.main(two, run2)
+    assert used[0] is None and type(used[-1]).__name__ == "Client"  # the second run went through a LocalCluster
     pd.testing.assert_frame_equal(table(run.verified, "verified"), table(run2.verified, "verified"))
 
 

@@ -372,6 +372,26 @@ properties:
         type: integer
         default: -1
         description: world seed (-1 = the scene's default seed)
+      views:
+        type: string
+        default: tangent
+        description: 'which headings get images: tangent (k=0 and k=K/2) | random (seeded choice)'
+      stream_dt_s:
+        type: number
+        default: 0.2
+        description: time between stream frames, s
+      robot_radius_m:
+        type: number
+        default: 0.2
+        description: obstacle inflation of the ground-truth skeleton, m
+      jpeg_quality:
+        type: integer
+        default: 92
+        description: JPEG quality of the written images (0-100)
+      figures:
+        type: boolean
+        default: true
+        description: write floorplan.png and contact_sheet.png into the dataset
     description: Simulated worlds (pipeline.config.SimConfig).
   localize:
     type: object
@@ -409,10 +429,30 @@ properties:
         type: integer
         default: 0
         description: FAISS top-M likelihood shortlist (0 = exact over all vertices)
+      shortlist_fill:
+        type: string
+        default: sample
+        description: 'log-lik. outside the shortlist: sample (median sampled distance) | floor'
       floor_log_likelihood:
         type: number
         default: -50.0
-        description: log-likelihood for vertices outside the shortlist
+        description: 'fill = floor: shortlist''s worst log-likelihood plus this'
+      shortlist_index:
+        type: string
+        default: auto
+        description: 'faiss shortlist index: flat | ivf (PCA-64) | hnsw | auto (ivf from 5000 vertices)'
+      lambda_sample:
+        type: integer
+        default: 1024
+        description: 'shortlist mode: seeded vertex sample for the adaptive-lambda quantiles, count'
+      belief_support:
+        type: integer
+        default: 0
+        description: 'shortlist mode: S explicit belief entries + a uniform rest (0 = dense belief), count'
+      seed:
+        type: integer
+        default: 0
+        description: seed of the query perturbations and of the lambda sample
     description: BPL localization (pipeline.config.LocalizeConfig).
   navigate:
     type: object
@@ -434,6 +474,22 @@ properties:
         type: number
         default: 0.5
         description: success when the belief on the goal node exceeds this
+      success_radius_m:
+        type: number
+        default: 1.0
+        description: '... and the robot is within this geodesic distance of the goal image, m'
+      dt_s:
+        type: number
+        default: 0.5
+        description: 'control period: one observation + belief update per step, s'
+      max_speed_mps:
+        type: number
+        default: 0.5
+        description: oracle controller top speed, m/s
+      min_start_goal_m:
+        type: number
+        default: 2.0
+        description: sampled episodes start at least this geodesic distance from the goal, m
       max_steps:
         type: integer
         default: 400
