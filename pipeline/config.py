@@ -204,7 +204,7 @@ class SimConfig:
 @dataclass(frozen=True, kw_only=True)
 class LocalizeConfig:
     hops: int = 3  # K of the multi-hop transition sum_{m=0..K} A^m
-    lambda_mode: str = "adaptive"  # adaptive (appendix, ln(delta)/IQR95) | fixed
+    lambda_mode: str = "fixed"  # fixed (impl. details: lambda_fixed) | adaptive (appendix, ln(delta)/IQR95)
     lambda_fixed: float = 10.0  # lambda when fixed (impl. details: 10; main text: 5)
     delta: float = 5.0  # delta of the adaptive lambda
     distance: str = "l2sq"  # l2sq (main text) | l2 (appendix wording)

@@ -174,7 +174,7 @@ def _track(world, cfg: LocalizeConfig) -> np.ndarray:
 def test_filter_tracks_a_walk_and_recovers_after_a_kidnap() -> None:
     world = make_world("loop", size=40, steps=140, query_noise=2.2, seed=3, kidnap_at=70, alias_share=0.3)
     vpr = world.vertex_node[np.argmin(((world.queries[:, None] - world.descriptors[None]) ** 2).sum(-1), 1)]
-    for cfg in (LocalizeConfig(), LocalizeConfig(lambda_mode="fixed")):
+    for cfg in (LocalizeConfig(lambda_mode="adaptive"), LocalizeConfig(lambda_mode="fixed")):
         est = _track(world, cfg)
         acc = (est == world.walk).mean()
         assert acc > 0.8, acc

@@ -65,6 +65,7 @@ def test_method_configs() -> None:
     assert method_config("bpl-k2", cfg).hops == 2
     assert method_config("bpl-fixed", cfg).fusion == "fixed"
     assert method_config("bpl-lambda-fixed", cfg).lambda_mode == "fixed"
+    assert method_config("bpl-lambda-adaptive", cfg).lambda_mode == "adaptive"
     main = method_config("bpl-main", cfg)
     assert (main.fusion, main.lambda_mode, main.lambda_fixed) == ("entropy", "fixed", 5.0)
     assert method_config("seq-w3", cfg) == cfg

@@ -9,7 +9,8 @@ name                what
 ``bpl-k0..bpl-k9``  BPL with K = 0..9 hops (ablation of the propagation depth)
 ``bpl-fixed``       BPL without adaptive fusion: ``w_p = fixed_w_p`` (ablation)
 ``bpl-entropy``     BPL with the main text's fusion ``w_p = 1 - H_n(b_{t-1})``
-``bpl-lambda-fixed`` BPL with the fixed lambda (``lambda_fixed``) instead of the adaptive one
+``bpl-lambda-fixed`` BPL with the fixed lambda (``lambda_fixed``, the default)
+``bpl-lambda-adaptive`` BPL with the appendix's adaptive lambda ``ln(delta) / (q97.5 - q2.5)``
 ``bpl-main``        the main text's variant: entropy fusion, fixed lambda = 5, squared L2
 ``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
@@ -78,6 +79,7 @@ METHODS = (
     "bpl-fixed",
     "bpl-entropy",
     "bpl-lambda-fixed",
+    "bpl-lambda-adaptive",
     "bpl-main",
     "vpr",
     "seq",
@@ -101,6 +103,8 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, fusion="entropy")
     if method == "bpl-lambda-fixed":
         return rep(cfg, lambda_mode="fixed")
+    if method == "bpl-lambda-adaptive":
+        return rep(cfg, lambda_mode="adaptive")
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
     raise UserError("--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN)")
