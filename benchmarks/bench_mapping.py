@@ -1,6 +1,6 @@
 """Mapping benchmark (issue 4): RAVEL against an hloc-style baseline on the same features.
 
-    .venv/bin/python -m benchmarks.bench_mapping [--world-scene home-0 --scale 0.6 --width 320 --height 240]
+    .venv/bin/python -m benchmarks.bench_mapping [--world-scene home-0 --scale 0.5 --width 320 --height 240]
         [--preset fast] [--sacre-coeur PATH | --sacre-coeur none] [--out reports/bench] [--work data/bench/mapping]
 
 For every dataset (a simulated benchmark world, and the real ``sacre_coeur`` photos when present) the
@@ -8,11 +8,13 @@ benchmark builds two maps in fresh run directories that share ONE feature cache:
 
 * ``ravel``: the given preset (calibrated radius retrieval, verification, MSF + strong loops);
 * ``baseline``: ``<preset>+hloc`` (top-20 retrieval, every candidate pair verified with the same
-  matcher and RANSAC, no spanning forest).
+  matcher and RANSAC, no spanning forest; like every preset it keeps the calibration stage, whose tau
+  thresholds its edges).
 
-RAVEL runs first and extracts the local features; the baseline finds them in the cache. The feature
-stage is therefore reported once, on its own, and counted ONCE IN EACH total (as if each method had
-extracted them itself), so the totals compare what a user running either method alone would wait.
+The local features are extracted once, by a separate ``build --until features`` into the cache, before
+either method runs; both then find them in the cache. The extraction is reported on its own and counted
+ONCE IN EACH total (as if each method had extracted them itself), so the totals compare what a user
+running either method alone would wait, while neither method's memory includes the extractor.
 
 Each build runs in a child process (``python -m pipeline build``) so its peak memory can be measured:
 the peak of the summed RSS of the process tree (psutil, sampled every 0.2 s) and the largest single
@@ -136,9 +138,15 @@ def _tree_rss(proc: Any) -> int:
 
 
 def build_measured(
-    source: Path, run_dir: Path, preset: str, feature_cache: Path, log_path: Path, sets: list[str] | None = None
+    source: Path,
+    run_dir: Path,
+    preset: str,
+    feature_cache: Path,
+    log_path: Path,
+    sets: list[str] | None = None,
+    until: str | None = None,
 ) -> dict[str, Any]:
-    """Run ``python -m pipeline build`` in a child process; wall time, exit code and peak memory.
+    """Run ``python -m pipeline build`` (up to stage ``until``) in a child process; time, exit code, peak memory.
 
     Returns ``{"returncode", "process_wall_s", "peak_tree_rss_mib", "max_process_rss_mib", "log"}``.
     ``peak_tree_rss_mib``: peak over time of the summed RSS of the build and its Dask workers (sampled);
@@ -148,6 +156,8 @@ def build_measured(
 
     cmd = [sys.executable, "-m", "pipeline", "build", str(source)]
     cmd += ["--out", str(run_dir), "--preset", preset, "--feature-cache", str(feature_cache)]
+    if until:
+        cmd += ["--until", until]
     for s in sets or []:
         cmd += ["--set", s]
     env = dict(os.environ, PIPELINE_NO_PROGRESS="1")
@@ -286,21 +296,25 @@ def _totals(run: dict[str, Any], feature_s: float) -> dict[str, float]:
     }
 
 
-def compare(ravel: dict[str, Any], base: dict[str, Any]) -> dict[str, Any]:
+def compare(ravel: dict[str, Any], base: dict[str, Any], feature_s: float) -> dict[str, Any]:
     """Ratios RAVEL / baseline and the verdict on each target of the issue.
 
     ``ravel`` / ``base``: :func:`collect_run` dicts augmented with ``process`` (from
-    :func:`build_measured`) and optionally ``evaluation``. The shared feature extraction time is
-    RAVEL's feature stage (it ran first and filled the cache); it is added to both totals.
+    :func:`build_measured`) and optionally ``evaluation``. ``feature_s``: the one shared feature
+    extraction (s), added to both totals.
     """
-    feature_s = float(ravel["stages_s"].get("features", 0.0))
+    feature_s = float(feature_s)
     tr, tb = _totals(ravel, feature_s), _totals(base, feature_s)
+    # The hloc preset keeps the calibration stage (its tau thresholds the edges); an hloc pipeline with
+    # a fixed inlier threshold would skip it, so the ratio against that cheaper baseline is reported too.
+    tb["total_without_calibration_s"] = round(tb["total_s"] - base["stages_s"].get("calibrate", 0.0), 3)
     ravel["totals"], base["totals"] = tr, tb
     ratios = {
         "core_time": _ratio(tr["core_s"], tb["core_s"]),
         "total_time_excl_features": _ratio(tr["total_excl_features_s"], tb["total_excl_features_s"]),
         "total_time": _ratio(tr["total_s"], tb["total_s"]),
         "verify_time": _ratio(ravel["stages_s"].get("verify"), base["stages_s"].get("verify")),
+        "total_time_vs_uncalibrated_baseline": _ratio(tr["total_s"], tb["total_without_calibration_s"]),
         "process_wall": _ratio(ravel["process"]["process_wall_s"], base["process"]["process_wall_s"]),
         "verified_pairs_per_image": _ratio(ravel.get("verified_pairs_per_image"), base.get("verified_pairs_per_image")),
         "matched_pairs_per_image": _ratio(ravel.get("matched_pairs_per_image"), base.get("matched_pairs_per_image")),
@@ -362,23 +376,42 @@ def _prepare_world(scene: str, scale: float, width: int, height: int, work: Path
     return out, (None if existed else round(dt, 2))
 
 
+def _check(name: str, what: str, proc: dict[str, Any]) -> None:
+    if proc["returncode"] != 0:
+        tail = Path(ROOT / proc["log"]).read_text().splitlines()[-20:]
+        raise RuntimeError(f"{name}/{what}: build failed (exit {proc['returncode']}):\n" + "\n".join(tail))
+
+
 def bench_dataset(
     name: str, source: Path, work: Path, preset: str, gt: Path | None, sets: list[str], reuse: bool
 ) -> dict[str, Any]:
-    """Build RAVEL then the baseline on ``source`` (fresh, shared feature cache), collect, compare."""
+    """Extract features once, build RAVEL then the baseline on the warm cache, collect, compare.
+
+    The extraction runs as its own ``build --until features`` (run directory ``features-run``) so
+    that neither method's time or memory includes it; its time is then added to both totals.
+    """
     base_dir = work / name
-    cache, ravel_dir, hloc_dir = base_dir / "features", base_dir / "ravel", base_dir / "baseline"
+    cache, feat_dir = base_dir / "features", base_dir / "features-run"
+    ravel_dir, hloc_dir = base_dir / "ravel", base_dir / "baseline"
     if not reuse:
-        for d in (cache, ravel_dir, hloc_dir):
+        for d in (cache, feat_dir, ravel_dir, hloc_dir):
             if d.exists():
                 shutil.rmtree(d)
+    log.info("%s: extracting local features once (shared cache %s) ...", name, _rel(cache))
+    fproc = build_measured(source, feat_dir, preset, cache, base_dir / "features.log", sets, until="features")
+    _check(name, "features", fproc)
+    finfo = json.loads((feat_dir / "run.json").read_text())
+    features = {
+        "stages_s": {k: float(v["wall_time_s"]) for k, v in finfo.get("stages", {}).items()},
+        "process": fproc,
+        "run_dir": _rel(feat_dir),
+    }
+    log.info("%s: features done in %.1f s", name, features["stages_s"].get("features", float("nan")))
     results: dict[str, Any] = {}
     for method, run_dir, p in (("ravel", ravel_dir, preset), ("baseline", hloc_dir, f"{preset}+hloc")):
         log.info("%s: building %s (preset %s) ...", name, method, p)
         proc = build_measured(source, run_dir, p, cache, base_dir / f"{method}.log", sets)
-        if proc["returncode"] != 0:
-            tail = Path(ROOT / proc["log"]).read_text().splitlines()[-20:]
-            raise RuntimeError(f"{name}/{method}: build failed (exit {proc['returncode']}):\n" + "\n".join(tail))
+        _check(name, method, proc)
         res = collect_run(run_dir)
         res["process"] = proc
         res["run_dir"] = _rel(run_dir)
@@ -398,8 +431,14 @@ def bench_dataset(
             if ev is not None:
                 ev["seconds"] = round(time.perf_counter() - t0, 3)
                 results[method]["evaluation"] = ev
-    cmp_ = compare(results["ravel"], results["baseline"])
-    return {"source": _rel(source), "ground_truth": _rel(gt) if gt else None, "runs": results, **cmp_}
+    cmp_ = compare(results["ravel"], results["baseline"], features["stages_s"].get("features", 0.0))
+    return {
+        "source": _rel(source),
+        "ground_truth": _rel(gt) if gt else None,
+        "feature_extraction": features,
+        "runs": results,
+        **cmp_,
+    }
 
 
 # -------------------------------------------------------------------------------------- markdown
@@ -432,7 +471,8 @@ def _target_sentences(name: str, d: dict[str, Any]) -> list[str]:
         f"{_f(ra['totals']['total_s'], 1)} s against the baseline's {_f(ba['totals']['total_s'], 1)} s "
         f"(ratio {_f(tot, 3)}, target <= {TARGET_TIME_RATIO:.3f}); without the shared feature extraction "
         f"({_f(d['shared_feature_time_s'], 1)} s) the ratio is {_f(d['ratios']['total_time_excl_features'], 3)}, and "
-        f"calibration + retrieval + verification alone {_f(d['ratios']['core_time'], 3)}."
+        f"calibration + retrieval + verification alone {_f(d['ratios']['core_time'], 3)}. Against a baseline "
+        f"that skipped calibration (fixed tau) it would be {_f(d['ratios']['total_time_vs_uncalibrated_baseline'], 3)}."
     )
     f1 = d["f1"]
     if f1:
@@ -457,8 +497,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         "Generated by `benchmarks/bench_mapping.py` (issue 4). RAVEL = preset "
         f"`{s['preset']}`; baseline = `{s['preset']}+hloc` (top-{s['baseline_k']} retrieval, every candidate pair "
         "verified with the same matcher and RANSAC, no spanning forest). Both runs of a dataset share one "
-        "feature cache: RAVEL runs first and extracts the local features, and that extraction time is counted "
-        "once in each method's total. Ratios are RAVEL / baseline from the same invocation.",
+        "feature cache, filled by one `build --until features` before either method runs; that extraction "
+        "time is counted once in each method's total. Ratios are RAVEL / baseline from the same invocation.",
         "",
         f"- command: `{report['command']}`",
         f"- git commit: `{report['git_commit']}`"
@@ -487,13 +527,19 @@ def render_markdown(report: dict[str, Any]) -> str:
             lines[-1] += f"; ground truth `{d['ground_truth']}`"
         lines[-1] += f". {ra['images_ok']} images ok of {ra['images_total']}."
         lines[-1] += f" Overrides for both methods: {', '.join(f'`{x}`' for x in d.get('sets', [])) or 'none'}."
+        fe = d["feature_extraction"]
+        lines += [
+            "",
+            f"Feature extraction, once, shared by both methods: {_f(d['shared_feature_time_s'], 1)} s "
+            f"(`build --until features`, peak RSS {_f(fe['process']['peak_tree_rss_mib'], 0)} MiB).",
+        ]
         lines += ["", "Wall time per stage (s, from RUN/run.json):", ""]
         lines += ["| stage | RAVEL | baseline | ratio |", "|---|---:|---:|---:|"]
         for st in STAGE_ORDER:
             a, b = ra["stages_s"].get(st), ba["stages_s"].get(st)
             if a is None and b is None:
                 continue
-            note = " (shared cache: extracted by RAVEL)" if st == "features" else ""
+            note = " (cache look-up)" if st == "features" else ""
             lines.append(f"| {st}{note} | {_f(a)} | {_f(b)} | {_f(_ratio(a, b), 3)} |")
         tr, tb = ra["totals"], ba["totals"]
         lines += [
@@ -503,7 +549,9 @@ def render_markdown(report: dict[str, Any]) -> str:
             f"{_f(d['ratios']['total_time_excl_features'], 3)} |",
             f"| **total** (features {_f(d['shared_feature_time_s'])} s in both) | {_f(tr['total_s'])} | "
             f"{_f(tb['total_s'])} | **{_f(d['ratios']['total_time'], 3)}** |",
-            f"| build process wall (incl. start-up) | {_f(ra['process']['process_wall_s'])} | "
+            f"| baseline total without its calibration stage | | {_f(tb['total_without_calibration_s'])} | "
+            f"{_f(d['ratios']['total_time_vs_uncalibrated_baseline'], 3)} |",
+            f"| build process wall (incl. start-up, features cached) | {_f(ra['process']['process_wall_s'])} | "
             f"{_f(ba['process']['process_wall_s'])} | {_f(d['ratios']['process_wall'], 3)} |",
             "",
             "Pairs, edges, memory:",
@@ -566,8 +614,8 @@ def render_markdown(report: dict[str, Any]) -> str:
         "- *verified pairs per image*: rows of `verified.parquet` / images with status ok (the issue's measure).",
         "- *matched pairs per image*: the calibration's anchor-vs-all pairs plus the pairs the verify stage had to "
         "match itself (verification reuses the calibration's results through its content-keyed cache).",
-        "- *total*: sum of the run.json stage times except `features`, plus RAVEL's feature extraction time "
-        "(shared by both runs); *calibrate + retrieval + verify*: the stages where the methods differ.",
+        "- *total*: sum of the run.json stage times except `features` (a cache look-up in both), plus the one "
+        "shared feature extraction; *calibrate + retrieval + verify*: the stages where the methods differ.",
         "- *peak RSS of the tree*: the build process and its Dask workers, RSS summed and sampled every "
         f"{SAMPLE_INTERVAL_S:g} s; *largest single-process RSS*: `ru_maxrss` from `os.wait4`.",
         "",
@@ -583,7 +631,7 @@ def render_markdown(report: dict[str, Any]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="benchmarks.bench_mapping", description=__doc__.split("\n\n")[0])
     p.add_argument("--world-scene", default="home-0", help="simulated benchmark world ('none' to skip)")
-    p.add_argument("--scale", type=float, default=0.6, help="world size factor")
+    p.add_argument("--scale", type=float, default=0.5, help="world size factor (0.5: 123 nodes, 246 images)")
     p.add_argument("--width", type=int, default=320, help="rendered image width, px")
     p.add_argument("--height", type=int, default=240, help="rendered image height, px")
     p.add_argument("--preset", default="fast", help="RAVEL preset; the baseline is '<preset>+hloc'")

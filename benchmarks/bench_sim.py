@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_sim.py [--out reports/worlds] [--width 320 --height 240]
         [--streams 1 --stream-frames 200] [--pairs 20] [--worlds home-0,...] [--data DIR]
+    .venv/bin/python benchmarks/bench_sim.py --speed-only   # render frames/s only; prints, writes nothing
 
 Writes ``reports/worlds/README.md`` and ``reports/worlds/worlds.json``: frames/s at 320x240 and
 640x360, per-world generation time and counts (nodes, GT edges, images, streams, frames), and for
@@ -131,7 +132,11 @@ def main() -> int:
     ap.add_argument("--stream-frames", type=int, default=200)
     ap.add_argument("--pairs", type=int, default=20, help="adjacent and non-adjacent pairs matched per world")
     ap.add_argument("--worlds", default=",".join(WORLDS))
+    ap.add_argument("--speed-only", action="store_true", help="only measure render frames/s, print them, write nothing")
     args = ap.parse_args()
+    if args.speed_only:
+        print(json.dumps({"render_fps": {"320x240": render_fps(320, 240), "640x360": render_fps(640, 360)}}))
+        return 0
     from pipeline.artifacts import read_json
     from pipeline.config import SimConfig
     from pipeline.sim import dataset

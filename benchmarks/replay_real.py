@@ -66,13 +66,36 @@ def main(argv: list[str] | None = None) -> int:
         stream = ds / "streams" / "query"
         for cond in args.conditions:
             for m in args.methods:
-                _run([py, "-m", "pipeline", "--quiet", "localize", str(run), "--stream", str(stream), "--condition", cond, "--method", m], env)
+                _run(
+                    [
+                        py,
+                        "-m",
+                        "pipeline",
+                        "--quiet",
+                        "localize",
+                        str(run),
+                        "--stream",
+                        str(stream),
+                        "--condition",
+                        cond,
+                        "--method",
+                        m,
+                    ],
+                    env,
+                )
                 stem = "query" + ("" if cond == "clean" else f"-{cond}") + ("" if m == "bpl" else f"-{m}")
                 s = json.loads((run / "localization" / f"{stem}.json").read_text())
                 rows.append(
-                    {"dataset": name, "condition": cond, "method": m, "frames": s["frames"], "vertices": s["vertices"],
-                     "accuracy": s.get("accuracy"), "within_1_hop": s.get("accuracy_within_1_hop"),
-                     "mean_update_ms": s["mean_update_ms"]}  # fmt: skip
+                    {
+                        "dataset": name,
+                        "condition": cond,
+                        "method": m,
+                        "frames": s["frames"],
+                        "vertices": s["vertices"],
+                        "accuracy": s.get("accuracy"),
+                        "within_1_hop": s.get("accuracy_within_1_hop"),
+                        "mean_update_ms": s["mean_update_ms"],
+                    }
                 )
     sys.path.insert(0, str(ROOT))
     from pipeline.artifacts import git_commit

@@ -338,6 +338,9 @@ class atomic_path:
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
         assert self.tmp is not None
         if exc_type is None:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self.tmp, 0o666 & ~umask)  # mkstemp makes 0600; artifacts are for everyone to read
             os.replace(self.tmp, self.final)
         else:
             self.tmp.unlink(missing_ok=True)

@@ -100,7 +100,7 @@ class IngestConfig:
 class FeaturesConfig:
     extractor: Extractor = Extractor.ALIKED  # local feature type
     max_keypoints: int = 1024  # keypoints kept per image, count
-    resize_long_side: int = 640  # images are resized so the long side is this many px (0 = original)
+    resize_long_side: int = 640  # larger images are shrunk to this long side, px (0 = original; never enlarged)
     detection_threshold: float = 0.0  # ALIKED/DISK score threshold (0 = keep top max_keypoints)
     device: str = "cpu"  # torch device for the learned extractors
 
@@ -146,7 +146,7 @@ class VerifyConfig:
     ransac_threshold_px: float = 1.5  # epipolar inlier threshold at feature resolution, px
     ransac_confidence: float = 0.999  # RANSAC confidence
     ransac_max_iters: int = 10_000  # RANSAC iterations cap
-    mnn_max_ratio: float = 1.0  # Lowe ratio for MNN (1.0 = off)
+    mnn_max_ratio: float = 0.9  # Lowe ratio test for MNN (1.0 = off); 0.9 removes repeated-texture matches
     min_matches: int = 8  # fewer tentative matches than this -> 0 inliers, count
     chunk_size: int = 64  # pairs per Dask task / resumable chunk, count
     workers: int = 2  # local Dask workers (processes)

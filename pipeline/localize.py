@@ -724,9 +724,9 @@ def _attach_gt(md: MapData, ds: DatasetLayout) -> None:
     imgs = read_table(md.run.images, "images", columns=["image_id", "path"]).to_pydict()
     dimg = read_table(ds.images, "dataset_images", columns=["file", "node_id"]).to_pydict()
     node_of_file = {f: n for f, n in zip(dimg["file"], dimg["node_id"]) if n is not None}
-    node_of_image = {i: node_of_file.get(p) for i, p in zip(imgs["image_id"], imgs["path"])}
-    vn = np.array([node_of_image.get(int(v)) if node_of_image.get(int(v)) is not None else -1 for v in md.vertex_ids])
-    md.vertex_node = vn.astype(np.int64)
+    node_of_image = {i: node_of_file.get(p, -1) for i, p in zip(imgs["image_id"], imgs["path"])}
+    vn = np.array([node_of_image.get(int(v), -1) for v in md.vertex_ids], dtype=np.int64)
+    md.vertex_node = vn
     if (vn < 0).all():
         log.warning("no map image matched %s by path: no node-level ground truth", ds.images)
     if ds.gt_edges.is_file():

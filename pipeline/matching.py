@@ -205,14 +205,18 @@ def estimate_model(
     if cfg.verify.ransac == Ransac.MAGSAC:
         import cv2
 
-        F, mask = cv2.findFundamentalMat(
-            pa,
-            pb,
-            method=cv2.USAC_MAGSAC,
-            ransacReprojThreshold=thr,
-            confidence=float(cfg.verify.ransac_confidence),
-            maxIters=int(cfg.verify.ransac_max_iters),
-        )
+        try:
+            F, mask = cv2.findFundamentalMat(
+                pa,
+                pb,
+                method=cv2.USAC_MAGSAC,
+                ransacReprojThreshold=thr,
+                confidence=float(cfg.verify.ransac_confidence),
+                maxIters=int(cfg.verify.ransac_max_iters),
+            )
+        except cv2.error as exc:  # degenerate configurations (e.g. all matches on a line) assert inside USAC
+            log.debug("MAGSAC found no model for %d matches: %s", k, str(exc).splitlines()[-1])
+            return MODEL_NONE, np.zeros(k, bool)
         if F is None or F.shape != (3, 3) or mask is None:
             return MODEL_NONE, np.zeros(k, bool)
         return "fundamental", mask.reshape(-1).astype(bool)

@@ -88,8 +88,8 @@ def test_load_image_modes_and_exif(tmp_path: Path) -> None:
     assert cmyk.shape == (48, 64, 3)
     rot, size = load_image(tmp_path / "rotated.jpg", 0)
     assert size == (48, 64) and rot.shape == (64, 48, 3)  # EXIF orientation applied
-    up, size = load_image(tmp_path / "grey.png", 128)
-    assert up.shape == (96, 128, 3) and size == (64, 48)
+    same, size = load_image(tmp_path / "grey.png", 128)  # never enlarged
+    assert same.shape == (48, 64, 3) and size == (64, 48)
 
     (tmp_path / "broken.jpg").write_bytes(b"not an image")
     from pipeline.errors import UserError

@@ -9,9 +9,9 @@ a query frame is seen exactly as a map image would have been:
 3. convert to 8-bit RGB: greyscale is replicated, 16-bit and 32-bit integer data is scaled from its
    full range, float data from [0, 1], CMYK and palette images go through Pillow's converter, and an
    alpha channel is composited over mid-grey (a transparent area reads as flat, textureless grey);
-4. resize (bilinear, antialiased when shrinking) so that the long side equals ``long_side``
-   (``0`` keeps the original size). Small images are enlarged too, so every image of a collection is
-   seen by the extractor at the same scale.
+4. shrink (bilinear, antialiased) so that the long side is at most ``long_side`` (``0`` keeps the
+   original size). Smaller images are never enlarged: upsampling adds no detail for the extractor,
+   only compute (a 320x240 render at long side 640 costs 4x the pixels for the same keypoints).
 """
 
 from __future__ import annotations
@@ -28,15 +28,15 @@ _ALPHA_BACKGROUND = 128  # grey level that transparent pixels are composited ove
 
 
 def resized_size(width: int, height: int, long_side: int) -> tuple[int, int]:
-    """(width, height) after scaling so that the long side is ``long_side`` px (0 = unchanged)."""
-    if long_side <= 0 or max(width, height) == long_side:
+    """(width, height) after shrinking so that the long side is at most ``long_side`` px (0 = unchanged)."""
+    if long_side <= 0 or max(width, height) <= long_side:
         return int(width), int(height)
     scale = long_side / max(width, height)
     return max(1, round(width * scale)), max(1, round(height * scale))
 
 
 def resize_long_side(rgb: np.ndarray, long_side: int) -> np.ndarray:
-    """Resize an RGB image ``[H x W x 3] uint8`` so that its long side is ``long_side`` px (0 = no-op)."""
+    """Shrink an RGB image ``[H x W x 3] uint8`` so that its long side is at most ``long_side`` px (0 = no-op)."""
     from PIL import Image
 
     h, w = rgb.shape[:2]

@@ -25,6 +25,15 @@ bilinearly from a mip level chosen from the pixel footprint on the surface (so d
 do not alias into noise). Lighting: the hit point's room (from a 2D room-label raster) provides
 a point light with colour, power and an ambient term; diffuse Lambert ``max(0, n . l)`` with an
 inverse-square-like falloff ``1 / (1 + (d / 2.5 m)^2)``; no shadows.
+
+Implementation: the mip levels of all textures live in one uint8 atlas of wrap-padded tiles and
+the bilinear read is a single ``cv2.remap`` (fixed-point weights, 1/32 texel), the per-triangle
+data is one ``[rows x T]`` table gathered once per frame, and the light vectors are expanded
+per triangle (``q = light - origin``, so ``L = q - t d`` per pixel); all float32. Measured
+against the former per-pixel numpy evaluation (4 fancy-index gathers per pixel): 82 % of the
+pixels identical, nearly all others +-1 grey level, PSNR ~46 dB; the only larger differences are
+on coincident (coplanar, overlapping) faces of the world, whose z-fighting speckle depends on the
+last bit of the ray directions.
 """
 
 from __future__ import annotations
@@ -243,6 +252,12 @@ class Renderer:
         rooms: list of room dicts as in world.json (``rect_m``, ``light_xyz_m``, ``light_rgb``,
             ``light_power``, ``ambient``).
         camera: the :class:`Camera`.
+
+    Speed: everything that does not depend on the pose is precomputed once (camera-frame ray
+    directions and work buffers, one per-triangle table, a padded texture atlas of every mip level),
+    so a frame is one ray cast (open3d, all cores), one gather of the per-triangle table, a few
+    float32 array operations and one ``cv2.remap`` (bilinear texel reads from the atlas). The
+    buffers are reused between calls, so one renderer must not be shared between threads.
     """
 
     def __init__(self, mesh: Mesh, textures: list[np.ndarray], rooms: list[dict[str, Any]], camera: Camera) -> None:
@@ -259,20 +274,20 @@ class Renderer:
         self._o3d = o3d
         pyramids = [mip_levels(t, _MIP_LEVELS) for t in textures]
         n_levels = len(pyramids[0])
-        # all mip levels of all textures in one flat texel array; per level: offset and side
-        chunks, offsets, sides, off = [], [], [], 0
-        for lv in range(n_levels):
-            stack = np.stack([p[lv] for p in pyramids]).astype(np.uint8)
-            chunks.append(stack.reshape(-1, 3))
-            offsets.append(off)
-            sides.append(stack.shape[1])
-            off += stack.shape[0] * stack.shape[1] * stack.shape[2]
-        self._texels = np.concatenate(chunks)
-        self._lv_offset = np.asarray(offsets, np.int64)
-        self._lv_side = np.asarray(sides, np.int64)
         self._n_levels = n_levels
         self.tex_size = textures[0].shape[0]
-        self._dirs_cam = camera.directions().reshape(-1, 3)
+        # texture atlas: every level of every texture as a wrap-padded tile; key = tex * n_levels + level
+        self._atlas, origin, side = _pack_atlas(pyramids)
+        self._key_x0 = origin[:, 0].astype(np.float32)
+        self._key_y0 = origin[:, 1].astype(np.float32)
+        self._key_side = side.astype(np.float32)
+        self._key_inv_side = (1.0 / side).astype(np.float32)
+        # camera-frame unit ray directions, one contiguous row per axis: [3 x N]
+        self._dirs_cam = np.ascontiguousarray(camera.directions().reshape(-1, 3).T)
+        n_pix = self._dirs_cam.shape[1]
+        self._dirs = np.empty((3, n_pix), np.float32)  # world-frame directions of the last pose, [3 x N]
+        self._orig = np.empty((3, n_pix), np.float32)  # ray origins, [3 x N]
+        self._tmp = np.empty(n_pix, np.float32)
         # room of every triangle (for its light): look up the face centre pushed 5 cm off the face
         rects = np.array([r["rect_m"] for r in rooms], np.float64)
         centre = mesh.vertices[mesh.triangles].mean(axis=1) + 0.05 * mesh.normals
@@ -285,36 +300,52 @@ class Renderer:
             better = dd < best - 1e-12
             tri_room[better] = i
             best[better] = dd[better]
-        # one per-triangle table, one gather per frame:
-        # uv0 (2), uv1-uv0 (2), uv2-uv0 (2), normal (3), uv_per_m (1), tex id (1), room (1)
-        uv = mesh.uvs.astype(np.float64)
-        self._tri = np.concatenate(
-            [
-                uv[:, 0],
-                uv[:, 1] - uv[:, 0],
-                uv[:, 2] - uv[:, 0],
-                mesh.normals.astype(np.float64),
-                mesh.uv_per_m[:, None].astype(np.float64),
-                mesh.tex_ids[:, None].astype(np.float64),
-                tri_room[:, None].astype(np.float64),
-            ],
-            axis=1,
-        ).astype(np.float32)
-        self._light_pos = np.array([r["light_xyz_m"] for r in rooms], np.float32)
-        self._light_rgb = np.array([r["light_rgb"] for r in rooms], np.float32)
-        self._light_pow = np.array([r["light_power"] for r in rooms], np.float32)
-        self._ambient = np.array([r["ambient"] for r in rooms], np.float32)
+        self._tri_room = tri_room
+        light_pos = np.array([r["light_xyz_m"] for r in rooms], np.float32)
+        light_rgb = np.array([r["light_rgb"] for r in rooms], np.float32)
+        light_pow = np.array([r["light_power"] for r in rooms], np.float32)
+        ambient = np.array([r["ambient"] for r in rooms], np.float32)
+        self._light_pos = light_pos
+        # one per-triangle table [_ROWS x (T + 1)], gathered once per frame with the hit triangle ids;
+        # column T is the "miss" column (all zero: black, no light). Rows: see the _R_* constants.
+        n_tri = len(mesh.triangles)
+        self._n_tri = n_tri
+        tab = np.zeros((_ROWS, n_tri + 1), np.float32)
+        uv = mesh.uvs.astype(np.float32)
+        tab[_R_UV0 : _R_UV0 + 2, :n_tri] = uv[:, 0].T
+        tab[_R_DUV1 : _R_DUV1 + 2, :n_tri] = (uv[:, 1] - uv[:, 0]).T
+        tab[_R_DUV2 : _R_DUV2 + 2, :n_tri] = (uv[:, 2] - uv[:, 0]).T
+        tab[_R_N : _R_N + 3, :n_tri] = mesh.normals.astype(np.float32).T
+        # texels per pixel per metre of ray length (mip level selection)
+        tab[_R_FOOT, :n_tri] = mesh.uv_per_m.astype(np.float32) * np.float32(self.tex_size / camera.fx)
+        tab[_R_KEY, :n_tri] = mesh.tex_ids.astype(np.float32) * n_levels
+        tab[_R_AMB, :n_tri] = ambient[tri_room]
+        tab[_R_POW, :n_tri] = light_pow[tri_room]
+        self._tab = tab
+        self._tri_rgb = np.zeros((n_tri + 1, 3), np.float32)  # light colour per triangle, [T + 1 x 3]
+        self._tri_rgb[:n_tri] = light_rgb[tri_room]
 
-    def _rays(self, x_m: float, y_m: float, yaw_rad: float, z_m: float) -> tuple[np.ndarray, np.ndarray]:
+    def _rays(self, x_m: float, y_m: float, yaw_rad: float, z_m: float) -> np.ndarray:
+        """Rays of a pose, ``[N x 6]`` float32 (origin, unit direction); leaves world directions in ``_dirs``."""
+        import cv2
+
         T = world_from_cam(x_m, y_m, yaw_rad, z_m)
-        d = (self._dirs_cam @ T[:3, :3].T.astype(np.float32)).astype(np.float32)
-        o = np.broadcast_to(T[:3, 3].astype(np.float32), d.shape)
-        return np.ascontiguousarray(np.concatenate([o, d], axis=1)), d
+        R = T[:3, :3].astype(np.float32)
+        dc, dw, tmp, orig = self._dirs_cam, self._dirs, self._tmp, self._orig
+        for i in range(3):  # world direction i = sum_j R[i, j] * camera direction j (element-wise, no BLAS threads)
+            np.multiply(dc[0], R[i, 0], out=dw[i])
+            for j in (1, 2):
+                if R[i, j] != 0.0:
+                    np.multiply(dc[j], R[i, j], out=tmp)
+                    np.add(dw[i], tmp, out=dw[i])
+            orig[i].fill(np.float32(T[i, 3]))
+        # interleave the six planes (much faster than strided column writes)
+        return cv2.merge([orig[0], orig[1], orig[2], dw[0], dw[1], dw[2]]).reshape(-1, 6)
 
     def cast(self, x_m: float, y_m: float, yaw_rad: float, z_m: float = CAMERA_HEIGHT_M) -> dict[str, np.ndarray]:
         """Raw ray casting: ``t_hit [H x W]`` (m along unit rays, inf = miss), ``primitive_ids``, ``uv``."""
-        rays, _ = self._rays(x_m, y_m, yaw_rad, z_m)
-        out = self.scene.cast_rays(self._o3d.core.Tensor(rays))
+        rays = self._rays(x_m, y_m, yaw_rad, z_m)
+        out = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
         H, W = self.camera.height, self.camera.width
         return {
             "t_hit": out["t_hit"].numpy().reshape(H, W),
@@ -327,74 +358,127 @@ class Renderer:
         return self.cast(x_m, y_m, yaw_rad, z_m)["t_hit"]
 
     def render(self, x_m: float, y_m: float, yaw_rad: float, z_m: float = CAMERA_HEIGHT_M) -> np.ndarray:
-        """RGB view from pose (x, y, yaw): ``[H x W x 3]`` uint8."""
-        rays, d = self._rays(x_m, y_m, yaw_rad, z_m)
-        out = self.scene.cast_rays(self._o3d.core.Tensor(rays))
-        t = out["t_hit"].numpy()
-        prim = out["primitive_ids"].numpy()
-        bary = out["primitive_uvs"].numpy()
-        hit = np.isfinite(t)
-        prim = np.where(hit, prim, 0).astype(np.int64)
-        t = np.where(hit, t, 0.0).astype(np.float32)
-        a = self._tri[prim]  # [N x 12]
-        # texture coordinates from barycentrics: p = (1-u-v) P0 + u P1 + v P2
-        bu, bv = bary[:, 0:1], bary[:, 1:2]
-        uv = a[:, 0:2] + bu * a[:, 2:4] + bv * a[:, 4:6]
-        n = a[:, 6:9]
-        cos = np.einsum("ij,ij->i", n, d)
-        n = n * -np.sign(cos + 1e-12)[:, None]
-        # mip level from the pixel footprint (texels per pixel)
-        footprint = t * (self.tex_size / self.camera.fx) / np.maximum(np.abs(cos), 0.25) * a[:, 9]
-        level = np.clip(np.rint(np.log2(np.maximum(footprint, 1.0))), 0, self._n_levels - 1).astype(np.int64)
-        tex = a[:, 10].astype(np.int64)
-        room = a[:, 11].astype(np.int64)
-        albedo = _bilinear(self._texels, self._lv_offset[level], self._lv_side[level], tex, uv)
-        # lighting
-        p = rays[:, :3] + d * t[:, None]
-        L = self._light_pos[room] - p
-        dist = np.sqrt(np.einsum("ij,ij->i", L, L)) + 1e-6
-        lam = np.maximum(np.einsum("ij,ij->i", n, L) / dist, 0.0)
-        fall = 1.0 / (1.0 + (dist * (1.0 / _FALLOFF_M)) ** 2)
-        shade = self._ambient[room] + self._light_pow[room] * (0.35 + 1.1 * lam) * fall
-        rgb = albedo * (shade[:, None] * self._light_rgb[room])
-        rgb[~hit] = 0.0
+        """RGB view from pose (x, y, yaw): ``[H x W x 3]`` uint8 (a new array every call)."""
+        import cv2
+
         H, W = self.camera.height, self.camera.width
-        return np.clip(rgb + 0.5, 0, 255).astype(np.uint8).reshape(H, W, 3)
+        rays = self._rays(x_m, y_m, yaw_rad, z_m)
+        out = self.scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
+        t = out["t_hit"].numpy()  # [N], inf = miss
+        prim = out["primitive_ids"].numpy()  # [N] uint32, INVALID_ID = miss
+        bary = out["primitive_uvs"].numpy()  # [N x 2]
+        n_tri = self._n_tri
+        idx = np.minimum(prim, n_tri).astype(np.intp)  # misses -> the zero column
+        t[idx == n_tri] = 0.0
+        # per-frame light vectors from the camera: q = light - origin, |q|^2, n . q (per triangle)
+        tab = self._tab
+        q = self._light_pos[self._tri_room] - rays[0, :3]
+        tab[_R_Q : _R_Q + 3, :n_tri] = q.T
+        tab[_R_QQ, :n_tri] = np.einsum("ij,ij->i", q, q)
+        tab[_R_NQ, :n_tri] = np.einsum("ij,ji->i", q, tab[_R_N : _R_N + 3, :n_tri])
+        a = np.take(tab, idx, axis=1)  # [_ROWS x N]
+        dx, dy, dz = self._dirs
+        bu, bv = bary[:, 0], bary[:, 1]
+        # texture coordinates from barycentrics: p = (1-u-v) P0 + u P1 + v P2
+        u = a[_R_UV0] + bu * a[_R_DUV1] + bv * a[_R_DUV2]
+        v = a[_R_UV0 + 1] + bu * a[_R_DUV1 + 1] + bv * a[_R_DUV2 + 1]
+        cos = a[_R_N] * dx + a[_R_N + 1] * dy + a[_R_N + 2] * dz  # n . d
+        # mip level from the pixel footprint (texels per pixel)
+        foot = t * a[_R_FOOT] / np.maximum(np.abs(cos), np.float32(0.25))
+        level = np.log2(np.maximum(foot, np.float32(1.0)))
+        np.rint(level, out=level)
+        np.minimum(level, np.float32(self._n_levels - 1), out=level)
+        key = (a[_R_KEY] + level).astype(np.intp)
+        side = self._key_side[key]
+        inv_side = self._key_inv_side[key]
+        mx = _wrap(u, side, inv_side) + self._key_x0[key]
+        my = _wrap(v, side, inv_side) + self._key_y0[key]
+        albedo = cv2.remap(
+            self._atlas, mx.reshape(H, W), my.reshape(H, W), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        # lighting: L = q - t d (hit point to light), normal flipped towards the camera
+        qd = a[_R_Q] * dx + a[_R_Q + 1] * dy + a[_R_Q + 2] * dz
+        dist2 = a[_R_QQ] - t * (2.0 * qd - t)
+        np.maximum(dist2, 0.0, out=dist2)
+        dist = np.sqrt(dist2) + np.float32(1e-6)
+        nl = t * cos - a[_R_NQ]  # (-n) . L
+        nl = np.where(cos < 0, -nl, nl)
+        lam = np.maximum(nl / dist, 0.0)
+        fall = 1.0 / (1.0 + dist2 * np.float32(1.0 / _FALLOFF_M**2))
+        shade = a[_R_AMB] + a[_R_POW] * (0.35 + 1.1 * lam) * fall
+        factor = np.take(self._tri_rgb, idx, axis=0)  # [N x 3], zero for misses
+        factor *= shade[:, None]
+        # albedo x light, rounded and saturated to uint8 in one pass
+        return cv2.multiply(albedo, factor.reshape(H, W, 3), dtype=cv2.CV_8U)
 
 
-def _bilinear(texels: np.ndarray, offset: np.ndarray, side: np.ndarray, tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Wrapped bilinear lookup.
+# rows of the per-triangle table
+_R_UV0, _R_DUV1, _R_DUV2 = 0, 2, 4  # uv of corner 0, uv1 - uv0, uv2 - uv0 (2 rows each)
+_R_N = 6  # face normal (3 rows)
+_R_FOOT = 9  # uv_per_m * tex_size / fx
+_R_KEY = 10  # texture id * n_levels (atlas key of level 0)
+_R_AMB, _R_POW = 11, 12  # the room light's ambient term and power
+_R_Q = 13  # light position - camera origin (3 rows, per frame)
+_R_QQ = 16  # |q|^2 (per frame)
+_R_NQ = 17  # n . q (per frame)
+_ROWS = 18
+
+
+def _wrap(u: np.ndarray, side: np.ndarray, inv_side: np.ndarray) -> np.ndarray:
+    """Texel coordinate of texture coordinate ``u`` (1 = one repeat) wrapped into ``[0, side]``: ``[N]`` float32.
+
+    Texel centres sit at integer + 0.5 (texel k covers [k, k + 1)), so the sample position is
+    ``u * side - 0.5``; the atlas tiles are padded so that bilinear reads at positions in
+    [-1, side] (float rounding included) see the wrapped neighbours.
+    """
+    s = u * side
+    s -= 0.5
+    k = s * inv_side
+    np.floor(k, out=k)
+    k *= side
+    s -= k
+    return s
+
+
+def _pack_atlas(pyramids: list[list[np.ndarray]], width: int = 4096) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pack every mip level of every texture into one uint8 atlas (shelf packing, tiles wrap-padded).
+
+    Each ``S x S`` level becomes an ``(S + 3) x (S + 3)`` tile: one wrapped texel before and two after
+    in both directions, so a bilinear read at any position in ``[-1, S]`` sees the wrapped texture.
+    Level values are the box-filtered float means truncated to uint8.
 
     Args:
-        texels: ``[M x 3]`` uint8, every mip level of every texture, flattened.
-        offset: ``[N]`` start of the pixel's mip level in ``texels``.
-        side: ``[N]`` side S of that level (texture t of the level starts at offset + t * S * S).
-        tex: ``[N]`` texture ids; uv: ``[N x 2]`` texture coordinates (1 = one repeat).
+        pyramids: per texture, its list of levels ``[S_l x S_l x 3]`` (same sizes for every texture).
 
     Returns:
-        ``[N x 3]`` float32 colours.
+        atlas ``[Ha x Wa x 3]`` uint8; origin ``[K x 2]`` float64 atlas (x, y) of texel (0, 0) of key
+        ``k = tex * n_levels + level``; side ``[K]`` float64 side of that level.
     """
-    sf = side.astype(np.float32)
-    s = uv[:, 0] * sf - 0.5
-    r = uv[:, 1] * sf - 0.5
-    s0 = np.floor(s)
-    r0 = np.floor(r)
-    fs = (s - s0)[:, None]
-    fr = (r - r0)[:, None]
-    s0 = s0.astype(np.int64) % side
-    r0 = r0.astype(np.int64) % side
-    s1 = (s0 + 1) % side
-    r1 = (r0 + 1) % side
-    base = offset + tex * side * side
-    row0 = base + r0 * side
-    row1 = base + r1 * side
-    c00 = texels[row0 + s0].astype(np.float32)
-    c01 = texels[row0 + s1].astype(np.float32)
-    c10 = texels[row1 + s0].astype(np.float32)
-    c11 = texels[row1 + s1].astype(np.float32)
-    top = c00 + (c01 - c00) * fs
-    bot = c10 + (c11 - c10) * fs
-    return top + (bot - top) * fr
+    n_tex, n_levels = len(pyramids), len(pyramids[0])
+    width = max(width, pyramids[0][0].shape[0] + 3)
+    origin = np.zeros((n_tex * n_levels, 2))
+    side = np.zeros(n_tex * n_levels)
+    tiles: list[tuple[int, int, np.ndarray]] = []
+    x = y = row_h = 0
+    for lv in range(n_levels):
+        for ti in range(n_tex):
+            level = pyramids[ti][lv].astype(np.uint8)
+            s = level.shape[0]
+            tile = np.pad(level, ((1, 2), (1, 2), (0, 0)), mode="wrap")
+            if x + s + 3 > width:
+                x, y, row_h = 0, y + row_h, 0
+            tiles.append((x, y, tile))
+            origin[ti * n_levels + lv] = (x + 1, y + 1)
+            side[ti * n_levels + lv] = s
+            x += s + 3
+            row_h = max(row_h, s + 3)
+    height = y + row_h
+    if height >= 32767:  # cv2.remap's limit on the source size
+        raise ValueError(f"{n_tex} textures do not fit one texture atlas")
+    atlas = np.zeros((height, width, 3), np.uint8)
+    for x0, y0, tile in tiles:
+        atlas[y0 : y0 + tile.shape[0], x0 : x0 + tile.shape[1]] = tile
+    return atlas, origin, side
 
 
 MESH_FILE = "world_mesh.npz"  # mesh file name inside a dataset directory

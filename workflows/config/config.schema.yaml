@@ -101,7 +101,7 @@ properties:
           resize_long_side:
             type: integer
             default: 640
-            description: images are resized so the long side is this many px (0 = original)
+            description: larger images are shrunk to this long side, px (0 = original; never enlarged)
           detection_threshold:
             type: number
             default: 0.0
@@ -258,8 +258,8 @@ properties:
             description: RANSAC iterations cap
           mnn_max_ratio:
             type: number
-            default: 1.0
-            description: Lowe ratio for MNN (1.0 = off)
+            default: 0.9
+            description: Lowe ratio test for MNN (1.0 = off); 0.9 removes repeated-texture matches
           min_matches:
             type: integer
             default: 8
@@ -278,7 +278,7 @@ properties:
             description: dask.distributed scheduler address ("" = local cluster)
         description: 'VerifyConfig(*, enabled: ''bool'' = True, matcher: ''Matcher'' = <Matcher.LIGHTGLUE: ''lightglue''>,
           ransac: ''Ransac'' = <Ransac.MAGSAC: ''magsac''>, ransac_threshold_px: ''float'' = 1.5, ransac_confidence: ''float''
-          = 0.999, ransac_max_iters: ''int'' = 10000, mnn_max_ratio: ''float'' = 1.0, min_matches: ''int'' = 8, chunk_size:
+          = 0.999, ransac_max_iters: ''int'' = 10000, mnn_max_ratio: ''float'' = 0.9, min_matches: ''int'' = 8, chunk_size:
           ''int'' = 64, workers: ''int'' = 2, scheduler: ''str'' = '''')'
       graph:
         type: object
@@ -403,8 +403,8 @@ properties:
         description: K of the multi-hop transition sum_{m=0..K} A^m
       lambda_mode:
         type: string
-        default: adaptive
-        description: adaptive (appendix, ln(delta)/IQR95) | fixed
+        default: fixed
+        description: 'fixed (impl. details: lambda_fixed) | adaptive (appendix, ln(delta)/IQR95)'
       lambda_fixed:
         type: number
         default: 10.0
