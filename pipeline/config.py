@@ -133,7 +133,7 @@ class CalibrationConfig:
 class RetrievalConfig:
     mode: RetrievalMode = RetrievalMode.RADIUS  # radius (RAVEL) or top-k (baselines)
     k: int = 20  # neighbours per image in top-k mode, count
-    max_per_image: int = 50  # cap on radius neighbours per image (nearest first), count
+    max_per_image: int = 8  # cap on radius neighbours per image (nearest first), count; bounds verification
     index: str = "flat"  # faiss index: flat | hnsw (approximate, for large collections)
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
 
@@ -246,10 +246,17 @@ class EvaluateConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"features": {"extractor": "aliked", "max_keypoints": 1024}, "verify": {"matcher": "lightglue"}},
     "paper-kmeans": {"verify": {"matcher": "lightglue"}, "graph": {"loop_rule": "kmeans"}},
-    "fast": {"features": {"extractor": "aliked", "max_keypoints": 1024}, "verify": {"matcher": "mnn"}},
+    # MNN with a ratio test gives far fewer inliers than LightGlue, so tau is small and 1.5 tau reinserts
+    # nearly every edge; the main text's k-means rule adapts to the weight distribution instead.
+    "fast": {
+        "features": {"extractor": "aliked", "max_keypoints": 1024},
+        "verify": {"matcher": "mnn"},
+        "graph": {"loop_rule": "kmeans"},
+    },
     "sift": {
         "features": {"extractor": "sift", "max_keypoints": 2048},
         "verify": {"matcher": "mnn", "mnn_max_ratio": 0.85},
+        "graph": {"loop_rule": "kmeans"},
     },
     # baselines and ablations (evaluate issue); verification matcher follows the base preset
     "topk-ann": {"retrieval": {"mode": "topk", "k": 5}, "verify": {"enabled": False}, "graph": {"msf": False}},

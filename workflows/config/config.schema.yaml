@@ -210,8 +210,8 @@ properties:
             description: neighbours per image in top-k mode, count
           max_per_image:
             type: integer
-            default: 50
-            description: cap on radius neighbours per image (nearest first), count
+            default: 8
+            description: cap on radius neighbours per image (nearest first), count; bounds verification
           index:
             type: string
             default: flat
@@ -221,7 +221,7 @@ properties:
             default: 1.0
             description: multiplies the calibrated d_VPR (sensitivity studies)
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
-          ''int'' = 50, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
+          ''int'' = 8, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
       verify:
         type: object
         additionalProperties: false
