@@ -124,7 +124,12 @@ TABLES: dict[str, Table] = {
             C("node_id", pa.int32(), "Ground-truth node the photo was taken at (null if unknown).", nullable=True),
             C("x_m", pa.float64(), "Camera position x in the world frame, m.", nullable=True),
             C("y_m", pa.float64(), "Camera position y in the world frame, m.", nullable=True),
-            C("yaw_rad", pa.float64(), "Camera heading in the world frame, counter-clockwise from +x, rad.", nullable=True),
+            C(
+                "yaw_rad",
+                pa.float64(),
+                "Camera heading in the world frame, counter-clockwise from +x, rad.",
+                nullable=True,
+            ),
             where="DATASET",
         ),
         _t(
@@ -462,15 +467,15 @@ def read_table(path: str | Path, spec: Table | str, columns: list[str] | None = 
         if c.name not in schema.names:
             raise UserError(p, f"column '{c.name}' is missing")
         got = schema.field(c.name).type
-        ok = got == c.type or (
-            c.type == FLOAT_VECTOR and (pa.types.is_fixed_size_list(got) or pa.types.is_list(got))
-        )
+        ok = got == c.type or (c.type == FLOAT_VECTOR and (pa.types.is_fixed_size_list(got) or pa.types.is_list(got)))
         if not ok:
             raise UserError(p, f"column '{c.name}' has type {got}, expected {c.type}")
     return table
 
 
-def write_json(path: str | Path, payload: Mapping[str, Any], *, config_hash: str = "", input_fingerprint: str = "") -> Path:
+def write_json(
+    path: str | Path, payload: Mapping[str, Any], *, config_hash: str = "", input_fingerprint: str = ""
+) -> Path:
     """Write a JSON artifact atomically; a ``_meta`` block carries the same provenance as Parquet."""
     body = dict(payload)
     body["_meta"] = {
@@ -613,7 +618,14 @@ def render_schema_docs(tables: Iterable[Table] | None = None) -> str:
         "",
     ]
     for t in tables:
-        out += [f"## `{t.name}` (v{t.version}, in {t.where})", "", t.description, "", "| column | type | description |", "|---|---|---|"]
+        out += [
+            f"## `{t.name}` (v{t.version}, in {t.where})",
+            "",
+            t.description,
+            "",
+            "| column | type | description |",
+            "|---|---|---|",
+        ]
         for c in t.columns:
             typ = "fixed_size_list<float32>[D]" if c.type == FLOAT_VECTOR else str(c.type)
             null = " (nullable)" if c.nullable else ""

@@ -120,12 +120,16 @@ def main(
     until: str | None = None,
     scheduler: str | None = None,
     feature_cache: Path | None = None,
+    verify_cache: Path | None = None,
 ) -> RunLayout:
     """Build (or bring up to date) the map of ``source`` in ``run_dir``.
 
     ``feature_cache``: a folder shared by several runs (e.g. every method of a benchmark on one
     world): ``RUN/features`` becomes a symlink to it. Safe because the store is keyed on image
-    content and feature config, and its writes are atomic.
+    content and feature config, and its writes are atomic. ``verify_cache`` does the same for
+    ``RUN/verify_chunks`` (verification results keyed on image content and matcher config), so
+    methods that verify the same pairs (calibration anchors, RAVEL and its ablations) match each
+    pair once.
     """
     import dataclasses
 
@@ -152,7 +156,9 @@ def main(
         }
         write_json(run.run_json, info, config_hash=info["build_hash"])
         if feature_cache is not None:
-            _link_feature_cache(run, Path(feature_cache))
+            _link_cache(run.features_dir, Path(feature_cache))
+        if verify_cache is not None:
+            _link_cache(run.verify_chunks, Path(verify_cache))
         selected = _select(only, until, cfg)
         t_all = time.perf_counter()
         for name, module, attr in STAGES:
@@ -183,19 +189,19 @@ def main(
     return run
 
 
-def _link_feature_cache(run: RunLayout, cache: Path) -> None:
+def _link_cache(link: Path, cache: Path) -> None:
+    """Make ``link`` (a folder of the run) a symlink to the shared ``cache`` folder."""
     cache = cache.resolve()
     cache.mkdir(parents=True, exist_ok=True)
-    link = run.features_dir
     if link.is_symlink():
         if link.resolve() == cache:
             return
         link.unlink()
     elif link.exists():
-        log.info("features: %s already holds features; not replacing it with the cache %s", link, cache)
+        log.info("%s already holds results; not replacing it with the cache %s", link, cache)
         return
     link.symlink_to(cache, target_is_directory=True)
-    log.info("features: %s -> shared cache %s", link, cache)
+    log.info("%s -> shared cache %s", link, cache)
 
 
 def _select(only: str | None, until: str | None, cfg: BuildConfig) -> list[str]:

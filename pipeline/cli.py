@@ -93,6 +93,7 @@ def cmd_build(args: argparse.Namespace) -> int:
         until=args.until,
         scheduler=args.scheduler,
         feature_cache=Path(args.feature_cache) if args.feature_cache else None,
+        verify_cache=Path(args.verify_cache) if args.verify_cache else None,
     )
     if args.only is None and args.until is None:
         build.print_summary(layout)
@@ -266,6 +267,11 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler address for verification")
     b.add_argument(
         "--feature-cache", metavar="DIR", help="share local features with other runs: RUN/features links to DIR"
+    )
+    b.add_argument(
+        "--verify-cache",
+        metavar="DIR",
+        help="share verification results with other runs: RUN/verify_chunks links to DIR",
     )
     b.set_defaults(func=cmd_build)
 

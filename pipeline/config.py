@@ -265,6 +265,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "no-msf": {"graph": {"msf": False}},
     "no-msf-avp": {"calibration": {"enabled": False}, "graph": {"msf": False}},
     "hloc": {"retrieval": {"mode": "topk", "k": 20}, "graph": {"msf": False}},
+    # the two strong-loop reinsertion rules, selectable on top of any base preset
+    "loop-factor": {"graph": {"loop_rule": "factor"}},
+    "loop-kmeans": {"graph": {"loop_rule": "kmeans"}},
+    # another global encoder on the same local features (Pearson r per encoder)
+    "cnn-gem": {"descriptors": {"encoder": "cnn-gem"}},
 }
 
 

@@ -19,7 +19,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _edges(n: int = 5) -> dict:
-    return {"i": list(range(n)), "j": [k + 1 for k in range(n)], "weight": [10.0 * k for k in range(n)], "kind": ["msf"] * n}
+    return {
+        "i": list(range(n)),
+        "j": [k + 1 for k in range(n)],
+        "weight": [10.0 * k for k in range(n)],
+        "kind": ["msf"] * n,
+    }
 
 
 def test_metadata_round_trip(tmp_path):

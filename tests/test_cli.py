@@ -10,7 +10,18 @@ from pipeline import build, cli
 from pipeline.artifacts import RunLayout, write_json, write_table
 from pipeline.config import build_config
 
-COMMANDS = ["simulate", "perturb", "build", "reconstruct", "evaluate", "localize", "navigate", "report", "inspect", "demo"]
+COMMANDS = [
+    "simulate",
+    "perturb",
+    "build",
+    "reconstruct",
+    "evaluate",
+    "localize",
+    "navigate",
+    "report",
+    "inspect",
+    "demo",
+]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

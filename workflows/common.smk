@@ -45,7 +45,7 @@ def run_of(wildcards):
 
 
 def feature_cache_of(wildcards):
-    return f"{DATADIR}/cache/features/{wildcards.scene}-{wildcards.condition}"
+    return f"{DATADIR}/cache/{wildcards.scene}-{wildcards.condition}"
 
 
 def all_targets():

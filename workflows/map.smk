@@ -21,7 +21,7 @@ rule map_ingest:
         until="ingest",
     shell:
         "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
-        "--feature-cache {params.cache} --config {params.config} "
+        "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
         "--set build.verify.workers={threads} --until {params.until} > {log} 2>&1"
 
 

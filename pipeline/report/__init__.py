@@ -104,8 +104,11 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
         if dataset is not None
         else (Path(info["dataset_root"]).name if info.get("dataset_root") else "")
     )
+    label = run.root.name
+    if run.root.parent.name in ("clean", "noise"):  # the workflow's runs/<scene>/<condition>/<method> layout
+        label = "/".join(run.root.parts[-3:])
     rec: dict[str, Any] = {
-        "run": run.root.name,
+        "run": label,
         "path": str(run.root),
         "method": info.get("preset", "unknown"),
         "world": world or "unknown",
@@ -116,7 +119,7 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     o = dict(overrides or {})
     rec.update({k: o[k] for k in ("method", "world", "category", "noise") if k in o})
     rec.setdefault("category", category_of(rec["world"]))
-    rec.setdefault("noise", "noise" in rec["world"].lower() or "noise" in rec["run"].lower())
+    rec.setdefault("noise", any("noise" in str(v).lower() for v in (rec["world"], rec["run"], rec.get("gt") or "")))
     rec["method_key"] = method_key(rec["method"])
     if ev is not None:
         rec["metrics"] = {k: ev["image"][k] for k in ("precision", "recall", "f1", "accuracy")}
@@ -320,9 +323,17 @@ def main(
         summary_figs.append(("per_world_f1.png", "Image-level F1 per world and method"))
     if summary_figs:
         sections.append(Section("Summary figures", figures=summary_figs))
-    paper = paper_tables(records)
-    sections.append(Section("Comparison with the paper", ["Image-level metrics, aggregated as in the paper."]))
-    sections += paper
+    for level in ("node", "image"):
+        sections.append(
+            Section(
+                f"Comparison with the paper ({level} level)",
+                [
+                    f"{level.capitalize()}-level metrics, aggregated as in the paper (docs/evaluation.md defines "
+                    "both levels; the paper does not say which it used)."
+                ],
+            )
+        )
+        sections += paper_tables(records, level)
     per_run: list[tuple[str, str]] = []
     for rec, run_dir in zip(records, runs):
         run = RunLayout(Path(run_dir))

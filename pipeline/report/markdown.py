@@ -201,13 +201,13 @@ def render(title: str, sections: Sequence[Section]) -> str:
 
 
 def _per_world(
-    records: Iterable[dict[str, Any]],
+    records: Iterable[dict[str, Any]], level: str = "image"
 ) -> tuple[dict[tuple[str, str, bool], dict[str, float]], dict[str, str]]:
     """Mean of each metric per (method key, world, noise) over repeated runs; and each world's category."""
     values: dict[tuple[str, str, bool], dict[str, list[float]]] = {}
     cat_of_world: dict[str, str] = {}
     for r in records:
-        m = r.get("metrics")
+        m = r.get(level) if r.get(level) else (r.get("metrics") if level == "image" else None)
         if not m:
             continue
         key = (method_key(r["method"]), str(r["world"]), bool(r.get("noise", False)))
@@ -219,7 +219,9 @@ def _per_world(
     return means, cat_of_world
 
 
-def aggregate(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, bool], dict[str, dict[str, float]]]:
+def aggregate(
+    records: Iterable[dict[str, Any]], level: str = "image"
+) -> dict[tuple[str, str, bool], dict[str, dict[str, float]]]:
     """Mean of each metric per (method, world, noise) over repeated runs, then per category.
 
     records: dicts with ``method`` (preset), ``world``, ``category``, ``noise`` (bool) and
@@ -227,7 +229,7 @@ def aggregate(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str, bool], 
     {(method_key, category, noise): {metric: {"mean", "std", "worlds"}}} with category in
     home / commercial / other / all; std is the sample standard deviation over worlds (0 for one).
     """
-    per_world, cat_of_world = _per_world(records)
+    per_world, cat_of_world = _per_world(records, level)
     grouped: dict[tuple[str, str, bool], dict[str, list[float]]] = {}
     for (method, world, noise), vals in per_world.items():
         for cat in (cat_of_world[world], "all"):
@@ -251,7 +253,7 @@ def _ours(agg: dict, method: str, cat: str = "all", noise: bool = False) -> dict
     return agg.get((method, cat, noise))
 
 
-def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
+def paper_tables(records: Iterable[dict[str, Any]], level: str = "image") -> list[Section]:
     """Our runs aggregated into the paper's mapping tables, the paper's numbers beside ours.
 
     Tables: RAVEL vs retrieval baselines, ablation, +noise (with the relative change against the
@@ -260,11 +262,11 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     paper row they sit beside is named in each row. Rows without runs show '—' for ours.
     """
     records = list(records)
-    agg = aggregate(records)
-    per_world, _ = _per_world(records)
+    agg = aggregate(records, level)
+    per_world, _ = _per_world(records, level)
     worlds = sorted({str(r["world"]) for r in records if r.get("metrics")})
     note = (
-        f"Ours: mean over {len(worlds)} world(s) of the image-level metrics (repeated runs of one world "
+        f"Ours: mean over {len(worlds)} world(s) of the {level}-level metrics (repeated runs of one world "
         "averaged first); paper: GRScenes, 10 worlds, MegaLoc descriptors. Our retrieval baselines use this "
         "pipeline's descriptor, beside the paper's closest row."
     )
@@ -293,7 +295,7 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
 
     sections.append(
         Section(
-            "Paper table: RAVEL vs retrieval baselines",
+            f"Paper table ({level} level): RAVEL vs retrieval baselines",
             [note],
             heads,
             flat_rows("ravel", ["top2", "top5", "ravel"], ["ViNT top 2", "ViNT top 5", "VGGT"]),
@@ -302,7 +304,7 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     )
     sections.append(
         Section(
-            "Paper table: ablation",
+            f"Paper table ({level} level): ablation",
             [],
             heads,
             flat_rows("ablation", ["topk-ann", "no-msf-avp", "no-msf", "ravel"]),
@@ -330,7 +332,7 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
         noise_rows.append(row)
     sections.append(
         Section(
-            "Paper table: robustness (+noise)",
+            f"Paper table ({level} level): robustness (+noise)",
             ["Relative change against the clean runs of the same method; ours on the worlds that have both."],
             heads,
             noise_rows,
@@ -341,11 +343,15 @@ def paper_tables(records: Iterable[dict[str, Any]]) -> list[Section]:
     for k in ("P", "R", "F1", "Acc"):
         cat_heads += [f"{k} ours", f"{k} paper"]
     for table, methods, title in (
-        ("per_category", ("top2", "top5", "ravel"), "Paper table: per category, baselines (mean ± std)"),
+        (
+            "per_category",
+            ("top2", "top5", "ravel"),
+            f"Paper table ({level} level): per category, baselines (mean ± std)",
+        ),
         (
             "ablation_per_category",
             ("topk-ann", "no-msf-avp", "no-msf", "ravel"),
-            "Paper table: per category, ablation (mean ± std)",
+            f"Paper table ({level} level): per category, ablation (mean ± std)",
         ),
     ):
         rows = []

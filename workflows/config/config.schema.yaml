@@ -55,6 +55,15 @@ properties:
     default:
     - bpl
     description: Localization methods (bpl and baselines) replayed on every stream.
+  report_name:
+    type: string
+    default: paper
+    pattern: ^[a-z0-9-]+$
+    description: 'Snakemake `paper` target: name of the report folder under reports_dir.'
+  reports_dir:
+    type: string
+    default: reports
+    description: Where reports are written.
   build:
     type: object
     additionalProperties: false

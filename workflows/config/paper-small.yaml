@@ -1,0 +1,25 @@
+# Reduced paper benchmark (`make paper-small`): 4 worlds at 0.6 scale, 320x240, every method, clean and +noise.
+# Choices for 2 CPU cores: ALIKED 1024 keypoints at the render size with faiss MNN (+ratio test) for
+# every method (LightGlue costs ~0.4-1 s per pair here), VLAD-32 descriptors.
+datadir: data/paper-small
+report_name: paper-small
+worlds: [home-0, home-1, commercial-0, commercial-1]
+conditions: [clean, noise]
+methods:
+  ravel: fast
+  ravel-factor: fast+loop-factor
+  top2: fast+top2
+  top5: fast+top5
+  topk-ann: fast+topk-ann
+  no-msf: fast+no-msf
+  no-msf-avp: fast+no-msf-avp
+  hloc: fast+hloc
+sim:
+  width: 320
+  height: 240
+  scale: 0.6
+  streams: 2
+  stream_frames: 200
+build:
+  export:
+    enabled: false
