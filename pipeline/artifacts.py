@@ -35,22 +35,22 @@ from pipeline import __version__
 from pipeline.errors import UserError
 
 __all__ = [
-    "Column",
-    "Table",
-    "TABLES",
     "META_KEY",
-    "RunLayout",
+    "TABLES",
+    "Column",
     "DatasetLayout",
-    "write_table",
-    "read_table",
-    "read_meta",
-    "write_json",
-    "read_json",
-    "fingerprint",
-    "file_fingerprint",
-    "is_fresh",
-    "git_commit",
+    "RunLayout",
+    "Table",
     "atomic_path",
+    "file_fingerprint",
+    "fingerprint",
+    "git_commit",
+    "is_fresh",
+    "read_json",
+    "read_meta",
+    "read_table",
+    "write_json",
+    "write_table",
 ]
 
 META_KEY = b"ulvn"

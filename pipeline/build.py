@@ -29,7 +29,7 @@ from pipeline.artifacts import RunLayout, git_commit, read_json, write_json
 from pipeline.config import BuildConfig, config_hash, to_dict
 from pipeline.errors import NotImplementedStage, UserError
 
-__all__ = ["STAGES", "main", "resolve_source", "run_lock", "print_summary", "build_hash"]
+__all__ = ["STAGES", "build_hash", "main", "print_summary", "resolve_source", "run_lock"]
 
 log = logging.getLogger(__name__)
 

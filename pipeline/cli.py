@@ -101,7 +101,6 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
-    from pipeline.artifacts import RunLayout
 
     fn = _stage("pipeline.colmap_export", "reconstruct", "reconstruct")
     out = fn(_existing_run(args.run))

@@ -20,7 +20,7 @@ import yaml
 
 from pipeline import config as C
 
-__all__ = ["schema", "render"]
+__all__ = ["render", "schema"]
 
 _FIELD_RE = re.compile(r"^\s+(\w+):\s*[^=#]+(?:=[^#]*)?#\s*(.+)$")
 

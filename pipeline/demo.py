@@ -15,7 +15,7 @@ from pathlib import Path
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json
 from pipeline.config import EvaluateConfig, LocalizeConfig, SimConfig, build_config
 
-__all__ = ["main", "DEMO_SIM"]
+__all__ = ["DEMO_SIM", "main"]
 
 log = logging.getLogger(__name__)
 

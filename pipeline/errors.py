@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["UserError", "NotImplementedStage"]
+__all__ = ["NotImplementedStage", "UserError"]
 
 
 class UserError(Exception):

@@ -41,7 +41,7 @@ from pipeline.config import BuildConfig, IngestConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["main", "scan", "probe", "Probe", "walk_files"]
+__all__ = ["Probe", "main", "probe", "scan", "walk_files"]
 
 log = logging.getLogger(__name__)
 

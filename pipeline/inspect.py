@@ -12,7 +12,7 @@ from typing import Any
 from pipeline.artifacts import RunLayout, read_json, read_meta
 from pipeline.errors import UserError
 
-__all__ = ["main", "collect"]
+__all__ = ["collect", "main"]
 
 
 def collect(run_dir: Path) -> dict[str, Any]:

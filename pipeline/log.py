@@ -12,7 +12,7 @@ import sys
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
 
-__all__ = ["setup", "progress", "is_quiet"]
+__all__ = ["is_quiet", "progress", "setup"]
 
 T = TypeVar("T")
 _QUIET = False

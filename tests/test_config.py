@@ -61,7 +61,7 @@ def test_yaml_configs_validate(tmp_path):
         C.from_dict(C.SimConfig, data.get("sim", {}), "sim")
     bad = tmp_path / "bad.yaml"
     bad.write_text("worlds: [kitchen]\n")
-    with pytest.raises(UserError, match="bad.yaml"):
+    with pytest.raises(UserError, match=r"bad\.yaml"):
         C.load_yaml(bad)
     with pytest.raises(UserError, match="not found"):
         C.load_yaml(tmp_path / "missing.yaml")

@@ -37,7 +37,7 @@ def messy(tmp_path: Path) -> Path:
     (f / "notes.txt").write_text("not a photo")
     (f / "fake.png").write_text("PNG? no")
     Image.fromarray(textured_image(2, (400, 400))).save(f / "huge.png")  # over the test's pixel limit
-    Image.fromarray((np.arange(64 * 48, dtype=np.uint16).reshape(48, 64) * 20)).save(f / "sixteen_bit.png")
+    Image.fromarray(np.arange(64 * 48, dtype=np.uint16).reshape(48, 64) * 20).save(f / "sixteen_bit.png")
     Image.fromarray(rgb).convert("L").save(f / "grey.png")
     Image.fromarray(rgb).convert("CMYK").save(f / "cmyk.jpg")
     Image.fromarray(rgb).convert("RGBA").save(f / "alpha.png")

@@ -67,8 +67,20 @@ def test_real_run_matches_build(tmp_path):
     # the same config through `build` gives the same map
     other = tmp_path / "build-run"
     proc = subprocess.run(
-        [sys.executable, "-m", "pipeline", "--quiet", "build", str(world), "--out", str(other), "--preset", "fast"]
-        + ["--config", str(DEMO)],
+        [
+            sys.executable,
+            "-m",
+            "pipeline",
+            "--quiet",
+            "build",
+            str(world),
+            "--out",
+            str(other),
+            "--preset",
+            "fast",
+            "--config",
+            str(DEMO),
+        ],
         capture_output=True,
         text=True,
         timeout=1200,
