@@ -163,6 +163,7 @@ def build_measured(
     env = dict(os.environ, PIPELINE_NO_PROGRESS="1")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     peak = 0
+    load_before = [round(x, 2) for x in os.getloadavg()]
     with open(log_path, "w") as out:
         t0 = time.perf_counter()
         child = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
@@ -188,6 +189,7 @@ def build_measured(
     return {
         "command": " ".join(_rel(c) for c in cmd[1:]),
         "returncode": child.returncode,
+        "load_average_before": load_before,
         "process_wall_s": round(wall, 3),
         "peak_tree_rss_mib": round(peak / 2**20, 1),
         "max_process_rss_mib": round(usage.ru_maxrss / 1024, 1),  # ru_maxrss is in KiB on Linux
@@ -199,9 +201,14 @@ def _rel(p: str | Path) -> str:
     """``p`` relative to the repository root when it lies inside it (reports carry no machine paths)."""
     s = str(p)
     try:
-        return str(Path(s).resolve().relative_to(ROOT))
-    except (ValueError, OSError):
+        resolved = Path(s).resolve()
+    except OSError:
         return s
+    if resolved.is_relative_to(ROOT):
+        return str(resolved.relative_to(ROOT))
+    if resolved.is_relative_to(ROOT.parent):  # a sibling folder such as ../shared/data
+        return os.path.relpath(resolved, ROOT)
+    return s
 
 
 # ------------------------------------------------------------------------------------ run contents
@@ -230,7 +237,8 @@ def collect_run(run_dir: Path) -> dict[str, Any]:
     out["calibration_pairs"] = cal_pairs
     if run.calibration.is_file():
         cal = read_json(run.calibration)
-        out["calibration"] = {k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "fallback_reason")}
+        keys = ("tau", "d_vpr", "fallback_used", "fallback_reason", "cluster_sizes", "centroids", "anchors")
+        out["calibration"] = {k: cal.get(k) for k in keys}
     if run.verified.is_file():
         meta = read_meta(run.verified)
         extra = meta.get("extra", {})
@@ -454,6 +462,11 @@ def _f(v: Any, nd: int = 2) -> str:
     return str(v)
 
 
+def _share(d: dict[str, Any]) -> float | None:
+    total = d["runs"]["ravel"]["totals"]["total_s"]
+    return 100.0 * d["shared_feature_time_s"] / total if total else None
+
+
 def _target_sentences(name: str, d: dict[str, Any]) -> list[str]:
     t, r = d["targets"], d["runs"]
     ra, ba = r["ravel"], r["baseline"]
@@ -469,8 +482,9 @@ def _target_sentences(name: str, d: dict[str, Any]) -> list[str]:
     out.append(
         f"- **Time ({name}): {'met' if t['time']['met'] else 'NOT met'}.** RAVEL took "
         f"{_f(ra['totals']['total_s'], 1)} s against the baseline's {_f(ba['totals']['total_s'], 1)} s "
-        f"(ratio {_f(tot, 3)}, target <= {TARGET_TIME_RATIO:.3f}); without the shared feature extraction "
-        f"({_f(d['shared_feature_time_s'], 1)} s) the ratio is {_f(d['ratios']['total_time_excl_features'], 3)}, and "
+        f"(ratio {_f(tot, 3)}, target <= {TARGET_TIME_RATIO:.3f}); the shared feature extraction "
+        f"({_f(d['shared_feature_time_s'], 1)} s) is {_f(_share(d), 0)} % of RAVEL's total. Without it the ratio is "
+        f"{_f(d['ratios']['total_time_excl_features'], 3)}, and "
         f"calibration + retrieval + verification alone {_f(d['ratios']['core_time'], 3)}. Against a baseline "
         f"that skipped calibration (fixed tau) it would be {_f(d['ratios']['total_time_vs_uncalibrated_baseline'], 3)}."
     )
@@ -528,10 +542,14 @@ def render_markdown(report: dict[str, Any]) -> str:
         lines[-1] += f". {ra['images_ok']} images ok of {ra['images_total']}."
         lines[-1] += f" Overrides for both methods: {', '.join(f'`{x}`' for x in d.get('sets', [])) or 'none'}."
         fe = d["feature_extraction"]
+        lf = fe["process"].get("load_average_before", [None])[0]
+        lr = ra["process"].get("load_average_before", [None])[0]
+        lb = ba["process"].get("load_average_before", [None])[0]
         lines += [
             "",
             f"Feature extraction, once, shared by both methods: {_f(d['shared_feature_time_s'], 1)} s "
-            f"(`build --until features`, peak RSS {_f(fe['process']['peak_tree_rss_mib'], 0)} MiB).",
+            f"(`build --until features`, peak RSS {_f(fe['process']['peak_tree_rss_mib'], 0)} MiB). "
+            f"1-min load average when each build started: features {_f(lf)}, RAVEL {_f(lr)}, baseline {_f(lb)}.",
         ]
         lines += ["", "Wall time per stage (s, from RUN/run.json):", ""]
         lines += ["| stage | RAVEL | baseline | ratio |", "|---|---:|---:|---:|"]
@@ -586,11 +604,35 @@ def render_markdown(report: dict[str, Any]) -> str:
         ]
         cal = ra.get("calibration") or {}
         if cal:
+            sizes = cal.get("cluster_sizes") or {}
+            cents = cal.get("centroids") or {}
             lines += [
                 "",
-                f"RAVEL calibration: tau = {_f(cal.get('tau'), 1)} inliers, d_VPR = {_f(cal.get('d_vpr'), 3)} "
-                f"(L2){' - FALLBACK: ' + str(cal.get('fallback_reason')) if cal.get('fallback_used') else ''}.",
+                "RAVEL calibration"
+                + (
+                    " (the baseline's is identical)"
+                    if (ba.get("calibration") or {}).get("tau") == cal.get("tau")
+                    and (ba.get("calibration") or {}).get("d_vpr") == cal.get("d_vpr")
+                    else f" (the baseline's: tau = {_f((ba.get('calibration') or {}).get('tau'), 1)})"
+                )
+                + ": tau = "
+                f"{_f(cal.get('tau'), 1)} inliers, d_VPR = {_f(cal.get('d_vpr'), 3)} (L2), anchors {cal.get('anchors')}, "
+                f"high cluster {sizes.get('high')} samples (centroid {_f(cents.get('high'), 1)}), low cluster "
+                f"{sizes.get('low')} (centroid {_f(cents.get('low'), 1)})"
+                f"{' - FALLBACK: ' + str(cal.get('fallback_reason')) if cal.get('fallback_used') else ''}.",
             ]
+            high = sizes.get("high")
+            if isinstance(high, int) and high < 5:
+                lines[-1] += (
+                    f" **Note:** the high (overlapping) cluster holds only {high} anchor pairs, so d_VPR is the "
+                    f"largest of {high} descriptor distances and tau the midpoint between two single samples; the "
+                    "radius is then likely too tight (see the candidate counts above)."
+                )
+            if ba.get("verified_with_model") and ba.get("edges") is not None:
+                lines[-1] += (
+                    f" The baseline verified {ba['verified_with_model']} pairs with a two-view model, of which "
+                    f"{ba['edges']} passed tau into its graph."
+                )
         ea, eb = ra.get("evaluation"), ba.get("evaluation")
         if ea and eb:
             lines += [

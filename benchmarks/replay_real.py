@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--conditions", nargs="+", default=["clean"])
     p.add_argument("--methods", nargs="+", default=METHODS)
     p.add_argument("--preset", default="fast")
+    p.add_argument("--reuse", action="store_true", help="keep an existing map (RUN/edges.parquet) instead of `build`")
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "localization" / "real_streams")
     args = p.parse_args(argv)
     start = time.time()
@@ -62,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         ds, run = args.work / name, args.work / f"{name}_run"
         if not (ds / "images.parquet").is_file():
             _run([py, "-m", f"pipeline.replay.sources.{ADAPTER[name]}", str(args.data / SOURCES[name]), str(ds)], env)
-        _run([py, "-m", "pipeline", "--quiet", "build", str(ds), "--out", str(run), "--preset", args.preset], env)
+        if not (args.reuse and (run / "edges.parquet").is_file()):
+            _run([py, "-m", "pipeline", "--quiet", "build", str(ds), "--out", str(run), "--preset", args.preset], env)
         stream = ds / "streams" / "query"
         for cond in args.conditions:
             for m in args.methods:

@@ -134,6 +134,7 @@ class RetrievalConfig:
     mode: RetrievalMode = RetrievalMode.RADIUS  # radius (RAVEL) or top-k (baselines)
     k: int = 20  # neighbours per image in top-k mode, count
     max_per_image: int = 8  # cap on radius neighbours per image (nearest first), count; bounds verification
+    min_per_image: int = 2  # radius mode: the nearest neighbours always kept, even beyond d_VPR (0 = paper), count
     index: str = "flat"  # faiss index: flat | hnsw (approximate, for large collections)
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
 

@@ -374,6 +374,7 @@ def run_episode(
     decision = planner.start(observe())
     rows: list[dict[str, Any]] = []
     length, collisions, success, steps = 0.0, 0, False, 0
+    target_vertex, last_seen = decision.subgoal, decision.subgoal
     for step in range(cfg.max_steps):
         x, y, yaw = agent.pose
         row = {"step": step, "x_m": x, "y_m": y, "yaw_rad": yaw}
@@ -386,8 +387,10 @@ def run_episode(
         if kidnap is not None and step == kidnap[0]:
             agent.kidnap(*kidnap[1])
         else:
-            sub = vertex_pose[decision.subgoal]
-            target = goal_pose if decision.subgoal == planner.goal or not np.isfinite(sub).all() else tuple(sub)
+            target_vertex = _commit(target_vertex, decision.subgoal, last_seen, planner.goal, vertex_pose, agent)
+            last_seen = decision.subgoal
+            sub = vertex_pose[target_vertex]
+            target = goal_pose if target_vertex == planner.goal or not np.isfinite(sub).all() else tuple(sub)
             v, omega = controller.command(target)
             if agent.step(v, omega, cfg.dt_s):
                 collisions += 1
@@ -407,6 +410,25 @@ def run_episode(
         "goal_vertex": planner.goal,
     }
     return episode, rows
+
+
+def _commit(current: int, proposed: int, last: int, goal: int, vertex_pose: np.ndarray, agent: Any) -> int:
+    """The subgoal the controller drives to: BASS's proposal, debounced.
+
+    A one-step flicker of the MAP vertex between two places makes BASS alternate between two
+    subgoals, and a controller that obeys each one turns back and forth on the spot. The target
+    therefore changes only when the proposal is the same two steps in a row, when the current
+    target is reached, or when the proposal is the goal; an intermediate subgoal the robot
+    already stands on is skipped in favour of keeping the current target.
+    """
+    x, y, _ = agent.pose
+    pose = vertex_pose[proposed]
+    at_proposed = np.isfinite(pose).all() and math.hypot(pose[0] - x, pose[1] - y) <= 0.3
+    cur = vertex_pose[current]
+    reached = not np.isfinite(cur).all() or math.hypot(cur[0] - x, cur[1] - y) <= 0.3
+    if proposed == goal or (proposed == last and not at_proposed) or reached:
+        return proposed
+    return current
 
 
 def _vertex_poses(md: MapData, world: DatasetLayout) -> np.ndarray:

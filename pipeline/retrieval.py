@@ -160,6 +160,20 @@ def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return _finish(rows, cols, d2s)
 
 
+def _union(
+    a1: np.ndarray, b1: np.ndarray, d1: np.ndarray, a2: np.ndarray, b2: np.ndarray, d2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Union of two pair lists (a < b in both), sorted by (a, b), without duplicates."""
+    a = np.concatenate([a1, a2]).astype(np.int64)
+    b = np.concatenate([b1, b2]).astype(np.int64)
+    d = np.concatenate([d1, d2]).astype(np.float32)
+    order = np.lexsort((b, a))
+    a, b, d = a[order], b[order], d[order]
+    keep = np.ones(len(a), bool)
+    keep[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
+    return a[keep], b[keep], d[keep]
+
+
 def degree_stats(n: int, a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     """min / mean / max number of candidates per image over n images."""
     if n == 0:
@@ -193,6 +207,11 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         radius = d_vpr * float(rc.radius_scale)
         a, b, d = radius_pairs(x, radius, rc.max_per_image, rc.index)
         what = f"radius {radius:.4f} (d_VPR {d_vpr:.4f} x {rc.radius_scale}), cap {rc.max_per_image}, index {rc.index}"
+        if rc.min_per_image > 0:
+            # A calibrated radius can be tight when the anchors' strong matches are all near copies;
+            # keeping each image's nearest neighbours stops that from fragmenting the map.
+            a, b, d = _union(a, b, d, *topk_pairs(x, rc.min_per_image))
+            what += f", plus the {rc.min_per_image} nearest per image"
     else:
         a, b, d = topk_pairs(x, rc.k)
         radius = None

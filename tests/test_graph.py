@@ -116,5 +116,5 @@ def test_stage_image_without_keypoints_is_isolated(tmp_path: Path) -> None:
     stats = json.loads(run.graph_stats.read_text())
     assert 4 not in set(edges["i"]) | set(edges["j"])
     assert stats["isolated_vertex_ids"] == [4] and stats["isolated_without_keypoints"] == [4]
-    assert stats["vertices"] == 9 and stats["tau"] > 0 and stats["loop_rule"] == "factor"
+    assert stats["vertices"] == 9 and stats["tau"] > 0 and stats["loop_rule"] == cfg.graph.loop_rule.value
     assert stats["msf_edges"] + stats["loop_edges"] == stats["edges"] == len(edges)

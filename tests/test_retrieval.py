@@ -89,3 +89,20 @@ def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
     assert len(table(run.candidates, "candidates")) == 9 * 8 // 2
     meta = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run.candidates).metadata[b"ulvn"])
     assert meta["extra"]["per_image"]["max"] == 8
+
+
+def test_min_per_image_keeps_nearest_beyond_a_tight_radius(tmp_path: Path) -> None:
+    from pipeline import retrieval
+    from pipeline.config import build_config
+    from tests.test_verify import table, warped_images, write_run
+
+    cfg = build_config("sift", {"retrieval": {"min_per_image": 2}})
+    run = write_run(tmp_path, cfg, warped_images(per_group=3))
+    write_json(run.calibration, {"tau": 20.0, "d_vpr": 1e-6})  # a radius that holds nothing
+    retrieval.main(cfg, run)
+    c = table(run.candidates, "candidates")
+    deg = np.bincount(np.concatenate([c["i"], c["j"]]), minlength=9)
+    assert (deg >= 2).all() and len(c) <= 9 * 2
+    paper = build_config("sift", {"retrieval": {"min_per_image": 0}})
+    retrieval.main(paper, run)
+    assert len(table(run.candidates, "candidates")) == 0

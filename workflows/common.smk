@@ -9,6 +9,7 @@ validate(config, "config/config.schema.yaml")
 DATADIR = config.get("datadir", "data")
 CONFIGFILE = workflow.configfiles[-1]
 PIPELINE = f"{sys.executable} -m pipeline --quiet"
+CONDA_ENV = "envs/pipeline.yaml"
 
 
 wildcard_constraints:
@@ -55,3 +56,24 @@ def all_targets():
         for condition in config.get("conditions", ["clean"])
         for method in config["methods"]
     ]
+
+
+def all_runs():
+    return [
+        run_dir(scene, condition, method)
+        for scene in config["worlds"]
+        for condition in config.get("conditions", ["clean"])
+        for method in config["methods"]
+    ]
+
+
+def clean_world_of(wildcards):
+    return world_dir(wildcards.scene, "clean")
+
+
+def noisy_world_of(wildcards):
+    return world_dir(wildcards.scene, "noise")
+
+
+def reports_root(wildcards):
+    return config.get("reports_dir", "reports")

@@ -10,9 +10,12 @@ rule evaluate:
         f"{RUN}/evaluation.json",
     log:
         f"{RUN}/logs/evaluate.log",
+    conda:
+        CONDA_ENV
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         config=CONFIGFILE,
     shell:
-        "{PIPELINE} evaluate {params.run} --gt {params.world} --config {params.config} > {log} 2>&1"
+        "{params.pipeline} evaluate {params.run} --gt {params.world} --config {params.config} > {log} 2>&1"

@@ -11,8 +11,11 @@ rule map_ingest:
         f"{RUN}/images.parquet",
     log:
         f"{RUN}/logs/ingest.log",
+    conda:
+        CONDA_ENV
     threads: 1
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -20,7 +23,7 @@ rule map_ingest:
         config=CONFIGFILE,
         until="ingest",
     shell:
-        "{PIPELINE} build {params.world} --out {params.run} --preset {params.preset} "
+        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
         "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
         "--set build.verify.workers={threads} --until {params.until} > {log} 2>&1"
 
@@ -33,6 +36,7 @@ use rule map_ingest as map_describe with:
     log:
         f"{RUN}/logs/describe.log",
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -50,6 +54,7 @@ use rule map_ingest as map_calibrate with:
     log:
         f"{RUN}/logs/calibrate.log",
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -66,6 +71,7 @@ use rule map_ingest as map_retrieve with:
     log:
         f"{RUN}/logs/retrieve.log",
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -83,6 +89,7 @@ use rule map_ingest as map_verify with:
         f"{RUN}/logs/verify.log",
     threads: 2
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -100,6 +107,7 @@ use rule map_ingest as map_prune with:
     log:
         f"{RUN}/logs/prune.log",
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -116,6 +124,7 @@ use rule map_ingest as map_export with:
     log:
         f"{RUN}/logs/export.log",
     params:
+        pipeline=PIPELINE,
         world=world_of,
         run=run_of,
         preset=preset_of,
@@ -131,8 +140,11 @@ rule perturb_world:
         f"{DATADIR}/worlds-noise/{{scene}}/images.parquet",
     log:
         f"{DATADIR}/worlds-noise/{{scene}}.log",
+    conda:
+        CONDA_ENV
     params:
-        world=f"{DATADIR}/worlds/{{scene}}",
-        out=f"{DATADIR}/worlds-noise/{{scene}}",
+        pipeline=PIPELINE,
+        world=clean_world_of,
+        out=noisy_world_of,
     shell:
-        "{PIPELINE} perturb {params.world} --out {params.out} > {log} 2>&1"
+        "{params.pipeline} perturb {params.world} --out {params.out} > {log} 2>&1"

@@ -3,15 +3,6 @@
 REPORT = f"{config.get('reports_dir', 'reports')}/{config.get('report_name', 'paper')}"
 
 
-def all_runs():
-    return [
-        run_dir(scene, condition, method)
-        for scene in config["worlds"]
-        for condition in config.get("conditions", ["clean"])
-        for method in config["methods"]
-    ]
-
-
 rule paper:
     input:
         all_targets(),
@@ -20,10 +11,13 @@ rule paper:
         f"{REPORT}/index.html",
     log:
         f"{DATADIR}/logs/report-{config.get('report_name', 'paper')}.log",
+    conda:
+        CONDA_ENV
     params:
+        pipeline=PIPELINE,
         name=config.get("report_name", "paper"),
-        root=config.get("reports_dir", "reports"),
+        root=reports_root,
         runs=all_runs(),
     shell:
-        "{PIPELINE} report {params.name} {params.runs} --out-root {params.root} "
+        "{params.pipeline} report {params.name} {params.runs} --out-root {params.root} "
         "--title 'Mapping benchmark ({params.name})' > {log} 2>&1"

@@ -12,8 +12,11 @@ rule simulate:
         world=f"{DATADIR}/worlds/{{scene}}/world.json",
     log:
         f"{DATADIR}/logs/simulate/{{scene}}.log",
+    conda:
+        CONDA_ENV
     threads: 1
     params:
+        pipeline=PIPELINE,
         out=f"{DATADIR}/worlds/{{scene}}",
         width=SIM.get("width", 640),
         height=SIM.get("height", 360),
@@ -22,6 +25,6 @@ rule simulate:
         stream_frames=SIM.get("stream_frames", 200),
         config=CONFIGFILE,
     shell:
-        "{PIPELINE} simulate --scene {wildcards.scene} --out {params.out} --config {params.config} "
+        "{params.pipeline} simulate --scene {wildcards.scene} --out {params.out} --config {params.config} "
         "--width {params.width} --height {params.height} --scale {params.scale} "
         "--streams {params.streams} --stream-frames {params.stream_frames} > {log} 2>&1"

@@ -221,6 +221,10 @@ properties:
             type: integer
             default: 8
             description: cap on radius neighbours per image (nearest first), count; bounds verification
+          min_per_image:
+            type: integer
+            default: 2
+            description: 'radius mode: the nearest neighbours always kept, even beyond d_VPR (0 = paper), count'
           index:
             type: string
             default: flat
@@ -230,7 +234,7 @@ properties:
             default: 1.0
             description: multiplies the calibrated d_VPR (sensitivity studies)
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
-          ''int'' = 8, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
+          ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
       verify:
         type: object
         additionalProperties: false
