@@ -502,6 +502,10 @@ def _target_sentences(name: str, d: dict[str, Any]) -> list[str]:
     return out
 
 
+def _long_side_label(value: int) -> str:
+    return {-1: "the rendered size", 0: "the preset's (never upsampled)"}.get(value, f"{value} px")
+
+
 def render_markdown(report: dict[str, Any]) -> str:
     """The human-readable report (tables + target sentences) of a :func:`main` result."""
     m, s = report["machine"], report["settings"]
@@ -516,7 +520,11 @@ def render_markdown(report: dict[str, Any]) -> str:
         "",
         f"- command: `{report['command']}`",
         f"- git commit: `{report['git_commit']}`"
-        + (" (working tree had uncommitted changes)" if report["git_dirty"] else ""),
+        + (
+            f" (uncommitted changes at start in: {', '.join(report.get('git_dirty_files', [])) or '?'})"
+            if report["git_dirty"]
+            else " (clean working tree at start)"
+        ),
         f"- machine: {m.get('nproc')} CPUs ({m.get('cpu_model', '?')}), {m.get('ram_gib', '?')} GiB RAM, "
         f"{m.get('platform')}, Python {m.get('python')}, OMP_NUM_THREADS={m.get('omp_num_threads') or 'unset'}",
         f"- load average at start: {' / '.join(f'{x:.2f}' for x in report['load_average_start'])} (1/5/15 min); "
@@ -524,7 +532,7 @@ def render_markdown(report: dict[str, Any]) -> str:
         "engineers, so absolute times are noisy; both methods ran back to back under similar load.",
         f"- started {report['started_at']}, benchmark wall time {report['wall_time_s']:.0f} s",
         f"- settings: world `{s['world_scene']}` at scale {s['scale']:g}, {s['width']}x{s['height']} px, no streams; "
-        f"features on the world at {'the rendered size' if s['world_long_side'] < 0 else s['world_long_side']}; "
+        f"feature long side on the world: {_long_side_label(s['world_long_side'])}; "
         f"{s['extractor']} {s['max_keypoints']} keypoints, matcher {s['matcher']}; verify workers {s['verify_workers']}",
         "",
         "## Targets",
@@ -687,9 +695,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--world-long-side",
         type=int,
-        default=-1,
-        help="feature resolution (long side, px) on the world; -1 = the rendered size (no resampling), "
-        "0 = the preset's resize_long_side",
+        default=0,
+        help="feature resolution (long side, px) on the world; 0 = the preset's resize_long_side (the "
+        "features stage never upsamples), -1 = the rendered size",
     )
     p.add_argument("--workers", type=int, default=None, help="override build.verify.workers for both methods")
     p.add_argument(
@@ -709,6 +717,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
     load_start = list(os.getloadavg())
     t_all = time.perf_counter()
+    commit = _git("rev-parse", "HEAD")  # the code the benchmark starts with
+    dirty = _git("status", "--porcelain", "--untracked-files=no")
     work = Path(args.work)
     if not work.is_absolute():
         work = ROOT / work
@@ -746,8 +756,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     report: dict[str, Any] = {
         "benchmark": "mapping",
         "command": " ".join(["python -m benchmarks.bench_mapping", *(argv if argv is not None else sys.argv[1:])]),
-        "git_commit": _git("rev-parse", "HEAD"),
-        "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "git_commit": commit,
+        "git_dirty": bool(dirty),
+        "git_dirty_files": sorted(line[3:] for line in (dirty or "").splitlines()),
         "machine": machine_info(),
         "started_at": started,
         "load_average_start": [round(x, 2) for x in load_start],
