@@ -77,3 +77,12 @@ def noisy_world_of(wildcards):
 
 def reports_root(wildcards):
     return config.get("reports_dir", "reports")
+
+
+def features_preset(wildcards):
+    """All methods of a benchmark share one feature config: the first method's preset extracts them."""
+    return next(iter(config["methods"].values()))
+
+
+def shared_features_marker(wildcards):
+    return f"{feature_cache_of(wildcards)}/features-run/images.parquet"

@@ -4,9 +4,32 @@
 RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 
 
+rule shared_features:
+    input:
+        world_images_of,
+    output:
+        f"{DATADIR}/cache/{{scene}}-{{condition}}/features-run/images.parquet",
+    log:
+        f"{DATADIR}/cache/{{scene}}-{{condition}}/features.log",
+    conda:
+        CONDA_ENV
+    threads: 2
+    params:
+        pipeline=PIPELINE,
+        world=world_of,
+        run=f"{DATADIR}/cache/{{scene}}-{{condition}}/features-run",
+        preset=features_preset,
+        cache=feature_cache_of,
+        config=CONFIGFILE,
+    shell:
+        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+        "--feature-cache {params.cache}/features --config {params.config} --until features > {log} 2>&1"
+
+
 rule map_ingest:
     input:
         world_images_of,
+        shared_features_marker,
     output:
         f"{RUN}/images.parquet",
     log:
