@@ -11,6 +11,7 @@ include: "workflows/common.smk"
 include: "workflows/sim.smk"
 include: "workflows/map.smk"
 include: "workflows/evaluate.smk"
+include: "workflows/replay.smk"
 include: "workflows/paper.smk"
 
 
@@ -18,3 +19,8 @@ rule all:
     default_target: True
     input:
         all_targets(),
+
+
+rule navigate_all:
+    input:
+        navigation_targets(),

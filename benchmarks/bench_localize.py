@@ -50,7 +50,9 @@ def _machine() -> dict:
     }
 
 
-def run_one(n_target: int, frames: int, dim: int, shortlist: int, support: int, exact_frames: int, seed: int) -> dict:
+def run_one(
+    n_target: int, frames: int, dim: int, shortlist: int, support: int, exact_frames: int, seed: int, noise: float
+) -> dict:
     import numpy as np
 
     sys.path.insert(0, str(ROOT))
@@ -69,7 +71,7 @@ def run_one(n_target: int, frames: int, dim: int, shortlist: int, support: int, 
     z = latent @ mix
     z /= np.linalg.norm(z, axis=1, keepdims=True)
     walk = synthetic_walk(edges, n, frames, rng)
-    q = z[walk] + 1.6 * rng.standard_normal((frames, dim), dtype=np.float32) / np.sqrt(dim)
+    q = z[walk] + noise * rng.standard_normal((frames, dim), dtype=np.float32) / np.sqrt(dim)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     t_data = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -137,8 +139,9 @@ def _markdown(res: dict) -> str:
         f"- threads: BLAS/OpenMP pinned to {res['threads']}; load average at start {res['load_start']}, end {res['load_end']}"
         " (the machine is shared: other jobs inflate the numbers)",
         f"- wall time: {res['wall_s']:.1f} s",
-        f"- settings: {res['dim']}-D descriptors, K = 3, shortlist M = {res['shortlist']}, sparse belief S = {res['support']},"
-        " adaptive lambda, piecewise fusion (the defaults)",
+        f"- settings: {res['dim']}-D descriptors, query noise {res['noise']}, K = 3, shortlist M = {res['shortlist']},"
+        f" sparse belief S = {res['support']}, otherwise the `LocalizeConfig` defaults ({res['localize_defaults']['lambda_mode']}"
+        f" lambda, {res['localize_defaults']['fusion']} fusion)",
         "",
         "Per-update latency (mean over frames after 5 warm-up frames; median and p95 in the JSON), accuracy = MAP vertex"
         " equals the walk's vertex, agreement = same MAP as the exact filter, speed-up = exact mean / mode mean.",
@@ -181,11 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--support", type=int, default=256)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise", type=float, default=3.0, help="query noise (x unit-vector noise / sqrt(D))")
     p.add_argument("--out", type=Path, default=ROOT / "reports" / "bench" / "localize")
     p.add_argument("--one", type=int, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.one:
-        res = run_one(args.one, args.frames, args.dim, args.shortlist, args.support, args.exact_frames, args.seed)
+        res = run_one(
+            args.one, args.frames, args.dim, args.shortlist, args.support, args.exact_frames, args.seed, args.noise
+        )
         print(json.dumps(res))
         return 0
     start = time.time()
@@ -220,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{n}: " + ", ".join(f"{k} {m['mean_ms']:.3f} ms" for k, m in sizes[-1]["modes"].items()), flush=True)
     sys.path.insert(0, str(ROOT))
     from pipeline.artifacts import git_commit
+    from pipeline.config import LocalizeConfig, to_dict
 
     res = {
         "command": "python benchmarks/bench_localize.py " + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -232,6 +239,8 @@ def main(argv: list[str] | None = None) -> int:
         "dim": args.dim,
         "shortlist": args.shortlist,
         "support": args.support,
+        "noise": args.noise,
+        "localize_defaults": to_dict(LocalizeConfig()),
         "sizes": sizes,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -49,13 +49,18 @@ def feature_cache_of(wildcards):
     return f"{DATADIR}/cache/{wildcards.scene}-{wildcards.condition}"
 
 
-def all_targets():
+def evaluation_targets():
     return [
         f"{run_dir(scene, condition, method)}/evaluation.json"
         for scene in config["worlds"]
         for condition in config.get("conditions", ["clean"])
         for method in config["methods"]
     ]
+
+
+def all_targets():
+    """Every map's evaluation and every localization replay (navigation: `snakemake navigate_all`)."""
+    return evaluation_targets() + replay_targets()
 
 
 def all_runs():
@@ -86,3 +91,37 @@ def features_preset(wildcards):
 
 def shared_features_marker(wildcards):
     return f"{feature_cache_of(wildcards)}/features-run/images.parquet"
+
+
+def stream_names():
+    return [f"stream{k:02d}" for k in range(config.get("sim", {}).get("streams", 3))]
+
+
+def stream_dir_of(wildcards):
+    return f"{world_dir(wildcards.scene)}/streams/{wildcards.stream}"
+
+
+def world_json_of(wildcards):
+    # the simulate rule writes the streams with the world; world.json stands for all of them
+    return f"{world_dir(wildcards.scene)}/world.json"
+
+
+def replay_targets():
+    return [
+        f"{run_dir(scene, condition, method)}/localization/{stream}__{qcond}__{loc}.parquet"
+        for scene in config["worlds"]
+        for condition in config.get("conditions", ["clean"])
+        for method in config["methods"]
+        for stream in stream_names()
+        for qcond in config.get("localize_conditions", ["clean"])
+        for loc in config.get("localize_methods", ["bpl"])
+    ]
+
+
+def navigation_targets():
+    return [
+        f"{run_dir(scene, condition, method)}/navigation/episodes.parquet"
+        for scene in config["worlds"]
+        for condition in config.get("conditions", ["clean"])
+        for method in config["methods"]
+    ]

@@ -5,7 +5,7 @@ REPORT = f"{config.get('reports_dir', 'reports')}/{config.get('report_name', 'pa
 
 rule paper:
     input:
-        all_targets(),
+        evaluation_targets(),
     output:
         f"{REPORT}/README.md",
         f"{REPORT}/index.html",

@@ -55,6 +55,11 @@ properties:
     default:
     - bpl
     description: Localization methods (bpl and baselines) replayed on every stream.
+  navigate_episodes:
+    type: integer
+    default: 10
+    minimum: 1
+    description: 'Snakemake `navigate_all`: BASS episodes per map.'
   report_name:
     type: string
     default: paper
