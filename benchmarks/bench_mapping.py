@@ -681,7 +681,7 @@ def render_markdown(report: dict[str, Any]) -> str:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="benchmarks.bench_mapping", description=__doc__.split("\n\n")[0])
     p.add_argument("--world-scene", default="home-0", help="simulated benchmark world ('none' to skip)")
-    p.add_argument("--scale", type=float, default=0.5, help="world size factor (0.5: 123 nodes, 246 images)")
+    p.add_argument("--scale", type=float, default=0.5, help="world size factor (home-0 at 0.5: 123 nodes, 246 images)")
     p.add_argument("--width", type=int, default=320, help="rendered image width, px")
     p.add_argument("--height", type=int, default=240, help="rendered image height, px")
     p.add_argument("--preset", default="fast", help="RAVEL preset; the baseline is '<preset>+hloc'")
@@ -758,7 +758,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "command": " ".join(["python -m benchmarks.bench_mapping", *(argv if argv is not None else sys.argv[1:])]),
         "git_commit": commit,
         "git_dirty": bool(dirty),
-        "git_dirty_files": sorted(line[3:] for line in (dirty or "").splitlines()),
+        "git_dirty_files": sorted(line.split(maxsplit=1)[-1] for line in (dirty or "").splitlines() if line.strip()),
         "machine": machine_info(),
         "started_at": started,
         "load_average_start": [round(x, 2) for x in load_start],

@@ -1,9 +1,9 @@
-# Reduced paper benchmark (`make paper-small`): 4 worlds at 0.6 scale, 320x240, every method, clean and +noise.
+# Reduced paper benchmark (`make paper-small`): 2 worlds (one home, one commercial) at 0.6 scale, 320x240, every method, clean and +noise.
 # Choices for 2 CPU cores: ALIKED 1024 keypoints at the render size with faiss MNN (+ratio test) for
 # every method (LightGlue costs ~0.4-1 s per pair here), VLAD-32 descriptors.
 datadir: data/paper-small
 report_name: paper-small
-worlds: [home-0, home-1, commercial-0, commercial-1]
+worlds: [home-1, commercial-1]
 conditions: [clean, noise]
 methods:
   ravel: fast
