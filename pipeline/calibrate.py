@@ -115,7 +115,15 @@ def derive_thresholds(inliers: np.ndarray, distances: np.ndarray, cc: Calibratio
     elif len(np.unique(c)) < 2:
         reason = f"all {n} samples have the same inlier count ({c[0]:g})"
     else:
-        labels, cent = two_means(c, cc.seed)
+        if cc.cluster_space not in ("linear", "log"):
+            raise UserError("calibration.cluster_space", f"'{cc.cluster_space}' is not one of: linear, log")
+        # Inlier counts are heavy-tailed: a few near-duplicate pairs (hundreds of inliers) pull the
+        # high centroid so far up that every ordinary overlap (10-30 inliers) lands in S_l. In log
+        # space the split falls between "no geometry" and "some geometry" instead.
+        labels, _ = two_means(np.log1p(c) if cc.cluster_space == "log" else c, cc.seed)
+        if labels.all() or not labels.any():
+            labels, _ = two_means(c, cc.seed)
+        cent = np.array([float(c[labels == 0].mean()), float(c[labels == 1].mean())])
         sizes = {"high": int(labels.sum()), "low": int(n - labels.sum())}
         out.update(labels=labels, cluster_sizes=sizes, centroids={"low": float(cent[0]), "high": float(cent[1])})
         if min(sizes.values()) < cc.min_cluster_size:

@@ -127,6 +127,7 @@ class CalibrationConfig:
     fallback_d_vpr: float = 1.7  # retrieval radius when 2-means is degenerate (paper), L2 distance
     min_cluster_size: int = 2  # each 2-means cluster needs at least this many samples, count
     min_cluster_gap: float = 2.0  # centroids closer than this many inliers count as degenerate
+    cluster_space: str = "log"  # 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -20,7 +20,7 @@ __all__ = ["DEMO_SIM", "main"]
 log = logging.getLogger(__name__)
 
 # Small enough for < 10 minutes on 2 cores, large enough to have rooms, doors and a loop.
-DEMO_SIM = SimConfig(width=320, height=240, scale=0.6, streams=1, stream_frames=120)
+DEMO_SIM = SimConfig(width=320, height=240, scale=0.5, streams=1, stream_frames=100)
 
 
 def main(out: Path, scene: str = "home-0", preset: str = "fast", fresh: bool = False) -> int:
@@ -68,7 +68,10 @@ def main(out: Path, scene: str = "home-0", preset: str = "fast", fresh: bool = F
         summary_path = Path(loc_out).with_suffix(".json")
         if summary_path.is_file():
             s = read_json(summary_path)
-            print(f"      accuracy={s.get('accuracy')} within_1_hop={s.get('within_1_hop_accuracy')}")
+            print(
+                f"      accuracy={s.get('accuracy'):.3f} within 1 hop={s.get('accuracy_within_1_hop'):.3f} "
+                f"on difficult frames={s.get('accuracy_difficult'):.3f} ({s.get('frames')} frames)"
+            )
     else:
         print("[4/4] the world has no recorded streams; localization skipped")
 

@@ -104,3 +104,17 @@ def test_stage_writes_json_samples_and_plot(tmp_path: Path) -> None:
     calibrate.main(ann, run)
     c = json.loads(run.calibration.read_text())
     assert c["fallback_used"] and c["num_samples"] == 0 and "not needed" in c["fallback_reason"]
+
+
+def test_log_space_split_keeps_ordinary_overlaps_in_the_high_cluster() -> None:
+    """Two near-duplicates (111, 238 inliers) must not push every ordinary overlap into S_l."""
+    from pipeline.calibrate import derive_thresholds
+    from pipeline.config import CalibrationConfig
+
+    inliers = np.array([0] * 60 + [1, 2] + [9, 10, 14, 15, 15, 21, 25] + [111, 238], np.float64)
+    distances = np.where(inliers > 5, 1.0 + inliers / 1000.0, 1.5)
+    lin = derive_thresholds(inliers, distances, CalibrationConfig(cluster_space="linear", min_cluster_size=2))
+    log = derive_thresholds(inliers, distances, CalibrationConfig(cluster_space="log", min_cluster_size=2))
+    assert lin["cluster_sizes"]["high"] == 2 and lin["tau"] == pytest.approx((111 + 25) / 2)
+    assert log["cluster_sizes"]["high"] == 9 and log["tau"] == pytest.approx((9 + 2) / 2)
+    assert log["d_vpr"] == pytest.approx(distances[inliers > 5].max())

@@ -205,8 +205,13 @@ properties:
             type: number
             default: 2.0
             description: centroids closer than this many inliers count as degenerate
+          cluster_space:
+            type: string
+            default: log
+            description: 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
-          ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0)'
+          ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
+          cluster_space: ''str'' = ''log'')'
       retrieval:
         type: object
         additionalProperties: false
