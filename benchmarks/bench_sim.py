@@ -106,7 +106,10 @@ def match_pairs(ds: Path, pairs: int, rng: np.random.Generator) -> dict:
             return 0
         k0 = f0["keypoints"][0].numpy()[idx[:, 0]]
         k1 = f1["keypoints"][0].numpy()[idx[:, 1]]
-        _, mask = cv2.findFundamentalMat(k0, k1, cv2.USAC_MAGSAC, 1.5, 0.999, 10000)
+        try:
+            _, mask = cv2.findFundamentalMat(k0, k1, cv2.USAC_MAGSAC, 1.5, 0.999, 10000)
+        except cv2.error:  # degenerate match sets (e.g. collinear) make USAC assert: no model
+            return 0
         return int(mask.sum()) if mask is not None else 0
 
     t0 = time.perf_counter()
