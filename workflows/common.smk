@@ -7,7 +7,9 @@ from snakemake.utils import validate
 validate(config, "config/config.schema.yaml")
 
 DATADIR = config.get("datadir", "data")
-CONFIGFILE = workflow.configfiles[-1]
+# The config the run was started with: the last --configfile on the command line (Snakemake lists
+# those before the Snakefile's own `configfile:` default), else that default.
+CONFIGFILE = (list(workflow.overwrite_configfiles) or list(workflow.configfiles))[-1]
 PIPELINE = f"{sys.executable} -m pipeline --quiet"
 CONDA_ENV = "envs/pipeline.yaml"
 
