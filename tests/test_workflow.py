@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from pipeline.artifacts import read_json, read_meta
@@ -86,5 +88,13 @@ def test_real_run_matches_build(tmp_path):
         timeout=1200,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    for name in ("candidates.parquet", "verified.parquet", "edges.parquet"):
-        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], name
+    # Same pairs, same inlier counts, same map. Descriptor floats may differ in the last bit: the
+    # workflow extracts features in a 2-thread job, `build` with the default thread count.
+    assert read_meta(run / "edges.parquet")["content"] == read_meta(other / "edges.parquet")["content"]
+    for name in ("candidates.parquet", "verified.parquet"):
+        a, b = pq.read_table(run / name).to_pandas(), pq.read_table(other / name).to_pandas()
+        assert (a[["i", "j"]].to_numpy() == b[["i", "j"]].to_numpy()).all(), name
+        assert np.allclose(a["distance"], b["distance"], atol=1e-5), name
+    va, vb = pq.read_table(run / "verified.parquet").to_pandas(), pq.read_table(other / "verified.parquet").to_pandas()
+    assert (va["inliers"].to_numpy() == vb["inliers"].to_numpy()).all()
+    assert (run / "localization" / "stream00__clean__bpl.parquet").is_file()
