@@ -88,32 +88,22 @@ def _git(*args: str) -> str | None:
 
 
 def machine_info() -> dict[str, Any]:
-    """nproc, RAM (MemTotal of /proc/meminfo), CPU model, platform, Python, torch threads policy."""
+    """The report's machine facts (nproc, RAM, CPU model, platform) plus Python, threads and affinity."""
+    from pipeline.report import machine_info as base_info
+
+    base = base_info()
     info: dict[str, Any] = {
-        "nproc": os.cpu_count(),
-        "platform": platform.platform(),
+        "nproc": base["nproc"],
+        "platform": base["platform"],
+        "ram_gib": base["ram_gib"],
+        "cpu_model": base["cpu"],
         "python": platform.python_version(),
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS", ""),
     }
     try:
-        affinity = len(os.sched_getaffinity(0))
+        info["cpus_usable"] = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
-        affinity = None
-    info["cpus_usable"] = affinity
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemTotal:"):
-                info["ram_gib"] = round(int(line.split()[1]) / 1024**2, 2)
-                break
-    except OSError:
-        pass
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                info["cpu_model"] = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+        info["cpus_usable"] = None
     return info
 
 
