@@ -140,6 +140,8 @@ def method_key(preset: str) -> str:
     for part in reversed(parts):
         if part in _BASELINES:
             return part
+    if "loop-factor" in parts or "loop-kmeans" in parts:  # a loop-rule variant is not the RAVEL row
+        return "ravel-" + next(p for p in parts if p.startswith("loop-"))[5:]
     return "ravel"
 
 
