@@ -9,4 +9,21 @@
 Each is runnable as ``python -m pipeline.replay.sources.<name> SRC OUT``.
 """
 
-__all__ = ["corridor", "folder_csv", "kitti", "sim"]
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+from pipeline.errors import UserError
+
+__all__ = ["corridor", "folder_csv", "kitti", "run_cli", "sim"]
+
+
+def run_cli(body: Callable[[], object]) -> int:
+    """Run an adapter's command-line body: a UserError becomes one line on stderr and exit code 2."""
+    try:
+        body()
+    except UserError as exc:
+        print(f"error: {exc.one_line()}", file=sys.stderr)
+        return 2
+    return 0

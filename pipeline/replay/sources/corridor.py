@@ -25,6 +25,7 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout
 from pipeline.errors import UserError
+from pipeline.replay.sources import run_cli
 from pipeline.replay.sources.folder_csv import write_dataset
 
 __all__ = ["convert", "main", "read_ground_truth"]
@@ -94,13 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("out", type=Path, help="dataset directory to write")
     p.add_argument("--copy", action="store_true", help="copy images instead of hard-linking")
     args = p.parse_args(argv)
-    try:
-        ds = convert(args.src, args.out, not args.copy)
-    except UserError as exc:
-        print(f"error: {exc.one_line()}")
-        return 2
-    print(ds.root)
-    return 0
+    return run_cli(lambda: print(convert(args.src, args.out, not args.copy).root))
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout, write_json, write_table
 from pipeline.errors import UserError
+from pipeline.replay.sources import run_cli
 
 __all__ = ["convert", "main", "nearest", "radius_edges", "read_positions_csv", "write_dataset"]
 
@@ -238,22 +239,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stream", default="query", help="stream name")
     p.add_argument("--copy", action="store_true", help="copy images instead of hard-linking")
     args = p.parse_args(argv)
-    try:
-        ds = convert(
-            args.map_dir,
-            args.map_csv,
-            args.out,
-            args.query_dir,
-            args.query_csv,
-            args.edge_radius_m,
-            args.stream,
-            not args.copy,
+    return run_cli(
+        lambda: print(
+            convert(
+                args.map_dir,
+                args.map_csv,
+                args.out,
+                args.query_dir,
+                args.query_csv,
+                args.edge_radius_m,
+                args.stream,
+                not args.copy,
+            ).root
         )
-    except UserError as exc:
-        print(f"error: {exc.one_line()}")
-        return 2
-    print(ds.root)
-    return 0
+    )
 
 
 if __name__ == "__main__":

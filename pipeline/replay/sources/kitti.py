@@ -28,6 +28,7 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout
 from pipeline.errors import UserError
+from pipeline.replay.sources import run_cli
 from pipeline.replay.sources.folder_csv import nearest, write_dataset
 
 __all__ = ["convert", "floor_pose", "main", "read_poses"]
@@ -108,13 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--map-every", type=int, default=2, help="every k-th frame goes into the map")
     p.add_argument("--copy", action="store_true", help="copy images instead of hard-linking")
     args = p.parse_args(argv)
-    try:
-        ds = convert(args.src, args.out, args.map_every, not args.copy)
-    except UserError as exc:
-        print(f"error: {exc.one_line()}")
-        return 2
-    print(ds.root)
-    return 0
+    return run_cli(lambda: print(convert(args.src, args.out, args.map_every, not args.copy).root))
 
 
 if __name__ == "__main__":

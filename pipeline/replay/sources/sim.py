@@ -25,6 +25,7 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout, RunLayout, write_json, write_table
 from pipeline.errors import UserError
+from pipeline.replay.sources import run_cli
 
 __all__ = [
     "SyntheticWorld",
@@ -310,17 +311,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stream", help="stream name (default: every stream)")
     p.add_argument("--kidnap", required=True, metavar="A:B,C:D", help="frame ranges of the two segments")
     args = p.parse_args(argv)
-    try:
+
+    def body() -> None:
         first, second = (_parse_range(x) for x in args.kidnap.split(","))
         targets = [DatasetLayout(args.dataset).stream(args.stream)] if args.stream else streams(args.dataset)
         if not targets:
             raise UserError(args.dataset, "no streams found")
         for s in targets:
             print(kidnapped(s, first, second))
-    except UserError as exc:
-        print(f"error: {exc.one_line()}")
-        return 2
-    return 0
+
+    return run_cli(body)
 
 
 if __name__ == "__main__":
