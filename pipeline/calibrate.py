@@ -75,23 +75,9 @@ def choose_anchors(ids: np.ndarray, x: np.ndarray, cc: CalibrationConfig) -> tup
 
 def two_means(values: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """2-means of 1-D ``values`` [n] with faiss.Kmeans; returns (labels [n] with 1 = high cluster, centroids [2] (low, high))."""
-    import faiss
+    from pipeline.graph import kmeans_1d
 
-    v = np.asarray(values, np.float32).reshape(-1, 1)
-    km = faiss.Kmeans(
-        1,
-        2,
-        niter=50,
-        nredo=5,
-        seed=int(seed),
-        verbose=False,
-        min_points_per_centroid=1,
-        max_points_per_centroid=1 << 30,
-    )
-    km.train(v)
-    cent = km.centroids.reshape(-1).astype(np.float64)
-    _, lab = km.index.search(v, 1)
-    lab = lab.reshape(-1)
+    lab, cent = kmeans_1d(values, 2, seed, nredo=5)
     hi = int(np.argmax(cent))
     labels = (lab == hi).astype(np.int64)
     return labels, np.array([cent[1 - hi], cent[hi]])

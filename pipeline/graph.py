@@ -41,7 +41,7 @@ from pipeline.artifacts import (
 from pipeline.config import BuildConfig, GraphConfig, LoopRule, config_hash
 from pipeline.errors import UserError
 
-__all__ = ["graph_stats", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
+__all__ = ["graph_stats", "kmeans_1d", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
 
 log = logging.getLogger(__name__)
 
@@ -65,21 +65,16 @@ def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray) -> np.n
     return np.fromiter(((int(a), int(b)) in chosen for a, b in zip(i, j)), bool, count=len(i))
 
 
-def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | None:
-    """tau_add of the k-means loop rule: min weight within the ``top`` highest-centroid clusters of w [E]."""
+def kmeans_1d(values: np.ndarray, k: int, seed: int, nredo: int) -> tuple[np.ndarray, np.ndarray]:
+    """faiss k-means of 1-D ``values`` [n]: (labels [n] in 0..k-1, centroids [k]); deterministic for a seed."""
     import faiss
 
-    v = np.asarray(w, np.float32).reshape(-1, 1)
-    if len(v) == 0:
-        return None
-    k = max(1, min(int(k), len(np.unique(v))))
-    if k == 1:
-        return float(v.min())
+    v = np.asarray(values, np.float32).reshape(-1, 1)
     km = faiss.Kmeans(
         1,
-        k,
+        int(k),
         niter=50,
-        nredo=10,
+        nredo=int(nredo),
         seed=int(seed),
         verbose=False,
         min_points_per_centroid=1,
@@ -87,8 +82,18 @@ def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | No
     )
     km.train(v)
     _, lab = km.index.search(v, 1)
-    lab = lab.reshape(-1)
-    cent = km.centroids.reshape(-1)
+    return lab.reshape(-1), km.centroids.reshape(-1).astype(np.float64)
+
+
+def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | None:
+    """tau_add of the k-means loop rule: min weight within the ``top`` highest-centroid clusters of w [E]."""
+    v = np.asarray(w, np.float32).reshape(-1, 1)
+    if len(v) == 0:
+        return None
+    k = max(1, min(int(k), len(np.unique(v))))
+    if k == 1:
+        return float(v.min())
+    lab, cent = kmeans_1d(v, k, seed, nredo=10)
     used = np.unique(lab)
     best = used[np.argsort(-cent[used], kind="stable")][: max(1, int(top))]
     return float(v[np.isin(lab, best), 0].min())
