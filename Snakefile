@@ -24,3 +24,8 @@ rule all:
 rule navigate_all:
     input:
         navigation_targets(),
+
+
+rule replay_all:
+    input:
+        replay_targets(),

@@ -108,6 +108,14 @@ def schema() -> dict[str, Any]:
             "default": ["bpl"],
             "description": "Localization methods (bpl and baselines) replayed on every stream.",
         },
+        "replay_maps": {
+            "type": "array",
+            "items": {"type": "string", "pattern": "^(clean|noise)/[a-z0-9-]+$"},
+            "description": (
+                "Maps the localization replay runs on, as CONDITION/METHOD (e.g. clean/ravel); "
+                "default: every map of the benchmark."
+            ),
+        },
         "navigate_episodes": {
             "type": "integer",
             "default": 10,

@@ -108,12 +108,18 @@ def world_json_of(wildcards):
     return f"{world_dir(wildcards.scene)}/world.json"
 
 
+def replay_maps():
+    """(condition, method) of the maps the replay runs on: config["replay_maps"], else all."""
+    if "replay_maps" in config:
+        return [tuple(m.split("/")) for m in config["replay_maps"]]
+    return [(c, m) for c in config.get("conditions", ["clean"]) for m in config["methods"]]
+
+
 def replay_targets():
     return [
         f"{run_dir(scene, condition, method)}/localization/{stream}__{qcond}__{loc}.parquet"
         for scene in config["worlds"]
-        for condition in config.get("conditions", ["clean"])
-        for method in config["methods"]
+        for condition, method in replay_maps()
         for stream in stream_names()
         for qcond in config.get("localize_conditions", ["clean"])
         for loc in config.get("localize_methods", ["bpl"])
