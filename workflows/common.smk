@@ -111,8 +111,10 @@ def world_json_of(wildcards):
 def replay_maps():
     """(condition, method) of the maps the replay runs on: config["replay_maps"], else all."""
     if "replay_maps" in config:
-        return [tuple(m.split("/")) for m in config["replay_maps"]]
-    return [(c, m) for c in config.get("conditions", ["clean"]) for m in config["methods"]]
+        return [Path(m).parts for m in config["replay_maps"]]
+    return [
+        (c, m) for c in config.get("conditions", ["clean"]) for m in config["methods"]
+    ]
 
 
 def replay_targets():
