@@ -50,7 +50,7 @@ paper-small: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 paper
 
 paper: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 paper
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 paper localization_report
 
 clean:
 	rm -rf data/demo .snakemake .pytest_cache

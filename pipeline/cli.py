@@ -152,17 +152,29 @@ def cmd_navigate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    fn = _stage("pipeline.report", "main", "report")
     runs = [Path(r) for r in args.runs]
     for r in runs:
         _existing_run(r)
+    meta: dict = {"command": " ".join(["python -m pipeline", *sys.argv[1:]])}
+    if args.note:
+        meta["notes"] = " ".join(args.note)
+    if args.localization:
+        if args.gt:
+            raise UserError("--gt", "the localization report reads the ground truth the replays recorded; drop --gt")
+        fn = _stage("pipeline.report.localization", "main", "report")
+        out = fn(
+            args.name, runs, out_root=Path(args.out_root or "reports/localization"), title=args.title or "", meta=meta
+        )
+        print(f"report written to {out}")
+        return 0
+    fn = _stage("pipeline.report", "main", "report")
     out = fn(
         args.name,
         runs,
-        out_root=Path(args.out_root),
+        out_root=Path(args.out_root or "reports"),
         title=args.title or "",
         gt=[Path(g) for g in args.gt] if args.gt else None,
-        meta={"command": " ".join(["python -m pipeline", *sys.argv[1:]])},
+        meta=meta,
     )
     print(f"report written to {out}")
     return 0
@@ -301,8 +313,16 @@ def make_parser() -> argparse.ArgumentParser:
     rp.add_argument("name", help="report name (folder under --out-root)")
     rp.add_argument("runs", nargs="+", metavar="RUN_DIR")
     rp.add_argument("--gt", action="append", metavar="DATASET_DIR", help="ground truth per run (repeat, in order)")
-    rp.add_argument("--out-root", default="reports", help="parent folder of the report")
+    rp.add_argument(
+        "--out-root", help="parent folder of the report (default: reports, or reports/localization with --localization)"
+    )
     rp.add_argument("--title", help="report title")
+    rp.add_argument(
+        "--localization",
+        action="store_true",
+        help="the localization report (BPL vs baselines, ablation, query conditions) from the runs' replays",
+    )
+    rp.add_argument("--note", action="append", metavar="TEXT", help="a line for the provenance section (repeatable)")
     rp.set_defaults(func=cmd_report)
 
     i = sub.add_parser("inspect", parents=[common], help="list a run's artifacts: rows, versions, hashes, stats")

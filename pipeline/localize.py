@@ -906,6 +906,7 @@ def main(
     from pipeline.replay import metrics
     from pipeline.replay.baselines import make_localizer, method_config
 
+    start = time.perf_counter()
     stream_dir = Path(stream_dir)
     data = _read_stream(stream_dir)
     md = load_map(run, stream_dir)
@@ -970,6 +971,7 @@ def main(
             )
         )
         summary["reconverge_frames"] = [metrics.reconverge_frames(correct, k) for k in kidnaps]
+    summary["wall_s"] = time.perf_counter() - start
     write_json(summary_path, summary, config_hash=chash, input_fingerprint=fp)
     acc = summary.get("accuracy")
     log.info(

@@ -135,3 +135,11 @@ def navigation_targets():
         for condition in config.get("conditions", ["clean"])
         for method in config["methods"]
     ]
+
+
+def replay_runs():
+    return [
+        run_dir(scene, condition, method)
+        for scene in config["worlds"]
+        for condition, method in replay_maps()
+    ]

@@ -53,3 +53,22 @@ rule navigate:
     shell:
         "{params.pipeline} navigate {params.run} --world {params.world} --episodes {params.episodes} "
         "--config {params.config} > {log} 2>&1"
+
+
+rule localization_report:
+    input:
+        replay_targets(),
+    output:
+        f"{config.get('reports_dir', 'reports')}/localization/{config.get('report_name', 'paper')}/README.md",
+    log:
+        f"{DATADIR}/logs/localization-report-{config.get('report_name', 'paper')}.log",
+    conda:
+        CONDA_ENV
+    params:
+        pipeline=PIPELINE,
+        name=config.get("report_name", "paper"),
+        root=lambda wildcards: f"{reports_root(wildcards)}/localization",
+        runs=replay_runs(),
+    shell:
+        "{params.pipeline} report {params.name} {params.runs} --localization --out-root {params.root} "
+        "--title 'Localization replay ({params.name})' > {log} 2>&1"

@@ -148,7 +148,7 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
 def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
     command = meta.get("command") or " ".join(["python", *sys.argv])
     wall = meta.get("wall_time_s")
-    source = "given"
+    source = meta.get("wall_time_source", "given")
     if wall is None:
         times = [r["wall_time_s"] for r in records if r.get("wall_time_s") is not None]
         wall = sum(times) if times else None

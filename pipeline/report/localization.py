@@ -1,0 +1,430 @@
+"""``report --localization``: the localization tables of the paper from replayed runs.
+
+Input: run directories whose ``localization/`` folder holds the per-stream replays written by
+``pipeline localize`` (``<stream>__<condition>__<method>.parquet`` from the workflow, or
+``<stream>[-<condition>][-<method>].parquet`` from the command line) and their JSON summaries.
+Output: ``<out_root>/<name>/README.md`` + ``index.html`` + ``report.json`` + a belief-over-time
+figure.
+
+Aggregation: a (world, query condition, method) cell is the mean over that world's streams; the
+tables show mean ± standard deviation over worlds (the paper's localization tables report mean ±
+std over datasets). The *Average* row of the conditions table pools the four perturbation
+conditions over all worlds, as the paper's does over its four datasets.
+
+Method names follow ``pipeline.replay.baselines``; the paper's rows are matched as: single-frame
+VPR = MegaLoc, sequence matching (``seq``) = JIST, the PlaceNav-style temporal filter = ViNT.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.artifacts import RunLayout, read_json, write_json
+from pipeline.errors import UserError
+from pipeline.report.markdown import Section, fmt, fmt_pm
+
+__all__ = ["PAPER_LOCALIZATION", "aggregate", "collect", "main", "tables"]
+
+log = logging.getLogger(__name__)
+
+# Typed in from reference/ulvn-paper.tex (accuracy as a fraction).
+PAPER_LOCALIZATION: dict[str, Any] = {
+    # Table "global localization": (name in the paper, accuracy all frames, accuracy difficult path)
+    "main": {
+        "bpl": ("BPL (Ours)", 0.9549, 0.9399),
+        "vpr": ("MegaLoc", 0.9109, 0.8903),
+        "placenav": ("ViNT", 0.8658, 0.7050),
+        "seq": ("JIST", 0.8494, 0.8225),
+    },
+    # Table "Ablation Study for BPL": hops k with adaptive fusion, and k = 1 without it.
+    "ablation": {
+        "bpl-k1": ("k = 1", 0.9549),
+        "bpl-k2": ("k = 2", 0.9447),
+        "bpl": ("k = 3", 0.9365),
+        "bpl-k3": ("k = 3", 0.9365),
+        "bpl-k4": ("k = 4", 0.9242),
+        "bpl-k5": ("k = 5", 0.9273),
+        "bpl-fixed": ("k = 1, no adaptive fusion", 0.9057),
+    },
+    # Table "localization under different conditions": (mean, std) over the paper's four datasets.
+    "conditions": {
+        "rotation": {"vpr": (0.913, 0.104), "seq": (0.722, 0.066), "placenav": (0.895, 0.044), "bpl": (0.966, 0.020)},
+        "rot+gauss": {"vpr": (0.743, 0.088), "seq": (0.452, 0.177), "placenav": (0.885, 0.045), "bpl": (0.914, 0.038)},
+        "rot+poisson": {
+            "vpr": (0.717, 0.114),
+            "seq": (0.445, 0.176),
+            "placenav": (0.888, 0.037),
+            "bpl": (0.896, 0.036),
+        },
+        "rot+crop": {"vpr": (0.855, 0.151), "seq": (0.525, 0.076), "placenav": (0.640, 0.096), "bpl": (0.945, 0.027)},
+        "average": {"vpr": (0.807, 0.133), "seq": (0.536, 0.167), "placenav": (0.827, 0.124), "bpl": (0.930, 0.040)},
+    },
+}
+BASELINES = ("vpr", "seq", "placenav")
+PERTURBED = ("rotation", "rot+gauss", "rot+poisson", "rot+crop")
+ABLATION_ORDER = (
+    "bpl-k0",
+    "bpl-k1",
+    "bpl-k2",
+    "bpl",
+    "bpl-k3",
+    "bpl-k4",
+    "bpl-k5",
+    "bpl-fixed",
+    "bpl-entropy",
+    "bpl-lambda-fixed",
+    "bpl-lambda-adaptive",
+    "bpl-main",
+)
+METHOD_NOTES = {
+    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (L2), piecewise entropy fusion",
+    "bpl-k0": "K = 0 (no diffusion)",
+    "bpl-fixed": "K = 3, fixed fusion weight (no adaptive fusion)",
+    "bpl-entropy": "main-text fusion w_p = 1 - H",
+    "bpl-lambda-fixed": "fixed lambda",
+    "bpl-lambda-adaptive": "appendix adaptive lambda",
+    "bpl-main": "main-text filter: squared L2, lambda = 5, w_p = 1 - H",
+    "vpr": "single-frame VPR (MegaLoc row)",
+    "seq": "sequence matching over a window (JIST row)",
+    "seq-avg": "window-averaged descriptor",
+    "placenav": "PlaceNav-style 1-D temporal filter (ViNT row)",
+}
+_WORKFLOW_NAME = re.compile(r"^(?P<stream>[^_]+)__(?P<condition>[a-z+]+)__(?P<method>[a-z0-9-]+)$")
+
+
+def _note(method: str) -> str:
+    m = re.fullmatch(r"bpl-k(\d)", method)
+    return METHOD_NOTES.get(method) or (f"K = {m.group(1)}" if m else method)
+
+
+def _world_of(run: RunLayout) -> str:
+    try:
+        root = run.dataset_root()
+    except UserError:
+        root = None
+    return root.name if root is not None else run.root.name
+
+
+def collect(runs: list[Path]) -> list[dict[str, Any]]:
+    """One record per replay summary (``RUN/localization/*.json``) of the given runs."""
+    records: list[dict[str, Any]] = []
+    for run_dir in runs:
+        run = RunLayout(Path(run_dir))
+        if not run.localization_dir.is_dir():
+            raise UserError(run.localization_dir, "no localization replays in this run (run `pipeline localize` first)")
+        world = _world_of(run)
+        found = 0
+        for path in sorted(run.localization_dir.glob("*.json")):
+            s = read_json(path)
+            if "method" not in s or "frames" not in s:
+                continue  # not a replay summary
+            found += 1
+            records.append(
+                {
+                    "run": str(run.root),
+                    "world": world,
+                    "stream": s.get("stream") or path.stem,
+                    "condition": s.get("condition", "clean"),
+                    "method": s["method"],
+                    "frames": int(s["frames"]),
+                    "vertices": int(s.get("vertices", 0)),
+                    "accuracy": s.get("accuracy"),
+                    "within_1_hop": s.get("accuracy_within_1_hop"),
+                    "accuracy_difficult": s.get("accuracy_difficult"),
+                    "difficult_frames": s.get("difficult_frames"),
+                    "mean_update_ms": s.get("mean_update_ms"),
+                    "wall_s": s.get("wall_s"),
+                    "table": str(path.with_suffix(".parquet")),
+                }
+            )
+        if not found:
+            raise UserError(run.localization_dir, "no localization summaries (*.json) found")
+    return records
+
+
+def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
+    vals = [float(v) for v in values if v is not None]
+    if not vals:
+        return None, None
+    return float(np.mean(vals)), float(np.std(vals))
+
+
+def aggregate(records: list[dict[str, Any]], key: str = "accuracy") -> dict[tuple[str, str], dict[str, Any]]:
+    """(condition, method) -> mean/std over worlds of the per-world mean over streams, + per world."""
+    per_world: dict[tuple[str, str, str], list[float]] = defaultdict(list)
+    for r in records:
+        if r.get(key) is not None:
+            per_world[(r["condition"], r["method"], r["world"])].append(float(r[key]))
+    cells: dict[tuple[str, str], dict[str, Any]] = {}
+    for (cond, method, world), vals in sorted(per_world.items()):
+        cell = cells.setdefault((cond, method), {"worlds": {}})
+        cell["worlds"][world] = float(np.mean(vals))
+    for cell in cells.values():
+        cell["mean"], cell["std"] = _mean_std(list(cell["worlds"].values()))
+        cell["n_worlds"] = len(cell["worlds"])
+    return cells
+
+
+def _cell(cells: dict, cond: str, method: str, digits: int = 3) -> str:
+    c = cells.get((cond, method))
+    return fmt_pm(c["mean"], c["std"], digits) if c else "—"
+
+
+def _mean(cells: dict, cond: str, method: str) -> float | None:
+    c = cells.get((cond, method))
+    return None if c is None else c["mean"]
+
+
+def tables(records: list[dict[str, Any]]) -> list[Section]:
+    """The report's sections (without provenance and figures)."""
+    acc = aggregate(records, "accuracy")
+    hop = aggregate(records, "within_1_hop")
+    hard = aggregate(records, "accuracy_difficult")
+    ms = aggregate(records, "mean_update_ms")
+    methods = sorted({r["method"] for r in records})
+    worlds = sorted({r["world"] for r in records})
+    conditions = [c for c in ("clean", *PERTURBED) if any(r["condition"] == c for r in records)]
+    sections: list[Section] = []
+
+    main_rows = []
+    for m in ("bpl", *BASELINES):
+        if ("clean", m) not in acc:
+            continue
+        name, p_all, p_hard = PAPER_LOCALIZATION["main"][m]
+        main_rows.append(
+            [
+                m,
+                name,
+                _cell(acc, "clean", m),
+                fmt(p_all, 4),
+                _cell(hard, "clean", m),
+                fmt(p_hard, 4),
+                _cell(hop, "clean", m),
+                _cell(ms, "clean", m, 2),
+            ]
+        )
+    sections.append(
+        Section(
+            "BPL vs baselines (clean query streams)",
+            [
+                f"Mean ± std over {len(worlds)} world(s) of the per-world accuracy (share of frames whose MAP "
+                "estimate is the frame's ground-truth node). Difficult frames: at junctions and on loops, as "
+                "the streams mark them. The paper's numbers come from its own scenes and VPR model."
+            ],
+            [
+                "method",
+                "paper row",
+                "accuracy",
+                "paper",
+                "difficult frames",
+                "paper (difficult)",
+                "within 1 hop",
+                "ms / update",
+            ],
+            main_rows,
+        )
+    )
+
+    abl_rows = []
+    for m in ABLATION_ORDER:
+        if ("clean", m) not in acc:
+            continue
+        paper = PAPER_LOCALIZATION["ablation"].get(m)
+        abl_rows.append(
+            [
+                m,
+                _note(m),
+                _cell(acc, "clean", m),
+                f"{fmt(paper[1], 4)} ({paper[0]})" if paper else "—",
+                _cell(hop, "clean", m),
+            ]
+        )
+    if abl_rows:
+        sections.append(
+            Section(
+                "BPL ablation (clean query streams)",
+                [
+                    "K = diffusion hops of the transition (our default K = 3; the paper's ablation table "
+                    "varies k = 1..5 and its best is k = 1). The paper's 'no adaptive fusion' row uses "
+                    "k = 1; ours (bpl-fixed) keeps K = 3."
+                ],
+                ["method", "what", "accuracy", "paper", "within 1 hop"],
+                abl_rows,
+            )
+        )
+
+    cond_methods = [m for m in (*BASELINES, "bpl") if any((c, m) in acc for c in PERTURBED)]
+    if cond_methods and any(c in conditions for c in PERTURBED):
+        rows = []
+        for c in conditions:
+            row = [c]
+            for m in cond_methods:
+                p = PAPER_LOCALIZATION["conditions"].get(c, {}).get(m)
+                row.append(_cell(acc, c, m) + (f" (paper {fmt_pm(p[0], p[1], 3)})" if p else ""))
+            rows.append(row)
+        avg = ["average of the 4 perturbations"]
+        for m in cond_methods:
+            pooled = [v for c in PERTURBED for v in (acc.get((c, m)) or {"worlds": {}})["worlds"].values()]
+            mean, std = _mean_std(pooled)
+            p = PAPER_LOCALIZATION["conditions"]["average"][m]
+            avg.append(f"{fmt_pm(mean, std, 3)} (paper {fmt_pm(p[0], p[1], 3)})")
+        rows.append(avg)
+        sections.append(
+            Section(
+                "Query perturbations",
+                [
+                    "Conditions apply to the query stream only (pipeline/perturb.py). Cells: mean ± std over "
+                    "worlds; the average row pools the four perturbations over all worlds."
+                ],
+                ["condition", *[f"{m} ({PAPER_LOCALIZATION['main'][m][0]})" for m in cond_methods]],
+                rows,
+            )
+        )
+
+    sections.append(_targets(acc, conditions))
+
+    world_methods = [m for m in ("bpl", *BASELINES) if ("clean", m) in acc]
+    frames = defaultdict(int)
+    vertices: dict[str, int] = {}
+    for r in records:
+        if r["condition"] == "clean" and r["method"] == "bpl":
+            frames[r["world"]] += r["frames"]
+            vertices[r["world"]] = r["vertices"]
+    sections.append(
+        Section(
+            "Per world (clean query streams)",
+            [],
+            ["world", "map vertices", "query frames", *world_methods],
+            [
+                [
+                    w,
+                    str(vertices.get(w, "—")),
+                    str(frames.get(w, "—")),
+                    *[fmt(acc[("clean", m)]["worlds"].get(w), 3) for m in world_methods],
+                ]
+                for w in worlds
+            ],
+        )
+    )
+    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES]
+    if other:
+        sections.append(
+            Section(
+                "Other methods (clean query streams)",
+                [],
+                ["method", "accuracy", "within 1 hop"],
+                [[m, _cell(acc, "clean", m), _cell(hop, "clean", m)] for m in other],
+            )
+        )
+    return sections
+
+
+def _targets(acc: dict, conditions: list[str]) -> Section:
+    """The issue's targets, each with the measured value and whether it is met."""
+    text = []
+    bpl = _mean(acc, "clean", "bpl")
+    if bpl is not None:
+        text.append(
+            f"- BPL accuracy ≥ 0.955 averaged over the worlds: {fmt(bpl, 3)} ({'met' if bpl >= 0.955 else 'NOT met'})."
+        )
+        for m in (*BASELINES, *[k for k in ABLATION_ORDER if k != "bpl"]):
+            other = _mean(acc, "clean", m)
+            if other is None:
+                continue
+            if other >= bpl and m in BASELINES:
+                text.append(
+                    f"- Baseline `{m}` ({METHOD_NOTES[m]}) scores {fmt(other, 3)} ≥ BPL's {fmt(bpl, 3)}: the "
+                    "paper's ordering (BPL above every baseline) does not hold here."
+                )
+            elif other >= bpl:
+                text.append(f"- Ablation `{m}` ({_note(m)}) scores {fmt(other, 3)} ≥ the default BPL's {fmt(bpl, 3)}.")
+            elif m in BASELINES:
+                text.append(f"- BPL above `{m}` ({fmt(other, 3)}): met.")
+    pooled = [v for c in PERTURBED for v in (acc.get((c, "bpl")) or {"worlds": {}})["worlds"].values()]
+    if pooled:
+        mean = float(np.mean(pooled))
+        text.append(
+            f"- BPL ≥ 0.93 averaged over the four perturbations: {fmt(mean, 3)} ({'met' if mean >= 0.93 else 'NOT met'})."
+        )
+    elif bpl is not None:
+        text.append("- Perturbed conditions were not replayed: the ≥ 0.93 target is not measured here.")
+    return Section("Targets and ordering against the paper", text or ["No BPL replays found."])
+
+
+def belief_figure(records: list[dict[str, Any]], out_png: Path, max_worlds: int = 4) -> Path | None:
+    """MAP probability, entropy and fusion weight over time for BPL (clean), one panel per world."""
+    import pyarrow.parquet as pq
+
+    from pipeline.report.figures import _plt
+
+    picks = []
+    for r in records:
+        clean_bpl = r["method"] == "bpl" and r["condition"] == "clean" and Path(r["table"]).is_file()
+        if clean_bpl and r["world"] not in {p["world"] for p in picks}:
+            picks.append(r)
+    picks = picks[:max_worlds]
+    if not picks:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(len(picks), 1, figsize=(9, 2.2 * len(picks)), squeeze=False)
+    for ax, r in zip(axes[:, 0], picks):
+        t = pq.read_table(r["table"], columns=["frame", "map_prob", "entropy", "w_p", "correct"]).to_pydict()
+        frame = np.asarray(t["frame"])
+        ax.plot(frame, t["map_prob"], label="MAP probability", lw=1.2)
+        ax.plot(frame, t["entropy"], label="normalised entropy", lw=1.0)
+        ax.plot(frame, t["w_p"], label="w_p", lw=1.0, ls="--")
+        wrong = np.array([c is False for c in t["correct"]])
+        if wrong.any():
+            ax.scatter(frame[wrong], np.full(int(wrong.sum()), 1.02), s=6, c="red", label="wrong node")
+        ax.set_ylim(0, 1.06)
+        ax.set_ylabel(r["world"])
+    axes[0, 0].set_title("BPL belief over time (clean stream)")
+    axes[-1, 0].set_xlabel("frame")
+    axes[0, 0].legend(loc="lower right", fontsize=7, ncol=4)
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
+    return out_png
+
+
+def main(
+    name: str,
+    runs: list[Path],
+    out_root: Path = Path("reports/localization"),
+    title: str = "",
+    meta: dict[str, Any] | None = None,
+) -> Path:
+    """Write ``<out_root>/<name>/`` (README.md, index.html, report.json, belief.png); return it."""
+    from pipeline.report import _provenance, machine_info
+    from pipeline.report import html as html_render
+    from pipeline.report import markdown as md_render
+
+    if not runs:
+        raise UserError(None, "report needs at least one run directory")
+    if not name or "/" in name or name in (".", ".."):
+        raise UserError(None, f"report name '{name}' must be a plain folder name")
+    meta = dict(meta or {})
+    records = collect(runs)
+    out = Path(out_root) / name
+    out.mkdir(parents=True, exist_ok=True)
+    walls = [r["wall_s"] for r in records]
+    if "wall_time_s" not in meta and walls and all(w is not None for w in walls):
+        meta["wall_time_s"] = float(sum(walls))
+        meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
+    sections = [_provenance(meta, [], machine_info())]
+    sections += tables(records)
+    if belief_figure(records, out / "belief.png"):
+        sections.append(Section("Figures", figures=[("belief.png", "BPL belief over time; red dots: wrong node")]))
+    title = title or f"Localization report {name}"
+    (out / "README.md").write_text(md_render.render(title, sections))
+    (out / "index.html").write_text(html_render.render(title, sections))
+    write_json(out / "report.json", {"title": title, "records": records, "meta": meta})
+    log.info("localization report written to %s (%d replays)", out, len(records))
+    return out

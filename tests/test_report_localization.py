@@ -1,0 +1,86 @@
+"""The localization report: aggregation by hand, and end to end on replays of synthetic worlds."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from pipeline import localize
+from pipeline.artifacts import DatasetLayout, RunLayout
+from pipeline.config import LocalizeConfig
+from pipeline.replay.sources.sim import make_world, write_synthetic
+from pipeline.report import localization as locrep
+
+
+def _rec(world: str, cond: str, method: str, acc: float, stream: str = "s0") -> dict:
+    return {"world": world, "condition": cond, "method": method, "accuracy": acc, "stream": stream}
+
+
+def test_aggregate_means_streams_then_worlds() -> None:
+    recs = [
+        _rec("a", "clean", "bpl", 0.8, "s0"),
+        _rec("a", "clean", "bpl", 1.0, "s1"),  # world a: 0.9
+        _rec("b", "clean", "bpl", 0.5),  # world b: 0.5
+        _rec("a", "clean", "vpr", 0.7),
+        {**_rec("b", "clean", "vpr", 0.0), "accuracy": None},  # no ground truth: ignored
+    ]
+    cells = locrep.aggregate(recs)
+    bpl = cells[("clean", "bpl")]
+    assert bpl["worlds"] == pytest.approx({"a": 0.9, "b": 0.5})
+    assert bpl["mean"] == pytest.approx(0.7) and bpl["std"] == pytest.approx(0.2)
+    assert cells[("clean", "vpr")]["n_worlds"] == 1
+
+
+def test_targets_flag_a_baseline_above_bpl() -> None:
+    recs = [_rec("a", "clean", "bpl", 0.9), _rec("a", "clean", "seq", 0.95), _rec("a", "clean", "vpr", 0.5)]
+    recs += [_rec("a", c, "bpl", 0.96) for c in locrep.PERTURBED]
+    text = "\n".join(locrep._targets(locrep.aggregate(recs), ["clean", *locrep.PERTURBED]).text)
+    assert "0.900 (NOT met)" in text
+    assert "Baseline `seq`" in text and "does not hold" in text
+    assert "BPL above `vpr` (0.500): met" in text
+    assert "four perturbations: 0.960 (met)" in text
+
+
+def _synthetic_run(root: Path, name: str, seed: int) -> tuple[RunLayout, DatasetLayout]:
+    world = make_world("loop", size=24, steps=60, query_noise=2.2, seed=seed, alias_share=0.3)
+    run, ds = write_synthetic(world, root)
+    moved = DatasetLayout(Path(shutil.move(str(ds.root), str(root / name))))
+    info = json.loads(run.run_json.read_text())
+    info.update(dataset_root=str(moved.root), images_root=str(moved.images_dir))
+    run.run_json.write_text(json.dumps(info))
+    return run, moved
+
+
+def test_report_from_real_replays(tmp_path, cli) -> None:
+    runs = []
+    for k, name in enumerate(("world-a", "world-b")):
+        run, ds = _synthetic_run(tmp_path / name, name, seed=20 + k)
+        for method in ("bpl", "bpl-k1", "vpr", "seq", "placenav"):
+            localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method)
+        runs.append(run.root)
+    res = cli("report", "syn", *map(str, runs), "--localization", "--out-root", str(tmp_path / "reports"))
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "reports" / "syn"
+    readme = (out / "README.md").read_text()
+    assert (out / "index.html").is_file() and (out / "belief.png").stat().st_size > 1000
+    report = json.loads((out / "report.json").read_text())
+    assert len(report["records"]) == 10 and {r["world"] for r in report["records"]} == {"world-a", "world-b"}
+    # the table holds the mean over the two worlds of what the replays measured
+    accs = [r["accuracy"] for r in report["records"] if r["method"] == "bpl"]
+    mean = sum(accs) / 2
+    row = next(line for line in readme.splitlines() if line.startswith("| bpl | BPL (Ours)"))
+    assert f"{mean:.3f} ±" in row and "0.9549" in row
+    assert "## BPL ablation" in readme and "| bpl-k1 |" in readme
+    assert "## Per world (clean query streams)" in readme and "| world-a |" in readme
+    assert "Perturbed conditions were not replayed" in readme
+    assert "replays' wall time" in readme
+
+
+def test_report_errors(tmp_path, cli) -> None:
+    run, _ds = _synthetic_run(tmp_path / "w", "w", seed=1)
+    res = cli("report", "x", str(run.root), "--localization", "--out-root", str(tmp_path / "r"))
+    assert res.returncode == 2 and "no localization replays" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
