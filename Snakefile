@@ -11,6 +11,7 @@ include: "workflows/common.smk"
 include: "workflows/sim.smk"
 include: "workflows/map.smk"
 include: "workflows/evaluate.smk"
+include: "workflows/real.smk"
 include: "workflows/replay.smk"
 include: "workflows/paper.smk"
 

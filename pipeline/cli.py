@@ -122,6 +122,26 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_posegt(args: argparse.Namespace) -> int:
+    from pipeline.config import EvaluateConfig
+
+    cfg = _section_config(args, "evaluate", EvaluateConfig)
+    mod = "pipeline.evaluate.posegt"
+    src, out = Path(args.source), Path(args.out)
+    if args.kind == "kitti":
+        res = _stage(mod, "main_kitti", "posegt")(src, out, cfg)
+    else:
+        if not args.images:
+            raise UserError("--images", f"'posegt {args.kind}' needs --images DIR (the photos the poses belong to)")
+        if args.kind == "colmap":
+            fn = _stage(mod, "main_colmap", "posegt")
+            res = fn(src, Path(args.images), out, cfg, min_shared_points=args.min_shared_points)
+        else:
+            res = _stage(mod, "main_csv", "posegt")(src, Path(args.images), out, cfg)
+    print(f"pose ground truth written to {res}")
+    return 0
+
+
 def cmd_localize(args: argparse.Namespace) -> int:
     from pipeline.config import LocalizeConfig
 
@@ -294,6 +314,21 @@ def make_parser() -> argparse.ArgumentParser:
     e.add_argument("run", metavar="RUN_DIR")
     e.add_argument("--gt", required=True, metavar="DATASET_DIR", help="dataset directory with GT topology")
     e.set_defaults(func=cmd_evaluate)
+
+    pg = sub.add_parser(
+        "posegt",
+        parents=[common, cfg],
+        help="a dataset directory (ground-truth overlaps) from a posed photo collection",
+        description="Derive ground-truth image overlaps from camera poses (docs/evaluation.md): each image is "
+        "its own node; pairs closer than evaluate.pose_max_distance_m whose optical axes differ by less than "
+        "evaluate.pose_max_angle_deg overlap. Then `build OUT` and `evaluate RUN --gt OUT`.",
+    )
+    pg.add_argument("kind", choices=["kitti", "colmap", "csv"], help="pose source format")
+    pg.add_argument("source", help="kitti: folder with poses.txt + frames; colmap: model folder; csv: the CSV file")
+    pg.add_argument("--out", required=True, metavar="DATASET_DIR", help="dataset directory to write")
+    pg.add_argument("--images", metavar="DIR", help="colmap/csv: folder of the photos")
+    pg.add_argument("--min-shared-points", type=int, default=0, help="colmap: also require N shared 3D points")
+    pg.set_defaults(func=cmd_posegt)
 
     lo = sub.add_parser("localize", parents=[common, cfg], help="replay an image stream against a map (BPL)")
     lo.add_argument("run", metavar="RUN_DIR")

@@ -108,6 +108,24 @@ def schema() -> dict[str, Any]:
             "default": ["bpl"],
             "description": "Localization methods (bpl and baselines) replayed on every stream.",
         },
+        "posed_collections": {
+            "type": "object",
+            "additionalProperties": {
+                "type": "object",
+                "properties": {
+                    "kind": {"type": "string", "enum": ["kitti", "colmap", "csv"]},
+                    "source": {"type": "string"},
+                    "images": {"type": "string"},
+                },
+                "required": ["kind", "source"],
+                "additionalProperties": False,
+            },
+            "default": {},
+            "description": (
+                "Real posed collections mapped and evaluated with pose ground truth (`pipeline posegt`): "
+                "name -> {kind: kitti|colmap|csv, source: folder or CSV, images: photos (colmap/csv)}."
+            ),
+        },
         "replay_maps": {
             "type": "array",
             "items": {"type": "string", "pattern": "^(clean|noise)/[a-z0-9-]+$"},

@@ -188,3 +188,13 @@ def test_main_colmap_with_covisibility(tmp_path: Path) -> None:
 def test_shared_point_pairs() -> None:
     i, j, n = posegt.shared_point_pairs([np.array([0, 2, 1]), np.array([2, 0]), np.array([3])], 4)
     assert list(zip(i.tolist(), j.tolist(), n.tolist())) == [(0, 1, 1), (0, 2, 2), (1, 2, 1)]
+
+
+def test_posegt_command_line(tmp_path: Path, cli) -> None:
+    src, out = tmp_path / "kitti", tmp_path / "ds"
+    _write_kitti(src)
+    res = cli("posegt", "kitti", str(src), "--out", str(out), "--set", "evaluate.pose_max_distance_m=100")
+    assert res.returncode == 0, res.stderr
+    assert read_json(out / "posegt.json")["config"]["pose_max_distance_m"] == 100.0
+    res = cli("posegt", "csv", str(tmp_path / "poses.csv"), "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "--images" in res.stderr

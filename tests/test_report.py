@@ -203,3 +203,19 @@ def test_paper_tables_aggregate_by_world_and_category() -> None:
     assert PAPER["ravel"]["RAVEL (Ours)"][2] == 0.7365
     assert method_key("fast+no-msf") == "no-msf" and method_key("sift") == "ravel"
     assert category_of("commercial-3") == "commercial" and category_of("kitti") == "other"
+
+
+def test_pearson_table_groups_runs_by_encoder() -> None:
+    from pipeline.report import _pearson_table
+
+    recs = [
+        {"pearson_r": {"r": 0.5, "pairs": 10, "encoder": "vlad", "extractor": "aliked"}, "noise": False},
+        {"pearson_r": {"r": 0.7, "pairs": 30, "encoder": "vlad", "extractor": "aliked"}, "noise": False},
+        {"pearson_r": {"r": 0.1, "pairs": 5, "encoder": "cnn-gem", "extractor": "aliked"}, "noise": True},
+        {"pearson_r": {"r": None, "pairs": 0, "encoder": "vlad"}, "noise": False},  # no pairs: left out
+    ]
+    sec = _pearson_table(recs)
+    assert sec.rows == [
+        ["cnn-gem", "+noise", "1", "0.100", "0.000", "5"],
+        ["vlad on aliked", "clean", "2", "0.600", "0.100", "40"],
+    ]

@@ -62,7 +62,24 @@ def evaluation_targets():
 
 def all_targets():
     """Every map's evaluation and every localization replay (navigation: `snakemake navigate_all`)."""
-    return evaluation_targets() + replay_targets()
+    return evaluation_targets() + real_evaluation_targets() + replay_targets()
+
+
+def real_run_dir(name, method):
+    return f"{DATADIR}/real-runs/{name}/{method}"
+
+
+def real_runs():
+    """Maps of the posed real collections (config["posed_collections"]), one per method."""
+    return [
+        real_run_dir(name, method)
+        for name in config.get("posed_collections", {})
+        for method in config["methods"]
+    ]
+
+
+def real_evaluation_targets():
+    return [f"{run}/evaluation.json" for run in real_runs()]
 
 
 def all_runs():
@@ -71,7 +88,7 @@ def all_runs():
         for scene in config["worlds"]
         for condition in config.get("conditions", ["clean"])
         for method in config["methods"]
-    ]
+    ] + real_runs()
 
 
 def clean_world_of(wildcards):

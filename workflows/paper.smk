@@ -6,6 +6,7 @@ REPORT = f"{config.get('reports_dir', 'reports')}/{config.get('report_name', 'pa
 rule paper:
     input:
         evaluation_targets(),
+        real_evaluation_targets(),
     output:
         f"{REPORT}/README.md",
         f"{REPORT}/index.html",

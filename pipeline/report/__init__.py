@@ -138,7 +138,7 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
         from pipeline.evaluate.correlation import pearson_descriptor_inliers
 
         corr = pearson_descriptor_inliers(run)
-        rec["pearson_r"] = {"r": corr["r"], "pairs": corr["pairs"], "encoder": corr["encoder"]}
+        rec["pearson_r"] = {k: corr.get(k) for k in ("r", "pairs", "encoder", "extractor")}
     if run.calibration.is_file():
         cal = read_json(run.calibration)
         rec["calibration"] = {k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "anchors", "distance_metric")}
@@ -264,6 +264,45 @@ def _calibration_table(records: list[dict[str, Any]]) -> Section:
     )
 
 
+def _pearson_table(records: list[dict[str, Any]]) -> Section:
+    """Pearson r per global-descriptor encoder: mean ± std over the runs that use it (+noise apart)."""
+    import numpy as np
+
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        pr = r.get("pearson_r") or {}
+        if pr.get("r") is None:
+            continue
+        cond = "+noise" if r.get("noise") else "clean"
+        enc = str(pr.get("encoder") or "unknown")
+        if enc == "vlad" and pr.get("extractor"):
+            enc = f"vlad on {pr['extractor']}"
+        groups.setdefault((enc, cond), []).append(pr)
+    rows = []
+    for (enc, cond), prs in sorted(groups.items()):
+        rs = np.array([p["r"] for p in prs], dtype=float)
+        rows.append(
+            [
+                enc,
+                cond,
+                str(len(prs)),
+                fmt(float(rs.mean()), 3),
+                fmt(float(rs.std()), 3),
+                fmt(sum(p["pairs"] for p in prs)),
+            ]
+        )
+    return Section(
+        "Descriptor-inlier correlation per encoder",
+        [
+            "Pearson r between global-descriptor similarity (1 - d^2/2) and verified inliers, mean and std over "
+            "the runs of each encoder. The paper reports r only as plots (strong for the VPR-trained MegaLoc, "
+            "weak for ImageNet ResNet and DINOv2); no VPR-trained weights are available offline here."
+        ],
+        ["Encoder", "Mapping images", "Runs", "mean r", "std r", "Pairs"],
+        rows,
+    )
+
+
 def main(
     name: str,
     runs: list[Path],
@@ -316,6 +355,7 @@ def main(
     sections = [_provenance(meta, records, machine_info())]
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
     sections.append(_calibration_table(records))
+    sections.append(_pearson_table(records))
     summary_figs: list[tuple[str, str]] = []
     if figures.pr_scatter(records, out / "pr_scatter.png"):
         summary_figs.append(("pr_scatter.png", "Precision vs recall (image level), one point per run"))

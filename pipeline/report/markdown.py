@@ -229,12 +229,14 @@ def aggregate(
     records: dicts with ``method`` (preset), ``world``, ``category``, ``noise`` (bool) and
     ``metrics`` ({precision, recall, f1, accuracy}, image level). Returns
     {(method_key, category, noise): {metric: {"mean", "std", "worlds"}}} with category in
-    home / commercial / other / all; std is the sample standard deviation over worlds (0 for one).
+    home / commercial / other / all ("all" = home + commercial: real collections, category other, are
+    kept apart from the simulated worlds' means); std is the sample standard deviation over worlds (0 for one).
     """
     per_world, cat_of_world = _per_world(records, level)
     grouped: dict[tuple[str, str, bool], dict[str, list[float]]] = {}
     for (method, world, noise), vals in per_world.items():
-        for cat in (cat_of_world[world], "all"):
+        own = cat_of_world[world]
+        for cat in (own, "all") if own != "other" else (own,):  # real collections stay out of the worlds' mean
             g = grouped.setdefault((method, cat, noise), {k: [] for k in METRICS})
             for k in METRICS:
                 g[k].append(vals[k])

@@ -55,6 +55,28 @@ properties:
     default:
     - bpl
     description: Localization methods (bpl and baselines) replayed on every stream.
+  posed_collections:
+    type: object
+    additionalProperties:
+      type: object
+      properties:
+        kind:
+          type: string
+          enum:
+          - kitti
+          - colmap
+          - csv
+        source:
+          type: string
+        images:
+          type: string
+      required:
+      - kind
+      - source
+      additionalProperties: false
+    default: {}
+    description: 'Real posed collections mapped and evaluated with pose ground truth (`pipeline posegt`): name -> {kind: kitti|colmap|csv,
+      source: folder or CSV, images: photos (colmap/csv)}.'
   replay_maps:
     type: array
     items:

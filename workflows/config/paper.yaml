@@ -31,3 +31,9 @@ sim:
 build:
   export:
     enabled: false
+# Real data with pose ground truth (KITTI drive, 51 frames): mapped by every method above and
+# evaluated against overlaps derived from the poses (3 m / 60 degrees, docs/evaluation.md).
+posed_collections:
+  kitti-seq1:
+    kind: kitti
+    source: ../shared/data/kitti_seq1
