@@ -87,13 +87,16 @@ def test_real_run_matches_build(tmp_path):
         timeout=1200,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # The same stages and config give the same map up to the local features: ALIKED is bit-identical
-    # for one thread count, but its top-k keypoint choice flips on 1e-5 differences between thread
-    # settings, and the workflow's feature job and a plain `build` do not share those settings.
-    # So: the same images, calibration anchors and a map that agrees on >= 95 % of its edges.
-    assert read_meta(run / "images.parquet")["content"] == read_meta(other / "images.parquet")["content"]
-    assert read_json(run / "calibration.json")["anchors"] == read_json(other / "calibration.json")["anchors"]
+    # The same stages and config give the same artifacts: Snakemake sets OMP_NUM_THREADS per job,
+    # but feature extraction and k-means pin their thread count (pipeline.features.extract), so the
+    # features, descriptors, calibration and map are identical to a plain `build`'s.
+    for name in ("images.parquet", "descriptors.parquet", "candidates.parquet", "verified.parquet", "edges.parquet"):
+        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], name
+    for name in ("calibration.json", "graph_stats.json"):
+        a, b = read_json(run / name), read_json(other / name)
+        for d in (a, b):
+            d.pop("_meta", None), d.pop("seconds", None)  # provenance and wall time
+        assert a == b, name
     ea, eb = pq.read_table(run / "edges.parquet").to_pandas(), pq.read_table(other / "edges.parquet").to_pandas()
-    common = len(ea.merge(eb, on=["i", "j"]))
-    assert common >= 0.95 * max(len(ea), len(eb)), (common, len(ea), len(eb))
+    assert ea.equals(eb)
     assert (run / "localization" / "stream00__clean__bpl.parquet").is_file()

@@ -126,9 +126,7 @@ def fit_vocabulary(points: np.ndarray, k: int, iterations: int, seed: int) -> np
             f"the collection has only {len(x)} local descriptors, fewer than the {k} VLAD clusters asked for; "
             "lower descriptors.vocabulary_size or add images",
         )
-    threads = threads_from_env()
-    if threads is not None:
-        faiss.omp_set_num_threads(threads)
+    faiss.omp_set_num_threads(threads_from_env())  # pinned: k-means sums differ with the thread count
     km = faiss.Kmeans(x.shape[1], k, niter=iterations, seed=seed, verbose=False)
     km.cp.max_points_per_centroid = max(256, -(-len(x) // k))  # we sampled already: use every point
     km.cp.min_points_per_centroid = 1

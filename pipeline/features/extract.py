@@ -18,9 +18,13 @@ even on a blank wall, and such points can never be matched. A textureless image 
 keypoints; it stays an isolated vertex of the map.
 
 Determinism: models are created once per process (``functools.lru_cache``) in eval mode, run under
-``torch.no_grad()`` after ``torch.manual_seed(0)``, with the CPU thread count taken from the
-environment variable ``PIPELINE_THREADS`` (default: torch's own choice). The same image bytes give
-the same features.
+``torch.no_grad()`` after ``torch.manual_seed(0)``, with a PINNED CPU thread count: the environment
+variable ``PIPELINE_THREADS``, else :data:`DEFAULT_THREADS`, whatever ``OMP_NUM_THREADS`` or the
+machine's core count say. Torch's convolutions sum in a different order with another thread count,
+and ALIKED's top-k keypoint choice flips on those 1e-5 differences, so pinning is what makes
+``build`` and the Snakemake workflow (which sets ``OMP_NUM_THREADS`` per job) give identical
+features, descriptors and maps. The same image bytes and thread count give the same features; a
+different ``PIPELINE_THREADS`` gives features that differ in low bits (and some keypoints).
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from pipeline.features.store import FeatureStore, LocalFeatures
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
 
-__all__ = ["MIN_PATCH_STD", "extract", "extract_image", "run_stage", "threads_from_env", "to_grey"]
+__all__ = ["DEFAULT_THREADS", "MIN_PATCH_STD", "extract", "extract_image", "run_stage", "threads_from_env", "to_grey"]
 
 log = logging.getLogger(__name__)
 
@@ -50,11 +54,14 @@ MIN_PATCH_STD = 2.0  # keypoints on 9x9 patches flatter than this (grey levels, 
 _PATCH_RADIUS = 4  # half-size of the flatness window, px
 
 
-def threads_from_env() -> int | None:
-    """CPU threads requested through ``PIPELINE_THREADS`` (None = library default)."""
+DEFAULT_THREADS = 2  # CPU threads of feature extraction and vocabulary k-means unless PIPELINE_THREADS
+
+
+def threads_from_env() -> int:
+    """CPU threads for torch/faiss: ``PIPELINE_THREADS`` if set, else :data:`DEFAULT_THREADS`."""
     value = os.environ.get("PIPELINE_THREADS", "").strip()
     if not value:
-        return None
+        return DEFAULT_THREADS
     try:
         n = int(value)
     except ValueError:
@@ -80,7 +87,7 @@ def _setup_torch() -> None:
     import torch
 
     n = threads_from_env()
-    if n is not None and torch.get_num_threads() != n:
+    if torch.get_num_threads() != n:
         torch.set_num_threads(n)
 
 
@@ -115,7 +122,7 @@ def _sift_extractor(max_keypoints: int) -> Any:
     options = pycolmap.FeatureExtractionOptions()
     options.sift.max_num_features = max_keypoints
     options.sift.normalization = pycolmap.Normalization.L1_ROOT
-    options.num_threads = threads_from_env() or -1
+    options.num_threads = threads_from_env()
     options.use_gpu = False
     return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
