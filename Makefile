@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
-.PHONY: help setup demo test lint fmt docs bench paper paper-small clean
+.PHONY: help setup demo test lint fmt docs bench paper paper-small sensitivity clean
 
 help:
 	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
@@ -15,6 +15,7 @@ help:
 	@echo "make lint         ruff, snakefmt --check, snakemake --lint"
 	@echo "make bench        benchmarks (results in reports/bench/)"
 	@echo "make paper-small  reduced paper benchmark (<= 20 min); make paper: the full one"
+	@echo "make sensitivity  hyperparameter sensitivity on the paper-small worlds"
 
 setup: $(STAMP)
 
@@ -48,6 +49,9 @@ bench: $(STAMP)
 
 paper-small: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 paper
+
+sensitivity: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/sensitivity.yaml --cores 2 paper
 
 paper: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 paper localization_report

@@ -219,3 +219,32 @@ def test_pearson_table_groups_runs_by_encoder() -> None:
         ["cnn-gem", "+noise", "1", "0.100", "0.000", "5"],
         ["vlad on aliked", "clean", "2", "0.600", "0.100", "40"],
     ]
+
+
+def test_config_variant_and_sensitivity_table() -> None:
+    from pipeline.config import build_config, to_dict
+    from pipeline.report import _sensitivity_table, config_variant
+
+    section = {"graph": {"kmeans_k": 5}, "export": {"enabled": False}, "verify": {"workers": 1}}
+    info = {"preset": "fast", "config": to_dict(build_config("fast", section))}
+    assert config_variant(info) == {"graph.kmeans_k": 5}  # export / workers cannot change a map
+    assert config_variant({"preset": "fast", "config": to_dict(build_config("fast"))}) == {}
+
+    def rec(world: str, variant: dict, f1: float) -> dict:
+        key = "ravel" + (" [" + ", ".join(f"{k}={v}" for k, v in variant.items()) + "]" if variant else "")
+        node = {"precision": f1, "recall": f1, "f1": f1}
+        return {"method": "fast", "method_key": key, "variant": variant, "world": world, "node": node, "image": node}
+
+    recs = [
+        rec("a", {}, 0.5),
+        rec("b", {}, 0.7),
+        rec("a", {"graph.kmeans_k": 5}, 0.2),
+        rec("b", {"graph.kmeans_k": 5}, 0.4),
+    ]
+    sec = _sensitivity_table(recs)
+    assert [row[:4] for row in sec.rows] == [
+        ["ravel", "(preset as is)", "clean", "2"],
+        ["ravel", "graph.kmeans_k=5", "clean", "2"],
+    ]
+    assert [row[6] for row in sec.rows] == ["0.600", "0.300"]
+    assert _sensitivity_table(recs[:2]) is None  # no variant, no section

@@ -52,6 +52,40 @@ def test_invalid_config_is_rejected_by_the_schema(tmp_path):
     assert res.returncode != 0 and "garage-1" in (res.stdout + res.stderr)
 
 
+def test_method_variants_and_posed_collections_are_planned(tmp_path):
+    cfg = tmp_path / "variants.yaml"
+    cfg.write_text(
+        "datadir: data/v\nworlds: [home-0]\nmethods:\n  ravel: fast\n"
+        "  k-5: {preset: fast, set: {graph.kmeans_k: 5, calibration.cluster_space: linear}}\n"
+        "replay_maps: [clean/k-5]\n"
+        "posed_collections:\n  cam: {kind: csv, source: poses.csv, images: photos}\n"
+    )
+    res = subprocess.run(
+        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(cfg), "--directory", str(tmp_path), "-n", "-p"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out
+    assert '--set build.calibration.cluster_space="linear" --set build.graph.kmeans_k=5' in out
+    assert "data/v/runs/home-0/clean/k-5/localization/stream00__clean__bpl.parquet" in out
+    assert "data/v/runs/home-0/clean/ravel/localization" not in out  # replay_maps picks the maps
+    assert "posegt csv poses.csv --out data/v/real/cam --images photos" in out
+    assert "data/v/real-runs/cam/k-5/evaluation.json" in out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("methods:\n  x: {preset: fast, set: {kmeans_k: 5}}\n")  # not section.field
+    res = subprocess.run(
+        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(bad), "--directory", str(tmp_path), "-n"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode != 0
+
+
 @pytest.mark.slow
 def test_real_run_matches_build(tmp_path):
     res = _snakemake(tmp_path, "--cores", "2")

@@ -1,4 +1,5 @@
 # Shared helpers: config validation, paths, the CLI command. No rules here.
+import json
 import sys
 from pathlib import Path
 
@@ -31,8 +32,20 @@ def run_dir(scene, condition, method):
     return f"{DATADIR}/runs/{scene}/{condition}/{method}"
 
 
+def method_spec(method):
+    """A method of config["methods"] as {"preset": P, "set": {section.field: value}}."""
+    spec = config["methods"][method]
+    return spec if isinstance(spec, dict) else {"preset": spec}
+
+
 def preset_of(wildcards):
-    return config["methods"][wildcards.method]
+    return method_spec(wildcards.method)["preset"]
+
+
+def overrides_of(wildcards):
+    """`--set build.SECTION.FIELD=VALUE` flags of a method's variant (JSON values, parsed as YAML)."""
+    sets = method_spec(wildcards.method).get("set", {})
+    return " ".join(f"--set build.{k}={json.dumps(v)}" for k, v in sorted(sets.items()))
 
 
 def world_of(wildcards):
@@ -105,7 +118,7 @@ def reports_root(wildcards):
 
 def features_preset(wildcards):
     """All methods of a benchmark share one feature config: the first method's preset extracts them."""
-    return next(iter(config["methods"].values()))
+    return method_spec(next(iter(config["methods"])))["preset"]
 
 
 def shared_features_marker(wildcards):

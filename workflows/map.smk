@@ -42,13 +42,14 @@ rule map_ingest:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="ingest",
     shell:
         "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
         "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-        "--set build.verify.workers={threads} --until {params.until} > {log} 2>&1"
+        "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
 
 
 use rule map_ingest as map_describe with:
@@ -63,6 +64,7 @@ use rule map_ingest as map_describe with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="descriptors",
@@ -81,6 +83,7 @@ use rule map_ingest as map_calibrate with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="calibrate",
@@ -98,6 +101,7 @@ use rule map_ingest as map_retrieve with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="retrieval",
@@ -116,6 +120,7 @@ use rule map_ingest as map_verify with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="verify",
@@ -134,6 +139,7 @@ use rule map_ingest as map_prune with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="graph",
@@ -151,6 +157,7 @@ use rule map_ingest as map_export with:
         world=world_of,
         run=run_of,
         preset=preset_of,
+        overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
         until="export",

@@ -48,12 +48,13 @@ rule real_build:
         dataset=lambda wc, input: Path(input[0]).parent,
         run=lambda wc, output: Path(output[0]).parent,
         preset=preset_of,
+        overrides=overrides_of,
         cache=f"{DATADIR}/cache/real-{{real}}",
         config=CONFIGFILE,
     shell:
         "{params.pipeline} build {params.dataset} --out {params.run} --preset {params.preset} "
         "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-        "--set build.verify.workers={threads} > {log} 2>&1"
+        "--set build.verify.workers={threads} {params.overrides} > {log} 2>&1"
 
 
 rule real_evaluate:

@@ -89,6 +89,38 @@ def _evaluation(run: RunLayout, gt: DatasetLayout | None, explicit: bool) -> dic
     return read_json(evaluate_main(cfg, run, gt))
 
 
+# Config fields that never change a map (where it is exported, how many workers verify it).
+_NOT_RESULT = ("export.", "verify.workers", "verify.scheduler", "verify.chunk_size", "features.device")
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_variant(info: dict[str, Any]) -> dict[str, Any]:
+    """Fields of a run's recorded config that differ from its preset's (``--set`` overrides).
+
+    Fields that cannot change the map (``_NOT_RESULT``) are ignored. Empty when the run is its
+    preset exactly, or when run.json lacks the preset or config.
+    """
+    from pipeline.config import build_config, to_dict
+
+    preset, cfg = info.get("preset"), info.get("config")
+    if not preset or not isinstance(cfg, dict):
+        return {}
+    try:
+        base = _flatten(to_dict(build_config(preset)))
+    except UserError:
+        return {}
+    return {k: v for k, v in _flatten(cfg).items() if k in base and base[k] != v and not k.startswith(_NOT_RESULT)}
+
+
 def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Everything the report shows about one run, as a JSON-able record."""
     run = RunLayout(Path(run_dir))
@@ -121,6 +153,9 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     rec.setdefault("category", category_of(rec["world"]))
     rec.setdefault("noise", any("noise" in str(v).lower() for v in (rec["world"], rec["run"], rec.get("gt") or "")))
     rec["method_key"] = method_key(rec["method"])
+    rec["variant"] = config_variant(info)
+    if rec["variant"]:  # a --set variant of a preset is not that preset's row in the paper tables
+        rec["method_key"] += " [" + ", ".join(f"{k}={v}" for k, v in sorted(rec["variant"].items())) + "]"
     if ev is not None:
         rec["metrics"] = {k: ev["image"][k] for k in ("precision", "recall", "f1", "accuracy")}
         rec["image"] = ev["image"]
@@ -166,16 +201,21 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
     return Section("Provenance", text)
 
 
+def _method_label(r: dict[str, Any]) -> str:
+    variant = r.get("variant") or {}
+    return r["method"] + (" [" + ", ".join(f"{k}={v}" for k, v in sorted(variant.items())) + "]" if variant else "")
+
+
 def _level_table(records: list[dict[str, Any]], level: str) -> Section:
     rows = []
     for r in records:
         m = r.get(level)
         if not m:
-            rows.append([r["run"], r["method"], r["world"], "—", "—", "—", "—", "—", "—", "—", "—"])
+            rows.append([r["run"], _method_label(r), r["world"], "—", "—", "—", "—", "—", "—", "—", "—"])
             continue
         count = m.get("images" if level == "image" else "nodes")
         rows.append(
-            [r["run"], r["method"], r["world"], fmt(count), fmt(m["tp"]), fmt(m["fp"]), fmt(m["fn"])]
+            [r["run"], _method_label(r), r["world"], fmt(count), fmt(m["tp"]), fmt(m["fp"]), fmt(m["fn"])]
             + [fmt(m[k]) for k in ("precision", "recall", "f1", "accuracy")]
         )
     unit = "images" if level == "image" else "nodes"
@@ -260,6 +300,67 @@ def _calibration_table(records: list[dict[str, Any]]) -> Section:
             "inliers over the verified pairs and the calibration samples."
         ],
         ["Run", "tau (inliers)", "d_VPR (L2)", "Fallback", "Pearson r", "Pairs"],
+        rows,
+    )
+
+
+def _sensitivity_table(records: list[dict[str, Any]]) -> Section | None:
+    """Hyperparameter sensitivity: each preset beside its ``--set`` variants, means over worlds."""
+    import numpy as np
+
+    bases = {method_key(r["method"]) for r in records if r.get("variant")}
+    if not bases:
+        return None
+    groups: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
+    for r in records:
+        base = method_key(r["method"])
+        if base in bases and r.get("node"):
+            groups.setdefault((base, r["method_key"], bool(r.get("noise"))), []).append(r)
+
+    def mean(rs: list[dict[str, Any]], get: Any) -> float | None:
+        vals = [get(r) for r in rs]
+        vals = [float(v) for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else None
+
+    rows = []
+    for (base, key, noise), rs in sorted(
+        groups.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1] != kv[0][0], kv[0][1])
+    ):
+        variant = key[len(base) :].strip(" []") or "(preset as is)"
+        rows.append(
+            [
+                base,
+                variant,
+                "+noise" if noise else "clean",
+                str(len({r["world"] for r in rs})),
+                fmt(mean(rs, lambda r: r["node"]["precision"]), 3),
+                fmt(mean(rs, lambda r: r["node"]["recall"]), 3),
+                fmt(mean(rs, lambda r: r["node"]["f1"]), 3),
+                fmt(mean(rs, lambda r: r["image"]["f1"]), 3),
+                fmt(mean(rs, lambda r: (r.get("calibration") or {}).get("tau")), 1),
+                fmt(mean(rs, lambda r: (r.get("graph_stats") or {}).get("loop_edges")), 1),
+                fmt(mean(rs, lambda r: (r.get("graph_stats") or {}).get("edges")), 1),
+            ]
+        )
+    return Section(
+        "Hyperparameter sensitivity",
+        [
+            "Each preset beside the runs that change one or more of its fields (`--set`, or a workflow method "
+            "given as {preset, set}); means over the worlds. Node-level P/R/F1 unless marked image."
+        ],
+        [
+            "Method",
+            "Variant",
+            "Images",
+            "Worlds",
+            "node P",
+            "node R",
+            "node F1",
+            "image F1",
+            "tau",
+            "loop edges",
+            "edges",
+        ],
         rows,
     )
 
@@ -356,6 +457,9 @@ def main(
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
     sections.append(_calibration_table(records))
     sections.append(_pearson_table(records))
+    sens = _sensitivity_table(records)
+    if sens is not None:
+        sections.append(sens)
     summary_figs: list[tuple[str, str]] = []
     if figures.pr_scatter(records, out / "pr_scatter.png"):
         summary_figs.append(("pr_scatter.png", "Precision vs recall (image level), one point per run"))

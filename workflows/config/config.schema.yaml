@@ -20,11 +20,30 @@ properties:
   methods:
     type: object
     additionalProperties:
-      type: string
-      pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+      oneOf:
+      - type: string
+        pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+      - type: object
+        properties:
+          preset:
+            type: string
+            pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+          set:
+            type: object
+            propertyNames:
+              pattern: ^[a-z_]+\.[a-z_]+$
+            additionalProperties:
+              type:
+              - number
+              - string
+              - boolean
+        required:
+        - preset
+        additionalProperties: false
     default:
       ravel: fast
-    description: Method name -> build preset (chain presets with '+').
+    description: 'Method name -> build preset (chain presets with ''+''), or {preset: P, set: {section.field: value}} for
+      a variant of a preset (hyperparameter sensitivity).'
   conditions:
     type: array
     items:
