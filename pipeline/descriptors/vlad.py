@@ -88,9 +88,13 @@ def vlad(desc: np.ndarray, centroids: np.ndarray) -> np.ndarray:
         return np.zeros(k * d, dtype=np.float32)
     x = l2_normalise(desc)
     words = assign(x, centroids)
-    member = np.zeros((k, len(x)), dtype=np.float32)  # [K x M] hard-assignment indicator
-    member[words, np.arange(len(x))] = 1.0
-    v = member @ x - member.sum(axis=1, keepdims=True) * centroids  # sum over x -> k of (x - c_k)
+    # Residual sums per word with numpy's own (single-threaded, fixed-order) reduction, not a BLAS
+    # product: BLAS sums in an order that depends on its thread count, and the descriptors must be
+    # bit-identical whatever OMP_NUM_THREADS says (docs/mapping.md, "Determinism and threads").
+    order = np.argsort(words, kind="stable")
+    used, starts, counts = np.unique(words[order], return_index=True, return_counts=True)
+    v = np.zeros((k, d), dtype=np.float32)
+    v[used] = np.add.reduceat(x[order], starts, axis=0) - counts[:, None].astype(np.float32) * centroids[used]
     v = np.sign(v) * np.sqrt(np.abs(v))
     v = l2_normalise(v)  # intra-normalisation (row by row)
     return l2_normalise(v.reshape(-1))
