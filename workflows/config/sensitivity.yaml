@@ -3,7 +3,7 @@
 # verified pairs are reused). `make sensitivity` writes reports/sensitivity/.
 #   anchors: the calibration seed picks anchor q0 (and with it qf);
 #   tau_add factor of the appendix loop rule; k of the main-text k-means loop rule;
-#   feature count (ALIKED max keypoints; re-extracts and re-verifies).
+#   feature count (ALIKED 512 instead of 1024 keypoints; re-extracts and re-verifies).
 datadir: data/paper-small
 report_name: sensitivity
 worlds: [home-1, commercial-1]
@@ -23,7 +23,6 @@ methods:
   k-5: {preset: fast, set: {graph.kmeans_k: 5}}
   k-20: {preset: fast, set: {graph.kmeans_k: 20}}
   kp-512: {preset: fast, set: {features.max_keypoints: 512}}
-  kp-2048: {preset: fast, set: {features.max_keypoints: 2048}}
 sim:
   width: 320
   height: 240
