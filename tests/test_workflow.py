@@ -16,9 +16,9 @@ SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
 DEMO = ROOT / "workflows" / "config" / "demo.yaml"
 
 
-def _snakemake(workdir: Path, *args: str, timeout: int = 1200) -> subprocess.CompletedProcess:
+def _snakemake(workdir: Path, *args: str, timeout: int = 1200, config: Path = DEMO) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(DEMO), "--directory", str(workdir), *args],
+        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(config), "--directory", str(workdir), *args],
         cwd=workdir,
         capture_output=True,
         text=True,
@@ -42,13 +42,7 @@ def test_dry_run_plans_every_stage(tmp_path):
 def test_invalid_config_is_rejected_by_the_schema(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("worlds: [garage-1]\n")
-    res = subprocess.run(
-        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(bad), "--directory", str(tmp_path), "-n"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _snakemake(tmp_path, "-n", timeout=300, config=bad)
     assert res.returncode != 0 and "garage-1" in (res.stdout + res.stderr)
 
 
@@ -60,13 +54,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
         "replay_maps: [clean/k-5]\n"
         "posed_collections:\n  cam: {kind: csv, source: poses.csv, images: photos}\n"
     )
-    res = subprocess.run(
-        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(cfg), "--directory", str(tmp_path), "-n", "-p"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _snakemake(tmp_path, "-n", "-p", timeout=300, config=cfg)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
     assert '--set build.calibration.cluster_space="linear" --set build.graph.kmeans_k=5' in out
@@ -76,13 +64,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     assert "data/v/real-runs/cam/k-5/evaluation.json" in out
     bad = tmp_path / "bad.yaml"
     bad.write_text("methods:\n  x: {preset: fast, set: {kmeans_k: 5}}\n")  # not section.field
-    res = subprocess.run(
-        [SNAKEMAKE, "-s", str(ROOT / "Snakefile"), "--configfile", str(bad), "--directory", str(tmp_path), "-n"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _snakemake(tmp_path, "-n", timeout=300, config=bad)
     assert res.returncode != 0
 
 
