@@ -248,3 +248,27 @@ def test_config_variant_and_sensitivity_table() -> None:
     ]
     assert [row[6] for row in sec.rows] == ["0.600", "0.300"]
     assert _sensitivity_table(recs[:2]) is None  # no variant, no section
+
+
+def test_real_collection_table_names_the_pose_rule(tmp_path: Path) -> None:
+    from pipeline.artifacts import write_json
+    from pipeline.report import _real_table
+
+    write_json(tmp_path / "posegt.json", {"config": {"pose_max_distance_m": 3.0, "pose_max_angle_deg": 60.0}})
+    image = {"images": 51, "precision": 1.0, "recall": 0.5, "f1": 2 / 3, "accuracy": 0.96}
+    recs = [
+        {
+            "run": "kitti/ravel",
+            "method": "fast",
+            "world": "kitti",
+            "category": "other",
+            "gt": str(tmp_path),
+            "image": image,
+        },
+        {"run": "home-0/clean/ravel", "method": "fast", "world": "home-0", "category": "home", "image": image},
+    ]
+    sec = _real_table(recs)
+    assert sec.rows == [
+        ["kitti/ravel", "fast", "kitti", "poses: < 3.0 m and < 60 deg", "51", "1.0000", "0.5000", "0.6667", "0.9600"]
+    ]
+    assert _real_table(recs[1:]) is None

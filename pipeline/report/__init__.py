@@ -139,6 +139,8 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     label = run.root.name
     if run.root.parent.name in ("clean", "noise"):  # the workflow's runs/<scene>/<condition>/<method> layout
         label = "/".join(run.root.parts[-3:])
+    elif run.root.parent.parent.name == "real-runs":  # the workflow's real-runs/<collection>/<method>
+        label = "/".join(run.root.parts[-2:])
     rec: dict[str, Any] = {
         "run": label,
         "path": str(run.root),
@@ -365,6 +367,38 @@ def _sensitivity_table(records: list[dict[str, Any]]) -> Section | None:
     )
 
 
+def _real_table(records: list[dict[str, Any]]) -> Section | None:
+    """Runs on real collections (category other), with the ground-truth rule their dataset records."""
+    rows = []
+    for r in records:
+        if r.get("category") != "other" or not r.get("image"):
+            continue
+        rule = "—"
+        if r.get("gt"):
+            pg = Path(r["gt"]) / "posegt.json"
+            if pg.is_file():
+                c = read_json(pg).get("config") or {}
+                rule = (
+                    f"poses: < {fmt(c.get('pose_max_distance_m'), 1)} m and < {fmt(c.get('pose_max_angle_deg'), 0)} deg"
+                )
+        m = r["image"]
+        rows.append(
+            [r["run"], _method_label(r), r["world"], rule, fmt(m.get("images"))]
+            + [fmt(m[k]) for k in ("precision", "recall", "f1", "accuracy")]
+        )
+    if not rows:
+        return None
+    return Section(
+        "Real collections with pose ground truth",
+        [
+            "Each image is its own node; a pair is true when the rule holds (docs/evaluation.md, `pipeline posegt`). "
+            "Image level = node level here. Kept out of the simulated worlds' means."
+        ],
+        ["Run", "Method", "Collection", "Ground truth", "images", "P", "R", "F1", "Acc"],
+        rows,
+    )
+
+
 def _pearson_table(records: list[dict[str, Any]]) -> Section:
     """Pearson r per global-descriptor encoder: mean ± std over the runs that use it (+noise apart)."""
     import numpy as np
@@ -457,6 +491,9 @@ def main(
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
     sections.append(_calibration_table(records))
     sections.append(_pearson_table(records))
+    real = _real_table(records)
+    if real is not None:
+        sections.append(real)
     sens = _sensitivity_table(records)
     if sens is not None:
         sections.append(sens)

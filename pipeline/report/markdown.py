@@ -268,7 +268,13 @@ def paper_tables(records: Iterable[dict[str, Any]], level: str = "image") -> lis
     records = list(records)
     agg = aggregate(records, level)
     per_world, _ = _per_world(records, level)
-    worlds = sorted({str(r["world"]) for r in records if r.get("metrics")})
+    worlds = sorted(
+        {
+            str(r["world"])
+            for r in records
+            if r.get("metrics") and (r.get("category") or category_of(r["world"])) != "other"
+        }
+    )
     note = (
         f"Ours: mean over {len(worlds)} world(s) of the {level}-level metrics (repeated runs of one world "
         "averaged first); paper: GRScenes, 10 worlds, MegaLoc descriptors. Our retrieval baselines use this "
