@@ -19,22 +19,10 @@ import sys
 import time
 from pathlib import Path
 
+from pipeline.replay.baselines import DISTINCT_METHODS
+
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = [
-    "bpl",
-    "bpl-k0",
-    "bpl-k1",
-    "bpl-k2",
-    "bpl-k4",
-    "bpl-fixed",
-    "bpl-entropy",
-    "bpl-lambda-adaptive",
-    "bpl-main",
-    "vpr",
-    "seq",
-    "seq-avg",
-    "placenav",
-]
+METHODS = list(DISTINCT_METHODS)  # every method that differs from plain BPL
 SOURCES = {"kitti": "kitti_seq1", "corr": "corridor"}
 ADAPTER = {"kitti": "kitti", "corr": "corridor"}
 

@@ -17,22 +17,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from pipeline.replay.baselines import DISTINCT_METHODS
+
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = [
-    "bpl",
-    "bpl-lambda-adaptive",
-    "bpl-main",
-    "bpl-fixed",
-    "bpl-entropy",
-    "bpl-k0",
-    "bpl-k1",
-    "bpl-k2",
-    "bpl-k4",
-    "vpr",
-    "seq",
-    "seq-avg",
-    "placenav",
-]
+METHODS = list(DISTINCT_METHODS)  # every method that differs from plain BPL
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -60,6 +60,7 @@ if TYPE_CHECKING:
     from pipeline.localize import MapData
 
 __all__ = [
+    "DISTINCT_METHODS",
     "METHODS",
     "GraphSeqLocalizer",
     "PlaceNavFilter",
@@ -86,6 +87,8 @@ METHODS = (
     "seq-avg",
     "placenav",
 )
+# METHODS without the names that only restate the defaults (bpl-k3 = bpl-lambda-fixed = bpl).
+DISTINCT_METHODS = tuple(m for m in METHODS if m not in ("bpl-k3", "bpl-lambda-fixed"))
 DEFAULT_WINDOW = 5
 
 
