@@ -128,6 +128,21 @@ def schema() -> dict[str, Any]:
             "default": ["bpl"],
             "description": "Localization methods (bpl and baselines) replayed on every stream.",
         },
+        "noise_worlds": {
+            "type": "array",
+            "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
+            "description": "Worlds mapped under the +noise condition (default: every world).",
+        },
+        "localize_perturbed_worlds": {
+            "type": "array",
+            "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
+            "description": "Worlds whose streams are replayed under the perturbed query conditions (default: every world).",
+        },
+        "localize_perturbed_methods": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "Localization methods replayed on perturbed query streams (default: localize_methods).",
+        },
         "posed_collections": {
             "type": "object",
             "additionalProperties": {

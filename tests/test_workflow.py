@@ -51,7 +51,8 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     cfg.write_text(
         "datadir: data/v\nworlds: [home-0]\nmethods:\n  ravel: fast\n"
         "  k-5: {preset: fast, set: {graph.kmeans_k: 5, calibration.cluster_space: linear}}\n"
-        "replay_maps: [clean/k-5]\n"
+        "replay_maps: [clean/k-5]\nconditions: [clean, noise]\nnoise_worlds: [home-1]\n"
+        "localize_conditions: [clean, rotation]\nlocalize_methods: [bpl, seq]\nlocalize_perturbed_methods: [vpr]\n"
         "posed_collections:\n  cam: {kind: csv, source: poses.csv, images: photos}\n"
     )
     res = _snakemake(tmp_path, "-n", "-p", timeout=300, config=cfg)
@@ -60,6 +61,9 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     assert '--set build.calibration.cluster_space="linear" --set build.graph.kmeans_k=5' in out
     assert "data/v/runs/home-0/clean/k-5/localization/stream00__clean__bpl.parquet" in out
     assert "data/v/runs/home-0/clean/ravel/localization" not in out  # replay_maps picks the maps
+    assert "stream00__clean__seq.parquet" in out and "stream00__rotation__vpr.parquet" in out
+    assert "stream00__rotation__bpl" not in out  # perturbed streams: localize_perturbed_methods only
+    assert "runs/home-0/noise" not in out  # +noise only on noise_worlds
     assert "posegt csv poses.csv --out data/v/real/cam --images photos" in out
     assert "data/v/real-runs/cam/k-5/evaluation.json" in out
     bad = tmp_path / "bad.yaml"

@@ -64,13 +64,20 @@ def feature_cache_of(wildcards):
     return f"{DATADIR}/cache/{wildcards.scene}-{wildcards.condition}"
 
 
-def evaluation_targets():
+def mapping_runs():
+    """(scene, condition, method) of every map; +noise only on config["noise_worlds"] (default all)."""
+    noise_worlds = config.get("noise_worlds", config["worlds"])
     return [
-        f"{run_dir(scene, condition, method)}/evaluation.json"
+        (scene, condition, method)
         for scene in config["worlds"]
         for condition in config.get("conditions", ["clean"])
+        if condition != "noise" or scene in noise_worlds
         for method in config["methods"]
     ]
+
+
+def evaluation_targets():
+    return [f"{run_dir(*key)}/evaluation.json" for key in mapping_runs()]
 
 
 def all_targets():
@@ -96,12 +103,7 @@ def real_evaluation_targets():
 
 
 def all_runs():
-    return [
-        run_dir(scene, condition, method)
-        for scene in config["worlds"]
-        for condition in config.get("conditions", ["clean"])
-        for method in config["methods"]
-    ] + real_runs()
+    return [run_dir(*key) for key in mapping_runs()] + real_runs()
 
 
 def clean_world_of(wildcards):
@@ -147,6 +149,18 @@ def replay_maps():
     ]
 
 
+def replay_jobs(scene, qcond):
+    """Localization methods replayed on a world under a query condition: every localize_methods
+    entry on clean streams; perturbed streams only on localize_perturbed_worlds (default all)
+    with localize_perturbed_methods (default localize_methods)."""
+    methods = config.get("localize_methods", ["bpl"])
+    if qcond == "clean":
+        return methods
+    if scene not in config.get("localize_perturbed_worlds", config["worlds"]):
+        return []
+    return config.get("localize_perturbed_methods", methods)
+
+
 def replay_targets():
     return [
         f"{run_dir(scene, condition, method)}/localization/{stream}__{qcond}__{loc}.parquet"
@@ -154,7 +168,7 @@ def replay_targets():
         for condition, method in replay_maps()
         for stream in stream_names()
         for qcond in config.get("localize_conditions", ["clean"])
-        for loc in config.get("localize_methods", ["bpl"])
+        for loc in replay_jobs(scene, qcond)
     ]
 
 

@@ -74,6 +74,23 @@ properties:
     default:
     - bpl
     description: Localization methods (bpl and baselines) replayed on every stream.
+  noise_worlds:
+    type: array
+    items:
+      type: string
+      pattern: ^(home|commercial)-[0-9]+$
+    description: 'Worlds mapped under the +noise condition (default: every world).'
+  localize_perturbed_worlds:
+    type: array
+    items:
+      type: string
+      pattern: ^(home|commercial)-[0-9]+$
+    description: 'Worlds whose streams are replayed under the perturbed query conditions (default: every world).'
+  localize_perturbed_methods:
+    type: array
+    items:
+      type: string
+    description: 'Localization methods replayed on perturbed query streams (default: localize_methods).'
   posed_collections:
     type: object
     additionalProperties:
