@@ -33,9 +33,11 @@ direction (``cam_from_world`` maps world points into the camera frame, ``world_f
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -780,6 +782,20 @@ def _read_descriptor_table(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return ids, np.ascontiguousarray(flat.reshape(ids.size, -1) if ids.size else flat.reshape(0, 0), np.float32)
 
 
+@contextlib.contextmanager
+def _exclusive(lock_path: Path) -> Iterator[None]:
+    """Hold an exclusive advisory lock (``fcntl.flock``) on ``lock_path`` for the block (blocks)."""
+    import fcntl
+
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def query_descriptors(
     md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int
 ) -> np.ndarray:
@@ -804,23 +820,27 @@ def query_descriptors(
         chash = config_hash("query-descriptors", condition, seed)
         vocab_fp = file_fingerprint(md.run.vocabulary) if md.run.vocabulary.is_file() else ""
         fp = fingerprint(frames_fp, md.descriptors_fp, vocab_fp)
-        if is_fresh(cache, chash, fp):
-            _, q = _read_descriptor_table(cache)
-        else:
-            paths = [stream_dir / "images" / f for f in files]
-            for p in paths:
-                if not p.is_file():
-                    raise UserError(p, "frame image listed in frames.parquet is missing")
-            q = _encode_frames(md.run, paths, condition, seed)
-            write_table(
-                cache,
-                "descriptors",
-                {"image_id": np.arange(n_frames, dtype=np.int32), "descriptor": q},
-                vector_dim=q.shape[1],
-                config_hash=chash,
-                input_fingerprint=fp,
-                extra={"stream": str(stream_dir), "condition": condition},
-            )
+        # Replays of one stream + condition (one per method, run in parallel by the workflow) share
+        # the encoding: the first takes an exclusive lock and encodes, the others wait on the lock
+        # and then read its cache instead of encoding the same frames again.
+        with _exclusive(cache.with_suffix(".lock")):
+            if is_fresh(cache, chash, fp):
+                _, q = _read_descriptor_table(cache)
+            else:
+                paths = [stream_dir / "images" / f for f in files]
+                for p in paths:
+                    if not p.is_file():
+                        raise UserError(p, "frame image listed in frames.parquet is missing")
+                q = _encode_frames(md.run, paths, condition, seed)
+                write_table(
+                    cache,
+                    "descriptors",
+                    {"image_id": np.arange(n_frames, dtype=np.int32), "descriptor": q},
+                    vector_dim=q.shape[1],
+                    config_hash=chash,
+                    input_fingerprint=fp,
+                    extra={"stream": str(stream_dir), "condition": condition},
+                )
         source = cache
     if q.ndim != 2 or q.shape[1] != md.descriptors.shape[1]:
         raise UserError(

@@ -120,6 +120,22 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
     assert (run.localization_dir / "queries" / "cam-rotation.parquet").is_file()
     assert (run.localization_dir / "cam-rotation-vpr.parquet").is_file()
 
+    # concurrent replays of one stream + condition: the second waits for the first's encoding
+    import threading
+
+    lock = run.localization_dir / "queries" / "cam-rot+gauss.lock"
+    results = []
+    with localize._exclusive(lock):  # another replay is encoding
+        worker = threading.Thread(
+            target=lambda: results.append(localize.main(LocalizeConfig(), run, stream, condition="rot+gauss"))
+        )
+        worker.start()
+        worker.join(timeout=1.0)
+        assert worker.is_alive() and not results  # blocked on the lock, nothing encoded yet
+        assert calls == ["rotation"]
+    worker.join(timeout=60)
+    assert results and calls == ["rotation", "rot+gauss"]
+
 
 def test_kidnapped_stream_reports_reconvergence(synthetic, tmp_path) -> None:
     world, run, ds = synthetic
