@@ -80,6 +80,20 @@ def _finish(
     return a[first], b[first], d[first]
 
 
+def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """L2 distances [P] of the pairs (a, b) of rows of ``x`` [N x D], in chunks of ``chunk`` pairs.
+
+    FAISS decides which pairs are candidates; the distance stored is recomputed here with numpy's
+    fixed-order reduction, because FAISS/BLAS sums in an order that depends on the thread count
+    and the stored table must be bit-identical whatever OMP_NUM_THREADS says.
+    """
+    out = np.empty(len(a), np.float32)
+    for s in range(0, len(a), chunk):
+        diff = x[a[s : s + chunk]] - x[b[s : s + chunk]]
+        out[s : s + chunk] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    return out
+
+
 def _cap_sorted(q: int, idx: np.ndarray, d2: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
     """Neighbours of query q without itself, nearest first (ties by index), at most ``cap`` (0 = all)."""
     keep = (idx != q) & (idx >= 0)
@@ -216,6 +230,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         a, b, d = topk_pairs(x, rc.k)
         radius = None
         what = f"top-{rc.k}"
+    d = exact_distances(x, a, b)
     st = degree_stats(len(ids), a, b)
     log.info(
         "retrieval %s: %d candidate pairs over %d images; per image min %d / mean %.1f / max %d",
