@@ -1,8 +1,8 @@
 # The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/).
 # Mapping: the ten benchmark worlds at full scale, every method of the paper's mapping tables, clean;
 # +noise on four of them; the KITTI drive with pose ground truth. Localization: BPL, its ablations and
-# the baselines on every world's clean stream (RAVEL map); the four query perturbations on one home
-# and one commercial world.
+# the baselines on every world's clean stream (RAVEL map); the four query perturbations on
+# commercial-0.
 #
 # Sized for this project's 2-core machine, where ALIKED runs at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
@@ -26,7 +26,7 @@ methods:
 replay_maps: [clean/ravel]
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, vpr, seq, placenav]
-localize_perturbed_worlds: [home-0, commercial-0]
+localize_perturbed_worlds: [commercial-0]
 localize_perturbed_methods: [bpl, vpr, seq, placenav]
 # Real data with pose ground truth (KITTI drive, 51 frames): mapped by every method above and
 # evaluated against overlaps derived from the poses (3 m / 60 degrees, docs/evaluation.md).
