@@ -47,14 +47,16 @@ docs: $(STAMP)
 bench: $(STAMP)
 	bash scripts/bench.sh
 
+# --forcerun: the reports are committed, so without it Snakemake would call them up to date and
+# build none of the runs behind them; forcing the report rules makes it build (or reuse) every run.
 paper-small: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 paper
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 --forcerun paper -- paper
 
 sensitivity: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/sensitivity.yaml --cores 2 paper
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/sensitivity.yaml --cores 2 --forcerun paper -- paper
 
 paper: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 paper localization_report
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper localization_report -- paper localization_report
 
 clean:
 	rm -rf data/demo .snakemake .pytest_cache
