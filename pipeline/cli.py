@@ -185,17 +185,16 @@ def cmd_report(args: argparse.Namespace) -> int:
         out = fn(
             args.name, runs, out_root=Path(args.out_root or "reports/localization"), title=args.title or "", meta=meta
         )
-        print(f"report written to {out}")
-        return 0
-    fn = _stage("pipeline.report", "main", "report")
-    out = fn(
-        args.name,
-        runs,
-        out_root=Path(args.out_root or "reports"),
-        title=args.title or "",
-        gt=[Path(g) for g in args.gt] if args.gt else None,
-        meta=meta,
-    )
+    else:
+        fn = _stage("pipeline.report", "main", "report")
+        out = fn(
+            args.name,
+            runs,
+            out_root=Path(args.out_root or "reports"),
+            title=args.title or "",
+            gt=[Path(g) for g in args.gt] if args.gt else None,
+            meta=meta,
+        )
     print(f"report written to {out}")
     return 0
 

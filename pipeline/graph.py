@@ -69,9 +69,9 @@ def kmeans_1d(values: np.ndarray, k: int, seed: int, nredo: int) -> tuple[np.nda
     """faiss k-means of 1-D ``values`` [n]: (labels [n] in 0..k-1, centroids [k]); deterministic for a seed."""
     import faiss
 
-    from pipeline.features.extract import threads_from_env
+    from pipeline.features.extract import pin_faiss_threads
 
-    faiss.omp_set_num_threads(threads_from_env())  # pinned, as for every faiss/torch reduction we keep
+    pin_faiss_threads()
     v = np.asarray(values, np.float32).reshape(-1, 1)
     km = faiss.Kmeans(
         1,

@@ -37,7 +37,7 @@ def test_aggregate_means_streams_then_worlds() -> None:
 def test_targets_flag_a_baseline_above_bpl() -> None:
     recs = [_rec("a", "clean", "bpl", 0.9), _rec("a", "clean", "seq", 0.95), _rec("a", "clean", "vpr", 0.5)]
     recs += [_rec("a", c, "bpl", 0.96) for c in locrep.PERTURBED]
-    text = "\n".join(locrep._targets(locrep.aggregate(recs), ["clean", *locrep.PERTURBED]).text)
+    text = "\n".join(locrep._targets(locrep.aggregate(recs)).text)
     assert "0.900 (NOT met)" in text
     assert "Baseline `seq`" in text and "does not hold" in text
     assert "BPL above `vpr` (0.500): met" in text

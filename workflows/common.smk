@@ -161,11 +161,15 @@ def replay_jobs(scene, qcond):
     return config.get("localize_perturbed_methods", methods)
 
 
+def replay_map_keys():
+    """(scene, condition, method) of every map the replay runs on."""
+    return [(scene, c, m) for scene in config["worlds"] for c, m in replay_maps()]
+
+
 def replay_targets():
     return [
         f"{run_dir(scene, condition, method)}/localization/{stream}__{qcond}__{loc}.parquet"
-        for scene in config["worlds"]
-        for condition, method in replay_maps()
+        for scene, condition, method in replay_map_keys()
         for stream in stream_names()
         for qcond in config.get("localize_conditions", ["clean"])
         for loc in replay_jobs(scene, qcond)
@@ -182,8 +186,4 @@ def navigation_targets():
 
 
 def replay_runs():
-    return [
-        run_dir(scene, condition, method)
-        for scene in config["worlds"]
-        for condition, method in replay_maps()
-    ]
+    return [run_dir(*key) for key in replay_map_keys()]

@@ -121,7 +121,7 @@ def fit_vocabulary(points: np.ndarray, k: int, iterations: int, seed: int) -> np
     """k-means centroids ``[K x D] float32`` of ``points [P x D]`` (faiss, seeded, deterministic)."""
     import faiss
 
-    from pipeline.features.extract import threads_from_env
+    from pipeline.features.extract import pin_faiss_threads
 
     x = np.ascontiguousarray(l2_normalise(points), dtype=np.float32)
     if len(x) < k:
@@ -130,7 +130,7 @@ def fit_vocabulary(points: np.ndarray, k: int, iterations: int, seed: int) -> np
             f"the collection has only {len(x)} local descriptors, fewer than the {k} VLAD clusters asked for; "
             "lower descriptors.vocabulary_size or add images",
         )
-    faiss.omp_set_num_threads(threads_from_env())  # pinned: k-means sums differ with the thread count
+    pin_faiss_threads()
     km = faiss.Kmeans(x.shape[1], k, niter=iterations, seed=seed, verbose=False)
     km.cp.max_points_per_centroid = max(256, -(-len(x) // k))  # we sampled already: use every point
     km.cp.min_points_per_centroid = 1

@@ -46,7 +46,16 @@ from pipeline.features.store import FeatureStore, LocalFeatures
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
 
-__all__ = ["DEFAULT_THREADS", "MIN_PATCH_STD", "extract", "extract_image", "run_stage", "threads_from_env", "to_grey"]
+__all__ = [
+    "DEFAULT_THREADS",
+    "MIN_PATCH_STD",
+    "extract",
+    "extract_image",
+    "pin_faiss_threads",
+    "run_stage",
+    "threads_from_env",
+    "to_grey",
+]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +78,13 @@ def threads_from_env() -> int:
     if n < 1:
         raise UserError("PIPELINE_THREADS", f"expected a positive integer, got {value!r}")
     return n
+
+
+def pin_faiss_threads() -> None:
+    """Set faiss' OpenMP threads to :func:`threads_from_env` (its k-means sums depend on the count)."""
+    import faiss
+
+    faiss.omp_set_num_threads(threads_from_env())
 
 
 def _torch_device(name: str) -> Any:

@@ -121,6 +121,11 @@ def config_variant(info: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in _flatten(cfg).items() if k in base and base[k] != v and not k.startswith(_NOT_RESULT)}
 
 
+def _variant_text(variant: dict[str, Any]) -> str:
+    """``a.b=1, c.d=x`` for a run's variant (sorted), '' for none."""
+    return ", ".join(f"{k}={v}" for k, v in sorted(variant.items()))
+
+
 def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """Everything the report shows about one run, as a JSON-able record."""
     run = RunLayout(Path(run_dir))
@@ -157,7 +162,7 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     rec["method_key"] = method_key(rec["method"])
     rec["variant"] = config_variant(info)
     if rec["variant"]:  # a --set variant of a preset is not that preset's row in the paper tables
-        rec["method_key"] += " [" + ", ".join(f"{k}={v}" for k, v in sorted(rec["variant"].items())) + "]"
+        rec["method_key"] += f" [{_variant_text(rec['variant'])}]"
     if ev is not None:
         rec["metrics"] = {k: ev["image"][k] for k in ("precision", "recall", "f1", "accuracy")}
         rec["image"] = ev["image"]
@@ -205,7 +210,7 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
 
 def _method_label(r: dict[str, Any]) -> str:
     variant = r.get("variant") or {}
-    return r["method"] + (" [" + ", ".join(f"{k}={v}" for k, v in sorted(variant.items())) + "]" if variant else "")
+    return r["method"] + (f" [{_variant_text(variant)}]" if variant else "")
 
 
 def _level_table(records: list[dict[str, Any]], level: str) -> Section:
@@ -313,11 +318,11 @@ def _sensitivity_table(records: list[dict[str, Any]]) -> Section | None:
     bases = {method_key(r["method"]) for r in records if r.get("variant")}
     if not bases:
         return None
-    groups: dict[tuple[str, str, bool], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, bool, str], list[dict[str, Any]]] = {}
     for r in records:
         base = method_key(r["method"])
         if base in bases and r.get("node"):
-            groups.setdefault((base, r["method_key"], bool(r.get("noise"))), []).append(r)
+            groups.setdefault((base, bool(r.get("noise")), _variant_text(r.get("variant") or {})), []).append(r)
 
     def mean(rs: list[dict[str, Any]], get: Any) -> float | None:
         vals = [get(r) for r in rs]
@@ -325,14 +330,11 @@ def _sensitivity_table(records: list[dict[str, Any]]) -> Section | None:
         return float(np.mean(vals)) if vals else None
 
     rows = []
-    for (base, key, noise), rs in sorted(
-        groups.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1] != kv[0][0], kv[0][1])
-    ):
-        variant = key[len(base) :].strip(" []") or "(preset as is)"
+    for (base, noise, variant), rs in sorted(groups.items()):  # the preset itself ('' variant) first
         rows.append(
             [
                 base,
-                variant,
+                variant or "(preset as is)",
                 "+noise" if noise else "clean",
                 str(len({r["world"] for r in rs})),
                 fmt(mean(rs, lambda r: r["node"]["precision"]), 3),

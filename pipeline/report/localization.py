@@ -171,6 +171,11 @@ def aggregate(records: list[dict[str, Any]], key: str = "accuracy") -> dict[tupl
     return cells
 
 
+def _pooled(cells: dict, method: str) -> list[float]:
+    """Per-world accuracies of ``method`` under all four perturbations, pooled (the paper's average row)."""
+    return [v for c in PERTURBED for v in (cells.get((c, method)) or {"worlds": {}})["worlds"].values()]
+
+
 def _cell(cells: dict, cond: str, method: str, digits: int = 3) -> str:
     c = cells.get((cond, method))
     return fmt_pm(c["mean"], c["std"], digits) if c else "—"
@@ -270,8 +275,7 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             rows.append(row)
         avg = ["average of the 4 perturbations"]
         for m in cond_methods:
-            pooled = [v for c in PERTURBED for v in (acc.get((c, m)) or {"worlds": {}})["worlds"].values()]
-            mean, std = _mean_std(pooled)
+            mean, std = _mean_std(_pooled(acc, m))
             p = PAPER_LOCALIZATION["conditions"]["average"][m]
             avg.append(f"{fmt_pm(mean, std, 3)} (paper {fmt_pm(p[0], p[1], 3)})")
         rows.append(avg)
@@ -287,7 +291,7 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             )
         )
 
-    sections.append(_targets(acc, conditions))
+    sections.append(_targets(acc))
 
     world_methods = [m for m in ("bpl", *BASELINES) if ("clean", m) in acc]
     frames = defaultdict(int)
@@ -325,7 +329,7 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
     return sections
 
 
-def _targets(acc: dict, conditions: list[str]) -> Section:
+def _targets(acc: dict) -> Section:
     """The issue's targets, each with the measured value and whether it is met."""
     text = []
     bpl = _mean(acc, "clean", "bpl")
@@ -346,7 +350,7 @@ def _targets(acc: dict, conditions: list[str]) -> Section:
                 text.append(f"- Ablation `{m}` ({_note(m)}) scores {fmt(other, 3)} ≥ the default BPL's {fmt(bpl, 3)}.")
             elif m in BASELINES:
                 text.append(f"- BPL above `{m}` ({fmt(other, 3)}): met.")
-    pooled = [v for c in PERTURBED for v in (acc.get((c, "bpl")) or {"worlds": {}})["worlds"].values()]
+    pooled = _pooled(acc, "bpl")
     if pooled:
         mean = float(np.mean(pooled))
         text.append(
