@@ -133,6 +133,11 @@ def schema() -> dict[str, Any]:
             "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
             "description": "Worlds mapped under the +noise condition (default: every world).",
         },
+        "noise_methods": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "Methods (keys of methods) mapped under the +noise condition (default: every method).",
+        },
         "localize_perturbed_worlds": {
             "type": "array",
             "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},

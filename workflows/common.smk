@@ -65,14 +65,17 @@ def feature_cache_of(wildcards):
 
 
 def mapping_runs():
-    """(scene, condition, method) of every map; +noise only on config["noise_worlds"] (default all)."""
+    """(scene, condition, method) of every map; +noise only on config["noise_worlds"] and
+    config["noise_methods"] (default: all of each)."""
     noise_worlds = config.get("noise_worlds", config["worlds"])
+    noise_methods = config.get("noise_methods", list(config["methods"]))
     return [
         (scene, condition, method)
         for scene in config["worlds"]
         for condition in config.get("conditions", ["clean"])
         if condition != "noise" or scene in noise_worlds
         for method in config["methods"]
+        if condition != "noise" or method in noise_methods
     ]
 
 

@@ -1,20 +1,20 @@
 # The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/).
 # Mapping: the ten benchmark worlds at full scale, every method of the paper's mapping tables, clean;
-# +noise on four of them; the KITTI drive with pose ground truth. Localization: BPL, its ablations and
-# the baselines on every world's clean stream (RAVEL map); the four query perturbations on
-# commercial-0.
+# +noise on all of them (RAVEL, baselines and ablations); RAVEL with a second global encoder (cnn-gem, for
+# the Pearson-r-per-encoder table; clean only); the KITTI drive with pose ground truth. Localization:
+# BPL, its ablations and the baselines on every world's clean stream (RAVEL map); the four query
+# perturbations on two home and two commercial worlds.
 #
 # Sized for this project's 2-core machine, where ALIKED runs at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates
-# (each mapped image and each replayed query frame is one extraction), which is why +noise and the
-# perturbed replays run on subsets; the hloc-style top-20 baseline (every pair verified, ~2.3x
+# (each mapped image and each replayed query frame is one extraction), which is why the perturbed
+# replays run on a subset of the worlds; the hloc-style top-20 baseline (every pair verified, ~2.3x
 # RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py instead.
 datadir: data/paper
 report_name: paper
 worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
 conditions: [clean, noise]
-noise_worlds: [home-0, home-1, home-3, commercial-3]
 methods:
   ravel: fast
   ravel-factor: fast+loop-factor
@@ -23,10 +23,12 @@ methods:
   topk-ann: fast+topk-ann
   no-msf: fast+no-msf
   no-msf-avp: fast+no-msf-avp
+  cnn-gem: fast+cnn-gem
+noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, vpr, seq, placenav]
-localize_perturbed_worlds: [commercial-0]
+localize_perturbed_worlds: [home-0, home-1, commercial-0, commercial-1]
 localize_perturbed_methods: [bpl, vpr, seq, placenav]
 # Real data with pose ground truth (KITTI drive, 51 frames): mapped by every method above and
 # evaluated against overlaps derived from the poses (3 m / 60 degrees, docs/evaluation.md).
