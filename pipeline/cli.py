@@ -70,6 +70,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_paths(args: argparse.Namespace) -> int:
+    from pipeline.config import PathsConfig, from_dict, to_dict
+
+    base = to_dict(_section_config(args, "paths", PathsConfig))
+    for key in ("paths", "nodes", "seed"):
+        value = getattr(args, key)
+        if value is not None:
+            base[key] = value
+    cfg = from_dict(PathsConfig, base, "paths")
+    fn = _stage("pipeline.sim.paths", "main", "paths")
+    out = fn(cfg, Path(args.world))
+    print(f"{len(out)} node path(s) written to {Path(args.world) / 'streams'}")
+    return 0
+
+
 def cmd_perturb(args: argparse.Namespace) -> int:
     from pipeline import noise
 
@@ -280,6 +295,15 @@ def make_parser() -> argparse.ArgumentParser:
     s.add_argument("--streams", type=int, help="number of recorded trajectories")
     s.add_argument("--stream-frames", dest="stream_frames", type=int, help="frames per trajectory")
     s.set_defaults(func=cmd_simulate)
+
+    pa = sub.add_parser(
+        "paths", parents=[common, cfg], help="write node-path query streams of a world (the paper's protocol)"
+    )
+    pa.add_argument("world", metavar="DATASET_DIR", help="a simulated world (pipeline simulate)")
+    pa.add_argument("--paths", type=int, help="number of paths (default: paths.paths, 5)")
+    pa.add_argument("--nodes", type=int, help="nodes per path (default: paths.nodes, 20)")
+    pa.add_argument("--seed", type=int, help="route and jitter seed (default: paths.seed, 0)")
+    pa.set_defaults(func=cmd_paths)
 
     pt = sub.add_parser("perturb", parents=[common], help="write the paper's +noise copy of a dataset")
     pt.add_argument("dataset", metavar="DATASET_DIR")

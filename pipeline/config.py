@@ -40,6 +40,7 @@ __all__ = [
     "LoopRule",
     "Matcher",
     "NavigateConfig",
+    "PathsConfig",
     "Ransac",
     "RetrievalConfig",
     "RetrievalMode",
@@ -201,6 +202,20 @@ class SimConfig:
     robot_radius_m: float = 0.2  # obstacle inflation of the ground-truth skeleton, m
     jpeg_quality: int = 92  # JPEG quality of the written images (0-100)
     figures: bool = True  # write floorplan.png and contact_sheet.png into the dataset
+
+
+@dataclass(frozen=True, kw_only=True)
+class PathsConfig:
+    """Node-path query streams (``pipeline paths``): the paper's localization protocol, where the
+    robot visits the graph's nodes along random paths and is localized at each of them."""
+
+    paths: int = 5  # paths per world (paper: five random paths per environment)
+    nodes: int = 20  # nodes visited per path (paper: 976 nodes over 10 scenes x 5 paths, ~20)
+    min_goal_m: float = 4.0  # each leg goes to a random node at least this far (geodesic), m
+    jitter_m: float = 0.1  # position error of the robot at a node: uniform in a disc, m
+    jitter_yaw_deg: float = 5.0  # heading error around the direction of travel: std, clipped at 3 std, deg
+    dt_s: float = 1.0  # time between two visited nodes (recorded in frames.t), s
+    seed: int = 0  # seed of the routes and the jitter
 
 
 @dataclass(frozen=True, kw_only=True)

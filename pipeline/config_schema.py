@@ -72,6 +72,7 @@ def schema() -> dict[str, Any]:
     build["properties"]["preset"]["pattern"] = "^[a-z0-9-]+(\\+[a-z0-9-]+)*$"
     sections = {
         "sim": (C.SimConfig, "Simulated worlds (pipeline.config.SimConfig)."),
+        "paths": (C.PathsConfig, "Node-path query streams (pipeline.config.PathsConfig)."),
         "localize": (C.LocalizeConfig, "BPL localization (pipeline.config.LocalizeConfig)."),
         "navigate": (C.NavigateConfig, "BASS navigation (pipeline.config.NavigateConfig)."),
         "evaluate": (C.EvaluateConfig, "Evaluation (pipeline.config.EvaluateConfig)."),
@@ -132,6 +133,13 @@ def schema() -> dict[str, Any]:
             "type": "array",
             "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
             "description": "Worlds mapped under the +noise condition (default: every world).",
+        },
+        "replay_streams": {
+            "type": "array",
+            "items": {"type": "string", "enum": ["stream", "path"]},
+            "default": ["stream"],
+            "description": "Query streams replayed: stream = the simulator's continuous trajectories "
+            "(sim.streams of them), path = node-path streams (paths.paths of them, the paper's protocol).",
         },
         "noise_methods": {
             "type": "array",

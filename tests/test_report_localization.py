@@ -16,7 +16,15 @@ from pipeline.report import localization as locrep
 
 
 def _rec(world: str, cond: str, method: str, acc: float, stream: str = "s0") -> dict:
-    return {"world": world, "condition": cond, "method": method, "accuracy": acc, "stream": stream}
+    return {
+        "world": world,
+        "condition": cond,
+        "method": method,
+        "accuracy": acc,
+        "stream": stream,
+        "frames": 10,
+        "vertices": 5,
+    }
 
 
 def test_aggregate_means_streams_then_worlds() -> None:
@@ -84,3 +92,21 @@ def test_report_errors(tmp_path, cli) -> None:
     res = cli("report", "x", str(run.root), "--localization", "--out-root", str(tmp_path / "r"))
     assert res.returncode == 2 and "no localization replays" in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_protocols_get_their_own_tables() -> None:
+    recs = [_rec("a", "clean", "bpl", 0.9, "path00"), _rec("a", "clean", "vpr", 0.8, "path01")]
+    recs += [_rec("a", "clean", "bpl", 0.5, "stream00"), _rec("a", "clean", "vpr", 0.6, "stream00")]
+    for r in recs:
+        r["protocol"] = locrep.protocol_of(r["stream"])
+    secs = locrep.protocol_tables(recs)
+    titles = [s.title for s in secs]
+    first_path = next(i for i, t in enumerate(titles) if t.startswith("Node paths: BPL vs baselines"))
+    first_cont = next(i for i, t in enumerate(titles) if t.startswith("Continuous streams: BPL vs baselines"))
+    assert first_path < first_cont  # the paper's protocol first
+    paths_main = secs[first_path].rows
+    assert paths_main[0][0] == "bpl" and paths_main[0][2].startswith("0.900")
+    assert secs[first_cont].rows[0][2].startswith("0.500")
+    # a single protocol keeps the plain titles
+    assert locrep.protocol_tables(recs[2:])[0].title == "BPL vs baselines (clean query streams)"
+    assert locrep.protocol_of("stream00") == "continuous" and locrep.protocol_of("query") == "continuous"

@@ -130,8 +130,30 @@ def shared_features_marker(wildcards):
     return f"{feature_cache_of(wildcards)}/features-run/images.parquet"
 
 
+N_PATHS = int(config.get("paths", {}).get("paths", 5))
+
+
 def stream_names():
-    return [f"stream{k:02d}" for k in range(config.get("sim", {}).get("streams", 3))]
+    """Replayed streams: the simulator's continuous stream00.. and/or the node paths path00..
+    (config["replay_streams"], default [stream])."""
+    kinds = config.get("replay_streams", ["stream"])
+    names = []
+    if "stream" in kinds:
+        names += [
+            f"stream{k:02d}" for k in range(config.get("sim", {}).get("streams", 3))
+        ]
+    if "path" in kinds:
+        names += [f"path{k:02d}" for k in range(N_PATHS)]
+    return names
+
+
+def path_frames_of(wildcards):
+    """A node path's frames.parquet (written by rule node_paths); nothing for simulator streams."""
+    if wildcards.stream.startswith("path"):
+        return [
+            f"{world_dir(wildcards.scene)}/streams/{wildcards.stream}/frames.parquet"
+        ]
+    return []
 
 
 def stream_dir_of(wildcards):

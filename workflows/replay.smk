@@ -3,13 +3,14 @@
 # and BASS navigation rollouts. Each rule is one `pipeline localize` or `pipeline navigate` call.
 # The query descriptors of a stream + query condition are cached inside the run
 # (RUN/localization/queries/), so every method after the first one only replays the filter.
-# Streams are the simulator's stream00, stream01, ... (config["sim"]["streams"] of them) and
-# always come from the clean world, whatever the mapping condition of the run.
+# Streams are the simulator's stream00, stream01, ... (config["sim"]["streams"] of them) and/or
+# the node paths path00, ... (config["paths"]["paths"], rule node_paths; config["replay_streams"]
+# picks the kinds) and always come from the clean world, whatever the mapping condition of the run.
 REPLAY_RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 
 
 wildcard_constraints:
-    stream="stream[0-9]+",
+    stream="(stream|path)[0-9]+",
     qcond="[a-z+]+",
     loc="[a-z0-9-]+",
 
@@ -18,6 +19,7 @@ rule localize:
     input:
         edges=f"{REPLAY_RUN}/edges.parquet",
         world=world_json_of,
+        frames=path_frames_of,
     output:
         f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet",
     log:

@@ -28,3 +28,24 @@ rule simulate:
         "{params.pipeline} simulate --scene {wildcards.scene} --out {params.out} --config {params.config} "
         "--width {params.width} --height {params.height} --scale {params.scale} "
         "--streams {params.streams} --stream-frames {params.stream_frames} > {log} 2>&1"
+
+
+rule node_paths:
+    input:
+        world=f"{DATADIR}/worlds/{{scene}}/world.json",
+    output:
+        [
+            f"{DATADIR}/worlds/{{scene}}/streams/path{k:02d}/frames.parquet"
+            for k in range(N_PATHS)
+        ],
+    log:
+        f"{DATADIR}/logs/paths/{{scene}}.log",
+    conda:
+        CONDA_ENV
+    threads: 1
+    params:
+        pipeline=PIPELINE,
+        world=lambda wildcards, input: str(Path(input.world).parent),
+        config=CONFIGFILE,
+    shell:
+        "{params.pipeline} paths {params.world} --config {params.config} > {log} 2>&1"

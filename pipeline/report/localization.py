@@ -11,6 +11,11 @@ tables show mean ± standard deviation over worlds (the paper's localization tab
 std over datasets). The *Average* row of the conditions table pools the four perturbation
 conditions over all worlds, as the paper's does over its four datasets.
 
+Streams of two protocols are kept apart: *node paths* (``pathNN``, ``pipeline paths``: one query
+at each node a random path visits, the paper's protocol; reported first) and *continuous streams*
+(everything else: the simulator's trajectories between nodes, or real recordings). Each protocol
+gets its own tables and targets.
+
 Method names follow ``pipeline.replay.baselines``; the paper's rows are matched as: single-frame
 VPR = MegaLoc, sequence matching (``seq``) = JIST, the PlaceNav-style temporal filter = ViNT.
 """
@@ -98,6 +103,18 @@ METHOD_NOTES = {
 _WORKFLOW_NAME = re.compile(r"^(?P<stream>[^_]+)__(?P<condition>[a-z+]+)__(?P<method>[a-z0-9-]+)$")
 
 
+PROTOCOLS = {  # protocol -> heading prefix, in report order
+    "node-path": "Node paths",
+    "continuous": "Continuous streams",
+}
+_PATH_STREAM = re.compile(r"^path[0-9]+$")
+
+
+def protocol_of(stream: str) -> str:
+    """``node-path`` for the node-path streams (``path00`` ..), ``continuous`` for any other."""
+    return "node-path" if _PATH_STREAM.match(stream) else "continuous"
+
+
 def _note(method: str) -> str:
     m = re.fullmatch(r"bpl-k(\d)", method)
     return METHOD_NOTES.get(method) or (f"K = {m.group(1)}" if m else method)
@@ -125,11 +142,13 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
             if "method" not in s or "frames" not in s:
                 continue  # not a replay summary
             found += 1
+            stream = s.get("stream") or path.stem
             records.append(
                 {
                     "run": str(run.root),
                     "world": world,
-                    "stream": s.get("stream") or path.stem,
+                    "stream": stream,
+                    "protocol": protocol_of(str(stream)),
                     "condition": s.get("condition", "clean"),
                     "method": s["method"],
                     "frames": int(s["frames"]),
@@ -329,6 +348,19 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
     return sections
 
 
+def protocol_tables(records: list[dict[str, Any]]) -> list[Section]:
+    """:func:`tables` once per stream protocol present (node paths first), titles prefixed by it."""
+    present = [p for p in PROTOCOLS if any(r.get("protocol", "continuous") == p for r in records)]
+    if len(present) <= 1:
+        return tables(records)
+    out: list[Section] = []
+    for p in present:
+        for sec in tables([r for r in records if r.get("protocol", "continuous") == p]):
+            sec.title = f"{PROTOCOLS[p]}: {sec.title}"
+            out.append(sec)
+    return out
+
+
 def _targets(acc: dict) -> Section:
     """The issue's targets, each with the measured value and whether it is met."""
     text = []
@@ -423,7 +455,7 @@ def main(
         meta["wall_time_s"] = float(sum(walls))
         meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
     sections = [_provenance(meta, [], machine_info())]
-    sections += tables(records)
+    sections += protocol_tables(records)
     if belief_figure(records, out / "belief.png"):
         sections.append(Section("Figures", figures=[("belief.png", "BPL belief over time; red dots: wrong node")]))
     title = title or f"Localization report {name}"

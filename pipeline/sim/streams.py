@@ -7,6 +7,10 @@ jitter around the direction of travel. Every frame records its pose, its nearest
 (Euclidean, ties to the smaller id) and a ``difficult`` flag: near a junction node (< 0.75 m),
 on a loop closure (within 1 m of a place this stream passed >= 15 s earlier) or inside an
 aliasing zone (a room whose texture set is shared with another room).
+
+A node path (:func:`plan_node_path`, the paper's localization protocol) visits GT nodes instead:
+consecutive frames stand at GT-adjacent nodes of random shortest-path legs, each frame a small
+position/heading error away from its node and facing the next node.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["StreamPlan", "nearest_node", "plan_stream"]
+__all__ = ["StreamPlan", "nearest_node", "plan_node_path", "plan_stream"]
 
 _JUNCTION_NEAR_M = 0.75
 _LOOP_NEAR_M = 1.0
@@ -86,10 +90,7 @@ def plan_stream(
     """
     import networkx as nx
 
-    G = nx.Graph()
-    G.add_nodes_from(range(len(nodes_xy)))
-    for (a, b), w in zip(edges.tolist(), edge_len.tolist(), strict=True):
-        G.add_edge(a, b, weight=w)
+    G = _graph(len(nodes_xy), edges, edge_len)
     comp = max(nx.connected_components(G), key=len)
     members = sorted(comp)
     speed_mean = 0.5  # m/s
@@ -186,3 +187,114 @@ def plan_stream(
         rooms = room_lookup(xy)  # type: ignore[operator]
         difficult |= room_alias[rooms]
     return StreamPlan(t=t, xy=xy, yaw=yaw, node_id=node_id, difficult=difficult)
+
+
+def _graph(n: int, edges: np.ndarray, edge_len: np.ndarray):  # -> networkx.Graph
+    import networkx as nx
+
+    G = nx.Graph()
+    G.add_nodes_from(range(n))
+    for (a, b), w in zip(edges.tolist(), edge_len.tolist(), strict=True):
+        G.add_edge(a, b, weight=w)
+    return G
+
+
+def plan_node_path(
+    rng: np.random.Generator,
+    nodes_xy: np.ndarray,
+    junction: np.ndarray,
+    edges: np.ndarray,
+    edge_len: np.ndarray,
+    n_nodes: int,
+    free: np.ndarray | None = None,
+    origin_m: tuple[float, float] = (0.0, 0.0),
+    resolution_m: float = 0.05,
+    jitter_m: float = 0.1,
+    jitter_yaw_rad: float = math.radians(5.0),
+    min_goal_m: float = 4.0,
+    dt_s: float = 1.0,
+    view_yaw: list[np.ndarray] | None = None,
+) -> StreamPlan:
+    """A random walk of ``n_nodes`` frames over GT nodes: legs are shortest paths to random goals at
+    least ``min_goal_m`` away (geodesic) inside the largest GT component, so a path crosses junctions
+    and may revisit places.
+
+    Frame i stands near route node r_i: position r_i + a uniform offset in a disc of ``jitter_m``
+    (redrawn, then dropped, where it would leave ``free``), heading towards r_{i+1} (the last frame
+    keeps the previous heading) or, with ``view_yaw``, the capture heading of r_i nearest to that
+    direction (the robot looks where the map looked from this node), + normal noise of std
+    ``jitter_yaw_rad`` clipped at 3 std.
+    ``node_id`` is the nearest GT node of the frame's position (as for continuous streams), which is
+    r_i unless the offset crosses half the node spacing. ``difficult``: junction nodes, and nodes the
+    path has visited before (loops).
+
+    Args:
+        nodes_xy: ``[N x 2]`` GT node positions, m; junction: ``[N]`` bool.
+        edges: ``[E x 2]`` GT edges; edge_len: ``[E]`` their geodesic lengths, m.
+        free: ``[ny x nx]`` bool grid of allowed positions (None: no check); origin_m and
+            resolution_m place its cell (0, 0).
+        view_yaw: per node, the headings (rad) of its mapping images (``[k]`` each; empty = none).
+    """
+    import networkx as nx
+
+    if n_nodes < 1:
+        raise ValueError(f"a node path needs at least one node, got {n_nodes}")
+    G = _graph(len(nodes_xy), edges, edge_len)
+    members = sorted(max(nx.connected_components(G), key=len))
+    if len(members) < 2:
+        raise ValueError("the ground-truth graph has no edge: no node path to walk")
+    route = [members[int(rng.integers(len(members)))]]
+    while len(route) < n_nodes:
+        cur = route[-1]
+        dist = nx.single_source_dijkstra_path_length(G, cur, weight="weight")
+        far = [v for v in members if dist.get(v, 0.0) >= min_goal_m]
+        if not far:
+            far = [v for v in members if v != cur]
+        goal = far[int(rng.integers(len(far)))]
+        route += nx.dijkstra_path(G, cur, goal, weight="weight")[1:]
+    route = route[:n_nodes]
+
+    def is_free(p: np.ndarray) -> bool:
+        if free is None:
+            return True
+        c = math.floor((p[0] - origin_m[0]) / resolution_m)
+        r = math.floor((p[1] - origin_m[1]) / resolution_m)
+        return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+
+    xy = np.empty((n_nodes, 2))
+    yaw = np.empty(n_nodes)
+    for i, v in enumerate(route):
+        base = nodes_xy[v]
+        xy[i] = base
+        for _ in range(8):
+            rad = jitter_m * math.sqrt(float(rng.random()))
+            ang = 2.0 * math.pi * float(rng.random())
+            cand = base + rad * np.array([math.cos(ang), math.sin(ang)])
+            if is_free(cand):
+                xy[i] = cand
+                break
+        if i + 1 < n_nodes:
+            d = nodes_xy[route[i + 1]] - base
+            yaw[i] = math.atan2(d[1], d[0])
+        else:
+            yaw[i] = yaw[i - 1] if i else 0.0
+    if view_yaw is not None:
+        for i, v in enumerate(route):
+            views = np.asarray(view_yaw[v], np.float64)
+            if views.size:
+                yaw[i] = views[np.argmin(np.abs(np.angle(np.exp(1j * (views - yaw[i])))))]
+    noise = np.clip(rng.standard_normal(n_nodes), -3.0, 3.0) * jitter_yaw_rad
+    yaw = np.arctan2(np.sin(yaw + noise), np.cos(yaw + noise))
+    seen: set[int] = set()
+    revisit = np.zeros(n_nodes, bool)
+    for i, v in enumerate(route):
+        revisit[i] = v in seen
+        seen.add(v)
+    difficult = np.asarray(junction, bool)[route] | revisit
+    return StreamPlan(
+        t=np.arange(n_nodes) * dt_s,
+        xy=xy,
+        yaw=yaw,
+        node_id=nearest_node(nodes_xy, xy),
+        difficult=difficult,
+    )

@@ -80,6 +80,17 @@ properties:
       type: string
       pattern: ^(home|commercial)-[0-9]+$
     description: 'Worlds mapped under the +noise condition (default: every world).'
+  replay_streams:
+    type: array
+    items:
+      type: string
+      enum:
+      - stream
+      - path
+    default:
+    - stream
+    description: 'Query streams replayed: stream = the simulator''s continuous trajectories (sim.streams of them), path =
+      node-path streams (paths.paths of them, the paper''s protocol).'
   noise_methods:
     type: array
     items:
@@ -486,6 +497,39 @@ properties:
         default: true
         description: write floorplan.png and contact_sheet.png into the dataset
     description: Simulated worlds (pipeline.config.SimConfig).
+  paths:
+    type: object
+    additionalProperties: false
+    properties:
+      paths:
+        type: integer
+        default: 5
+        description: 'paths per world (paper: five random paths per environment)'
+      nodes:
+        type: integer
+        default: 20
+        description: 'nodes visited per path (paper: 976 nodes over 10 scenes x 5 paths, ~20)'
+      min_goal_m:
+        type: number
+        default: 4.0
+        description: each leg goes to a random node at least this far (geodesic), m
+      jitter_m:
+        type: number
+        default: 0.1
+        description: 'position error of the robot at a node: uniform in a disc, m'
+      jitter_yaw_deg:
+        type: number
+        default: 5.0
+        description: 'heading error around the direction of travel: std, clipped at 3 std, deg'
+      dt_s:
+        type: number
+        default: 1.0
+        description: time between two visited nodes (recorded in frames.t), s
+      seed:
+        type: integer
+        default: 0
+        description: seed of the routes and the jitter
+    description: Node-path query streams (pipeline.config.PathsConfig).
   localize:
     type: object
     additionalProperties: false

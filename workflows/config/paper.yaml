@@ -26,6 +26,12 @@ methods:
   cnn-gem: fast+cnn-gem
 noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
+# Two query protocols: the paper's (node paths: five random paths of 20 nodes per world, one query
+# at each visited node, `pipeline paths`) and our harder continuous trajectories (stream00).
+replay_streams: [stream, path]
+paths:
+  paths: 5
+  nodes: 20
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, vpr, seq, placenav]
 localize_perturbed_worlds: [home-0, home-1, commercial-0, commercial-1]
