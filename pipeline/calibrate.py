@@ -36,7 +36,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, write_json, write_table
-from pipeline.config import BuildConfig, CalibrationConfig, RetrievalMode, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, CalibrationConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 
 __all__ = ["Thresholds", "choose_anchors", "derive_thresholds", "main", "two_means"]
@@ -165,7 +165,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
 
     cc = cfg.calibration
     cfg_hash = config_hash(
-        "calibration", cc, verify_hash(cfg) if cc.enabled else "", cfg.verify.enabled, str(cfg.retrieval.mode)
+        "calibration",
+        ALGORITHM_VERSIONS["calibration"],
+        cc,
+        verify_hash(cfg) if cc.enabled else "",
+        cfg.verify.enabled,
+        str(cfg.retrieval.mode),
     )
     fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.descriptors))
     if is_fresh(run.calibration, cfg_hash, fp) and run.calibration_samples.exists():

@@ -25,6 +25,7 @@ from typing import Any, TypeVar
 from pipeline.errors import UserError
 
 __all__ = [
+    "ALGORITHM_VERSIONS",
     "PRESETS",
     "BuildConfig",
     "CalibrationConfig",
@@ -356,6 +357,20 @@ def to_dict(cfg: Any) -> dict[str, Any]:
         return v
 
     return conv(cfg)
+
+
+# Algorithm version of each mapping stage, part of its config hash. Bump a stage's number when a
+# code change alters what the stage writes for the same settings (a new keypoint rule, another
+# residual sum): `build` and the workflow then redo that stage and, through the fingerprints of its
+# outputs, everything downstream, instead of calling the old artifacts fresh.
+ALGORITHM_VERSIONS: dict[str, int] = {
+    "features": 1,
+    "descriptors": 1,
+    "calibration": 1,
+    "retrieval": 1,
+    "verify": 1,
+    "graph": 1,
+}
 
 
 def config_hash(*parts: Any) -> str:

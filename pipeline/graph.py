@@ -38,7 +38,7 @@ from pipeline.artifacts import (
     write_json,
     write_table,
 )
-from pipeline.config import BuildConfig, GraphConfig, LoopRule, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, GraphConfig, LoopRule, config_hash
 from pipeline.errors import UserError
 
 __all__ = ["graph_stats", "kmeans_1d", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
@@ -209,7 +209,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
                 raise UserError(run.calibration, "has no 'tau'")
             tau = float(calib["tau"])
         parts.append(tau)
-    cfg_hash = config_hash("graph", gc, unverified)
+    cfg_hash = config_hash("graph", ALGORITHM_VERSIONS["graph"], gc, unverified)
     fp = fingerprint(*parts)
     if is_fresh(run.edges, cfg_hash, fp) and run.graph_stats.exists():
         log.info("edges.parquet is up to date; skipping")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_table
-from pipeline.config import BuildConfig, RetrievalMode, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
@@ -210,7 +210,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             raise UserError(run.calibration, "has no 'd_vpr'")
         d_vpr = float(calib["d_vpr"])
         parts.append(d_vpr)
-    cfg_hash = config_hash(rc)
+    cfg_hash = config_hash(rc, ALGORITHM_VERSIONS["retrieval"])
     fp = fingerprint(*parts)
     if is_fresh(run.candidates, cfg_hash, fp):
         log.info("candidates.parquet is up to date; skipping")

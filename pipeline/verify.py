@@ -55,7 +55,7 @@ from pipeline.artifacts import (
     read_table,
     write_table,
 )
-from pipeline.config import BuildConfig, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
@@ -74,6 +74,7 @@ def verify_hash(cfg: BuildConfig) -> str:
     v = cfg.verify
     return config_hash(
         "verify-cache-v1",
+        ALGORITHM_VERSIONS["verify"],
         feature_store(cfg, ".").config_hash,
         v.matcher,
         v.ransac,

@@ -98,3 +98,21 @@ def test_inspect_lists_artifacts(image_folder, tmp_path, capsys):
     assert rows["images.parquet"]["rows"] == 6 and rows["images.parquet"]["schema_version"] == 1
     assert rows["edges.parquet"]["config_hash"] == "c0ffee"
     assert data["graph"]["vertices"] == 6
+
+
+def test_algorithm_version_bump_redoes_the_stage_and_what_follows(image_folder, tmp_path, monkeypatch):
+    from pipeline import config as config_mod
+    from pipeline.artifacts import read_meta
+
+    run = RunLayout(tmp_path / "run")
+    cfg = build_config("fast")
+    build.main(cfg, image_folder, run.root, until="descriptors")
+    before = {p: read_meta(p)["config_hash"] for p in (run.images, run.descriptors)}
+    mtime = run.descriptors.stat().st_mtime_ns
+    build.main(cfg, image_folder, run.root, until="descriptors")  # same code: nothing redone
+    assert run.descriptors.stat().st_mtime_ns == mtime
+    bumped = {**config_mod.ALGORITHM_VERSIONS, "descriptors": config_mod.ALGORITHM_VERSIONS["descriptors"] + 1}
+    monkeypatch.setattr(config_mod, "ALGORITHM_VERSIONS", bumped)  # encode.py imports it per call
+    build.main(cfg, image_folder, run.root, until="descriptors")
+    assert read_meta(run.images)["config_hash"] == before[run.images]  # upstream untouched
+    assert read_meta(run.descriptors)["config_hash"] != before[run.descriptors]  # the bumped stage redone

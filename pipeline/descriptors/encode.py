@@ -48,11 +48,12 @@ log = logging.getLogger(__name__)
 # --------------------------------------------------------------------------------------- hashes
 def vocabulary_key(cfg: BuildConfig) -> str:
     """Key of the VLAD vocabulary: the features hash and the settings that shape the vocabulary."""
-    from pipeline.config import config_hash
+    from pipeline.config import ALGORITHM_VERSIONS, config_hash
 
     d = cfg.descriptors
     return config_hash(
         "vlad-vocabulary",
+        ALGORITHM_VERSIONS["descriptors"],
         features_hash(cfg.features),
         d.vocabulary_size,
         d.kmeans_iterations,
@@ -64,16 +65,16 @@ def vocabulary_key(cfg: BuildConfig) -> str:
 
 def descriptors_hash(cfg: BuildConfig) -> str:
     """Config hash of the descriptors table: encoder settings (+ features hash for VLAD)."""
-    from pipeline.config import config_hash
+    from pipeline.config import ALGORITHM_VERSIONS, config_hash
 
     d = to_dict(cfg.descriptors)
     if cfg.descriptors.encoder == Encoder.VLAD:
         for unused in ("checkpoint", "cnn_arch", "image_size"):
             d.pop(unused, None)
-        return config_hash("descriptors", d, features_hash(cfg.features))
+        return config_hash("descriptors", ALGORITHM_VERSIONS["descriptors"], d, features_hash(cfg.features))
     for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points", "pca_dim"):  # VLAD only
         d.pop(unused, None)
-    return config_hash("descriptors", d)
+    return config_hash("descriptors", ALGORITHM_VERSIONS["descriptors"], d)
 
 
 # ------------------------------------------------------------------------------------- encoders

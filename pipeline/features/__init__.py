@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.config import BuildConfig, FeaturesConfig, config_hash, to_dict
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, FeaturesConfig, config_hash, to_dict
 from pipeline.features.image import load_image, resize_long_side
 from pipeline.features.store import FeatureStore, LocalFeatures
 
@@ -33,7 +33,7 @@ def features_hash(cfg: FeaturesConfig) -> str:
     """Hash of the settings that change the features (everything but ``device``); names the store."""
     values = to_dict(cfg)
     values.pop("device", None)
-    return config_hash("features", values)
+    return config_hash("features", ALGORITHM_VERSIONS["features"], values)
 
 
 def open_store(cfg: BuildConfig, run: RunLayout) -> FeatureStore:
