@@ -110,3 +110,37 @@ def test_protocols_get_their_own_tables() -> None:
     # a single protocol keeps the plain titles
     assert locrep.protocol_tables(recs[2:])[0].title == "BPL vs baselines (clean query streams)"
     assert locrep.protocol_of("stream00") == "continuous" and locrep.protocol_of("query") == "continuous"
+
+
+def test_pose_oracle_by_hand(tmp_path) -> None:
+    from pipeline.artifacts import write_table
+
+    ds = tmp_path / "ds"
+    # node 0 at x=0 facing +x and -x; node 1 at x=1 facing +x only
+    write_table(
+        ds / "images.parquet",
+        "dataset_images",
+        {
+            "image_id": [0, 1, 2],
+            "file": ["a.jpg", "b.jpg", "c.jpg"],
+            "node_id": [0, 0, 1],
+            "x_m": [0.0, 0.0, 1.0],
+            "y_m": [0.0, 0.0, 0.0],
+            "yaw_rad": [0.0, 3.14159, 0.0],
+        },
+    )
+    write_table(
+        ds / "streams" / "s" / "frames.parquet",
+        "frames",
+        {
+            "t": [0.0, 1.0, 2.0],
+            "file": ["0.jpg", "1.jpg", "2.jpg"],
+            "x_m": [0.1, 0.9, 0.9],
+            "y_m": [0.0, 0.0, 0.0],
+            "yaw_rad": [0.0, 0.0, 3.14159],  # the last faces -x: only node 0 has such a view
+            "node_id": [0, 1, 1],
+            "difficult": [False, False, False],
+        },
+    )
+    assert locrep.pose_oracle(ds, "s") == pytest.approx(2 / 3)
+    assert locrep.pose_oracle(ds, "missing") is None

@@ -136,6 +136,11 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
         if not run.localization_dir.is_dir():
             raise UserError(run.localization_dir, "no localization replays in this run (run `pipeline localize` first)")
         world = _world_of(run)
+        try:
+            root = run.dataset_root()
+        except UserError:
+            root = None
+        oracle: dict[str, float | None] = {}
         found = 0
         for path in sorted(run.localization_dir.glob("*.json")):
             s = read_json(path)
@@ -143,12 +148,15 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                 continue  # not a replay summary
             found += 1
             stream = s.get("stream") or path.stem
+            if root is not None and stream not in oracle:
+                oracle[stream] = pose_oracle(root, str(stream))
             records.append(
                 {
                     "run": str(run.root),
                     "world": world,
                     "stream": stream,
                     "protocol": protocol_of(str(stream)),
+                    "pose_oracle": oracle.get(stream),
                     "condition": s.get("condition", "clean"),
                     "method": s["method"],
                     "frames": int(s["frames"]),
@@ -165,6 +173,36 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
         if not found:
             raise UserError(run.localization_dir, "no localization summaries (*.json) found")
     return records
+
+
+ORACLE_MAX_YAW_DEG = 45.0  # the pose oracle picks among map images facing within this of the frame
+
+
+def pose_oracle(dataset_root: Path, stream: str) -> float | None:
+    """Accuracy of a localizer that knows every pose: for each frame, the map image nearest in
+    position among those facing within ORACLE_MAX_YAW_DEG of the frame (all images when none
+    does), scored like the replays (its node = the frame's node). A ceiling of image retrieval
+    under the node metric; None when the dataset or stream lacks poses."""
+    import pyarrow.parquet as pq
+
+    images = Path(dataset_root) / "images.parquet"
+    frames = Path(dataset_root) / "streams" / stream / "frames.parquet"
+    if not images.is_file() or not frames.is_file():
+        return None
+    need = {"node_id", "x_m", "y_m", "yaw_rad"}
+    im, fr = pq.read_table(images), pq.read_table(frames)
+    if not need <= set(im.column_names) or not need <= set(fr.column_names):
+        return None
+    ix, iy, iyaw = (im.column(c).to_numpy() for c in ("x_m", "y_m", "yaw_rad"))
+    inode = im.column("node_id").to_numpy()
+    hits = 0
+    for x, y, yaw, node in zip(*(fr.column(c).to_numpy() for c in ("x_m", "y_m", "yaw_rad", "node_id")), strict=True):
+        d = np.hypot(ix - x, iy - y)
+        facing = np.abs(np.angle(np.exp(1j * (iyaw - yaw)))) <= np.radians(ORACLE_MAX_YAW_DEG)
+        if facing.any():
+            d = np.where(facing, d, np.inf)
+        hits += int(inode[int(np.argmin(d))] == node)
+    return hits / max(fr.num_rows, 1)
 
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
@@ -319,16 +357,24 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
         if r["condition"] == "clean" and r["method"] == "bpl":
             frames[r["world"]] += r["frames"]
             vertices[r["world"]] = r["vertices"]
+    oracle = aggregate([r for r in records if r["condition"] == "clean" and r["method"] == "bpl"], "pose_oracle")
+    oracle_w = (oracle.get(("clean", "bpl")) or {"worlds": {}})["worlds"]
     sections.append(
         Section(
             "Per world (clean query streams)",
-            [],
-            ["world", "map vertices", "query frames", *world_methods],
+            [
+                "pose oracle: the share of frames a localizer that knows every pose gets right (the map "
+                f"image nearest in position among those facing within {ORACLE_MAX_YAW_DEG:.0f}° of the frame), "
+                "the ceiling of image retrieval under this metric"
+                + (f"; mean {fmt(float(np.mean(list(oracle_w.values()))), 3)}." if oracle_w else " (no poses here).")
+            ],
+            ["world", "map vertices", "query frames", "pose oracle", *world_methods],
             [
                 [
                     w,
                     str(vertices.get(w, "—")),
                     str(frames.get(w, "—")),
+                    fmt(oracle_w.get(w), 3),
                     *[fmt(acc[("clean", m)]["worlds"].get(w), 3) for m in world_methods],
                 ]
                 for w in worlds
