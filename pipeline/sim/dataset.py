@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,6 +33,9 @@ from pipeline.artifacts import DatasetLayout, is_fresh, write_json, write_table
 from pipeline.config import SimConfig, config_hash, to_dict
 from pipeline.errors import UserError
 from pipeline.log import progress
+
+if TYPE_CHECKING:
+    from pipeline.sim.streams import StreamPlan
 from pipeline.sim import groundtruth
 from pipeline.sim.worlds import World, default_seed, default_units, generate, parse_scene
 
@@ -134,6 +137,26 @@ def _save_jpg(path: Path, img: np.ndarray, quality: int) -> None:
 
     if not cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
         raise OSError(f"could not write {path}")
+
+
+def write_frames(path: Path, plan: StreamPlan, files: list[str], chash: str, fp: str, extra: dict[str, Any]) -> Path:
+    """Write a stream's ``frames.parquet`` (schema ``frames``) from its plan and image file names."""
+    return write_table(
+        path,
+        "frames",
+        {
+            "t": plan.t,
+            "file": files,
+            "x_m": plan.xy[:, 0],
+            "y_m": plan.xy[:, 1],
+            "yaw_rad": plan.yaw,
+            "node_id": plan.node_id.astype(np.int32),
+            "difficult": plan.difficult,
+        },
+        config_hash=chash,
+        input_fingerprint=fp,
+        extra={**extra, "difficult_fraction": float(plan.difficult.mean())},
+    )
 
 
 def main(cfg: SimConfig, scene: str, out: Path) -> Path:
@@ -284,22 +307,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
             if si == 0 and i in (len(plan.t) // 3, 2 * len(plan.t) // 3):
                 sample_imgs.append(img)
                 sample_labels.append(f"{name} t={plan.t[i]:.1f}s")
-        write_table(
-            layout.stream(name) / "frames.parquet",
-            "frames",
-            {
-                "t": plan.t,
-                "file": files,
-                "x_m": plan.xy[:, 0],
-                "y_m": plan.xy[:, 1],
-                "yaw_rad": plan.yaw,
-                "node_id": plan.node_id.astype(np.int32),
-                "difficult": plan.difficult,
-            },
-            config_hash=chash,
-            input_fingerprint=fp,
-            extra={"dt_s": cfg.stream_dt_s, "difficult_fraction": float(plan.difficult.mean())},
-        )
+        write_frames(layout.stream(name) / "frames.parquet", plan, files, chash, fp, {"dt_s": cfg.stream_dt_s})
         stream_xy.append(plan.xy)
         stream_counts[name] = len(plan.t)
     # figures

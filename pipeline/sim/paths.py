@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.artifacts import DatasetLayout, file_fingerprint, is_fresh, read_json, read_table, write_table
+from pipeline.artifacts import DatasetLayout, file_fingerprint, is_fresh, read_json, read_table
 from pipeline.config import PathsConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
@@ -49,7 +49,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
             world or one without a rendered mesh raises UserError.
     """
     from pipeline.sim import streams
-    from pipeline.sim.dataset import _save_jpg
+    from pipeline.sim.dataset import _save_jpg, write_frames
     from pipeline.sim.render import load_renderer
 
     if cfg.paths < 0 or cfg.nodes < 1:
@@ -112,21 +112,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
             fname = f"{j:06d}.jpg"
             _save_jpg(sdir / "images" / fname, img, int(info.get("config", {}).get("jpeg_quality", 92)))
             files.append(fname)
-        write_table(  # last: it marks the path as complete
-            frames,
-            "frames",
-            {
-                "t": plan.t,
-                "file": files,
-                "x_m": plan.xy[:, 0],
-                "y_m": plan.xy[:, 1],
-                "yaw_rad": plan.yaw,
-                "node_id": plan.node_id.astype(np.int32),
-                "difficult": plan.difficult,
-            },
-            config_hash=chash,
-            input_fingerprint=fp,
-            extra={"protocol": "node-path", "dt_s": cfg.dt_s, "difficult_fraction": float(plan.difficult.mean())},
-        )
+        # frames.parquet last: it marks the path as complete
+        write_frames(frames, plan, files, chash, fp, {"protocol": "node-path", "dt_s": cfg.dt_s})
         log.info("%s: %d nodes (%d difficult) -> %s", scene, cfg.nodes, int(plan.difficult.sum()), sdir)
     return out
