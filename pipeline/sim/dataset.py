@@ -37,7 +37,7 @@ from pipeline.log import progress
 if TYPE_CHECKING:
     from pipeline.sim.streams import StreamPlan
 from pipeline.sim import groundtruth
-from pipeline.sim.worlds import World, default_seed, default_units, generate, parse_scene
+from pipeline.sim.worlds import World, default_seed, default_units, generate, nearest_rect, parse_scene
 
 __all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_lookup"]
 
@@ -99,17 +99,7 @@ def room_lookup(world_json: dict[str, Any]) -> tuple[Any, np.ndarray]:
     )
 
     def lookup(xy: np.ndarray) -> np.ndarray:
-        xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        out = np.zeros(len(xy), np.int64)
-        best = np.full(len(xy), np.inf)
-        for i, (x0, y0, x1, y1) in enumerate(rects):
-            dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0.0)
-            dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0.0)
-            d = dx * dx + dy * dy
-            m = d < best - 1e-12
-            out[m] = i
-            best[m] = d[m]
-        return out
+        return nearest_rect(rects, xy)
 
     return lookup, alias
 

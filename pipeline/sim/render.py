@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.sim.worlds import World
+from pipeline.sim.worlds import World, nearest_rect
 
 __all__ = [
     "CAMERA_HEIGHT_M",
@@ -291,15 +291,7 @@ class Renderer:
         # room of every triangle (for its light): look up the face centre pushed 5 cm off the face
         rects = np.array([r["rect_m"] for r in rooms], np.float64)
         centre = mesh.vertices[mesh.triangles].mean(axis=1) + 0.05 * mesh.normals
-        tri_room = np.zeros(len(centre), np.int64)
-        best = np.full(len(centre), np.inf)
-        for i, (x0, y0, x1, y1) in enumerate(rects):
-            dx = np.maximum(np.maximum(x0 - centre[:, 0], centre[:, 0] - x1), 0.0)
-            dy = np.maximum(np.maximum(y0 - centre[:, 1], centre[:, 1] - y1), 0.0)
-            dd = dx * dx + dy * dy
-            better = dd < best - 1e-12
-            tri_room[better] = i
-            best[better] = dd[better]
+        tri_room = nearest_rect(rects, centre[:, :2])
         self._tri_room = tri_room
         light_pos = np.array([r["light_xyz_m"] for r in rooms], np.float32)
         light_rgb = np.array([r["light_rgb"] for r in rooms], np.float32)

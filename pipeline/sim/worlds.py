@@ -41,6 +41,7 @@ __all__ = [
     "default_seed",
     "default_units",
     "generate",
+    "nearest_rect",
     "parse_scene",
 ]
 
@@ -781,3 +782,19 @@ def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None =
         textures=b.textures,
         openings=b.openings,
     )
+
+
+def nearest_rect(rects: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Index of the axis-aligned rectangle (``[R x 4]`` x0, y0, x1, y1) nearest to each point of
+    ``xy [N x 2]`` (0 inside; ties to the first rectangle): ``[N]`` int."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    out = np.zeros(len(xy), np.int64)
+    best = np.full(len(xy), np.inf)
+    for i, (x0, y0, x1, y1) in enumerate(np.asarray(rects, np.float64)):
+        dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0.0)
+        dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0.0)
+        d = dx * dx + dy * dy
+        closer = d < best - 1e-12
+        out[closer] = i
+        best[closer] = d[closer]
+    return out
