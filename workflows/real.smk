@@ -2,7 +2,7 @@
 # from the camera poses (`pipeline posegt`), one map per method (`pipeline build`), evaluated like
 # the worlds. Their runs join the paper report as category "other", outside the worlds' means.
 REAL = f"{DATADIR}/real/{{real}}"
-REAL_RUN = f"{DATADIR}/real-runs/{{real}}/{{method}}"
+REAL_RUN = real_run_dir("{real}", "{method}")
 
 
 wildcard_constraints:
