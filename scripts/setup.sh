@@ -17,6 +17,16 @@ if ! command -v "$PYTHON" >/dev/null; then
     echo "setup: $PYTHON not found (the project needs Python 3.11)" >&2
     exit 2
 fi
+# A new environment takes ~8 GiB (torch 2.14.1 brings its CUDA libraries): say so up front rather
+# than failing halfway through pip with "No space left on device".
+if [ ! -f "$VENV/.installed" ]; then
+    parent=$(dirname "$VENV")
+    avail_kb=$(df -Pk "$parent" | awk 'NR == 2 {print $4}')
+    if [ "${avail_kb:-0}" -lt $((9 * 1024 * 1024)) ]; then
+        echo "setup: only $((${avail_kb:-0} / 1024 / 1024)) GiB free under $(cd "$parent" && pwd); a new .venv needs about 9 GiB" >&2
+        exit 2
+    fi
+fi
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 # The whole tree is locked (torch 2.14.1 / torchvision 0.29.1 pinned as required).
