@@ -202,6 +202,8 @@ def test_paper_tables_aggregate_by_world_and_category() -> None:
     assert "0.3500 (-50.00%)" in text
     assert PAPER["ravel"]["RAVEL (Ours)"][2] == 0.7365
     assert method_key("fast+no-msf") == "no-msf" and method_key("sift") == "ravel"
+    assert method_key("fast+cnn-gem") == "ravel-cnn-gem" and method_key("fast+loop-factor") == "ravel-factor"
+    assert method_key("fast+cnn-gem+top2") == "top2"
     assert category_of("commercial-3") == "commercial" and category_of("kitti") == "other"
 
 

@@ -133,16 +133,21 @@ METHOD_ROWS: dict[str, dict[str, str]] = {
 _BASELINES = ("top2", "top5", "topk-ann", "no-msf-avp", "no-msf", "hloc")
 
 
+# preset parts that make RAVEL another method than the paper's RAVEL row: part -> key suffix
+_RAVEL_VARIANTS = {"loop-factor": "factor", "loop-kmeans": "kmeans", "cnn-gem": "cnn-gem"}
+
+
 def method_key(preset: str) -> str:
     """Which paper method a preset (possibly chained, ``fast+no-msf``) stands for: the last
-    baseline/ablation part of the chain, else ``ravel``."""
+    baseline/ablation part of the chain, else ``ravel``, or ``ravel-<variant>`` when the chain
+    changes the loop rule or the global encoder (``fast+loop-factor`` -> ``ravel-factor``,
+    ``fast+cnn-gem`` -> ``ravel-cnn-gem``): those runs stay out of the RAVEL row."""
     parts = [p for p in str(preset).split("+") if p]
     for part in reversed(parts):
         if part in _BASELINES:
             return part
-    if "loop-factor" in parts or "loop-kmeans" in parts:  # a loop-rule variant is not the RAVEL row
-        return "ravel-" + next(p for p in parts if p.startswith("loop-"))[5:]
-    return "ravel"
+    variants = [_RAVEL_VARIANTS[p] for p in parts if p in _RAVEL_VARIANTS]
+    return "-".join(["ravel", *variants])
 
 
 def category_of(world: str) -> str:
