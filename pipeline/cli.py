@@ -193,6 +193,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     meta: dict = {"command": " ".join(["python -m pipeline", *sys.argv[1:]])}
     if args.note:
         meta["notes"] = " ".join(args.note)
+    if args.summary:
+        path = Path(args.summary)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise UserError(path, f"cannot read the summary: {exc.strerror or exc}") from None
+        meta["summary"] = [p.strip() for p in text.split("\n\n") if p.strip()]
+    if args.wall_time is not None:
+        meta["wall_time_s"] = args.wall_time
+        meta["wall_time_source"] = "the run behind the report, as given with --wall-time"
     if args.localization:
         if args.gt:
             raise UserError("--gt", "the localization report reads the ground truth the replays recorded; drop --gt")
@@ -381,6 +391,18 @@ def make_parser() -> argparse.ArgumentParser:
         help="the localization report (BPL vs baselines, ablation, query conditions) from the runs' replays",
     )
     rp.add_argument("--note", action="append", metavar="TEXT", help="a line for the provenance section (repeatable)")
+    rp.add_argument(
+        "--summary",
+        metavar="FILE",
+        help="Markdown file: its paragraphs (blank-line separated) open the report as 'How this was produced'",
+    )
+    rp.add_argument(
+        "--wall-time",
+        dest="wall_time",
+        type=float,
+        metavar="SECONDS",
+        help="wall time of the run behind the report (default: the sum of the runs' own wall times)",
+    )
     rp.set_defaults(func=cmd_report)
 
     i = sub.add_parser("inspect", parents=[common], help="list a run's artifacts: rows, versions, hashes, stats")

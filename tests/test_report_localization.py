@@ -85,6 +85,19 @@ def test_report_from_real_replays(tmp_path, cli) -> None:
     assert "## Per world (clean query streams)" in readme and "| world-a |" in readme
     assert "Perturbed conditions were not replayed" in readme
     assert "replays' wall time" in readme
+    # a summary file opens the report; --wall-time replaces the summed wall time
+    summary = tmp_path / "summary.md"
+    summary.write_text("- First point, from a real run.\n\n- Second point.\n")
+    args = ("--summary", str(summary), "--wall-time", "1234.5")
+    res = cli("report", "syn", *map(str, runs), "--localization", "--out-root", str(tmp_path / "reports"), *args)
+    assert res.returncode == 0, res.stderr
+    readme = (out / "README.md").read_text()
+    assert readme.index("## How this was produced") < readme.index("## Provenance")
+    assert "- First point, from a real run." in readme and "- Second point." in readme
+    assert "Wall time: 1234.5 s (the run behind the report" in readme
+    assert "First point" in (out / "index.html").read_text()
+    res = cli("report", "syn", *map(str, runs), "--localization", "--summary", str(tmp_path / "none.md"))
+    assert res.returncode == 2 and "none.md" in res.stderr
 
 
 def test_report_errors(tmp_path, cli) -> None:

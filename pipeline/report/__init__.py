@@ -187,6 +187,12 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     return rec
 
 
+def opening_sections(meta: dict[str, Any]) -> list[Section]:
+    """The 'How this was produced' section from ``meta["summary"]`` (paragraphs), if given."""
+    paras = meta.get("summary") or []
+    return [Section("How this was produced", [str(p) for p in paras])] if paras else []
+
+
 def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
     command = meta.get("command") or " ".join(["python", *sys.argv])
     wall = meta.get("wall_time_s")
@@ -489,7 +495,7 @@ def main(
             seen[base] = 0
         records.append(rec)
 
-    sections = [_provenance(meta, records, machine_info())]
+    sections = [*opening_sections(meta), _provenance(meta, records, machine_info())]
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
     sections.append(_calibration_table(records))
     sections.append(_pearson_table(records))

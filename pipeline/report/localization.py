@@ -484,7 +484,7 @@ def main(
     meta: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``<out_root>/<name>/`` (README.md, index.html, report.json, belief.png); return it."""
-    from pipeline.report import _provenance, machine_info
+    from pipeline.report import _provenance, machine_info, opening_sections
     from pipeline.report import html as html_render
     from pipeline.report import markdown as md_render
 
@@ -500,7 +500,7 @@ def main(
     if "wall_time_s" not in meta and walls and all(w is not None for w in walls):
         meta["wall_time_s"] = float(sum(walls))
         meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
-    sections = [_provenance(meta, [], machine_info())]
+    sections = [*opening_sections(meta), _provenance(meta, [], machine_info())]
     sections += protocol_tables(records)
     if belief_figure(records, out / "belief.png"):
         sections.append(Section("Figures", figures=[("belief.png", "BPL belief over time; red dots: wrong node")]))
