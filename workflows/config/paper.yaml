@@ -1,20 +1,23 @@
 # The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/).
 # Mapping: the ten benchmark worlds at full scale, every method of the paper's mapping tables, clean;
-# +noise on all of them (RAVEL, baselines and ablations); RAVEL with a second global encoder (cnn-gem, for
-# the Pearson-r-per-encoder table; clean only); the KITTI drive with pose ground truth. Localization:
-# BPL, its ablations and the baselines on every world's clean stream (RAVEL map); the four query
-# perturbations on two home and two commercial worlds.
+# +noise on four of them; the KITTI drive with pose ground truth. Localization: BPL, its ablations and
+# the baselines on every world's continuous stream and five node paths (RAVEL map); the four query
+# perturbations on two home and two commercial worlds. This is exactly the committed run. Not in it,
+# for the 2-core time budget: +noise on the other six worlds (add them to noise_worlds) and RAVEL
+# with the second global encoder (add `cnn-gem: fast+cnn-gem` to methods and leave it out of
+# noise_methods): ~1.5 h more here, most of it ALIKED on the noisy images and the CNN forward passes.
 #
 # Sized for this project's 2-core machine, where ALIKED runs at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates
-# (each mapped image and each replayed query frame is one extraction), which is why the perturbed
-# replays run on a subset of the worlds; the hloc-style top-20 baseline (every pair verified, ~2.3x
+# (each mapped image and each replayed query frame is one extraction), which is why +noise and the
+# perturbed replays run on subsets; the hloc-style top-20 baseline (every pair verified, ~2.3x
 # RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py instead.
 datadir: data/paper
 report_name: paper
 worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
 conditions: [clean, noise]
+noise_worlds: [home-0, home-1, home-3, commercial-3]
 methods:
   ravel: fast
   ravel-factor: fast+loop-factor
@@ -23,8 +26,6 @@ methods:
   topk-ann: fast+topk-ann
   no-msf: fast+no-msf
   no-msf-avp: fast+no-msf-avp
-  cnn-gem: fast+cnn-gem
-noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
 # Two query protocols: the paper's (node paths: five random paths of 20 nodes per world, one query
 # at each visited node, `pipeline paths`) and our harder continuous trajectories (stream00).
