@@ -77,6 +77,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # a full workflow run plus a build: ~3 min idle, 15+ min on a loaded 2-core VM
 def test_real_run_matches_build(tmp_path):
     res = _snakemake(tmp_path, "--cores", "2")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
