@@ -33,11 +33,11 @@ from pipeline.artifacts import DatasetLayout, is_fresh, write_json, write_table
 from pipeline.config import SimConfig, config_hash, to_dict
 from pipeline.errors import UserError
 from pipeline.log import progress
+from pipeline.sim import groundtruth
+from pipeline.sim.worlds import World, default_seed, default_units, generate, nearest_rect, parse_scene
 
 if TYPE_CHECKING:
     from pipeline.sim.streams import StreamPlan
-from pipeline.sim import groundtruth
-from pipeline.sim.worlds import World, default_seed, default_units, generate, nearest_rect, parse_scene
 
 __all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_lookup"]
 

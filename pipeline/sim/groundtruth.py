@@ -37,7 +37,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from pipeline.sim.worlds import World
+from pipeline.sim.worlds import World, wrap_angle
 
 __all__ = [
     "GTParams",
@@ -104,11 +104,7 @@ class GroundTruth:
     def headings(self, k: int) -> np.ndarray:
         """``[N x k]`` headings ``theta_tan + j * 2 pi / k`` wrapped to (-pi, pi]."""
         j = np.arange(k)[None, :] * (2 * math.pi / k)
-        return _wrap(self.tangent_rad[:, None] + j)
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
+        return wrap_angle(self.tangent_rad[:, None] + j)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -614,4 +610,4 @@ def _tangents(sdf: np.ndarray, nodes_px: np.ndarray, p: GTParams) -> np.ndarray:
     jxy = ndimage.gaussian_filter(gx * gy, sigma)
     r, c = nodes_px[:, 0], nodes_px[:, 1]
     theta_grad = 0.5 * np.arctan2(2 * jxy[r, c], jxx[r, c] - jyy[r, c])
-    return _wrap(theta_grad + math.pi / 2)
+    return wrap_angle(theta_grad + math.pi / 2)

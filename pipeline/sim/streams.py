@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from pipeline.sim.worlds import wrap_angle
+
 __all__ = ["StreamPlan", "nearest_node", "plan_node_path", "plan_stream"]
 
 _JUNCTION_NEAR_M = 0.75
@@ -56,6 +58,17 @@ def nearest_node(nodes_xy: np.ndarray, xy: np.ndarray) -> np.ndarray:
     for i in range(len(xy)):
         best = d[i].min()
         out[i] = int(np.min(idx[i][d[i] <= best + 1e-12]))
+    return out
+
+
+def _free_at(p: np.ndarray, free: np.ndarray, origin_m: tuple[float, float], resolution_m: float) -> np.ndarray:
+    """Whether each point of ``p [N x 2]`` (m) falls on a True cell of the grid ``free`` (cell (0, 0)
+    at ``origin_m``, ``resolution_m`` per cell; outside the grid = not free): ``[N]`` bool."""
+    c = np.floor((p[:, 0] - origin_m[0]) / resolution_m).astype(np.int64)
+    r = np.floor((p[:, 1] - origin_m[1]) / resolution_m).astype(np.int64)
+    ok = (r >= 0) & (r < free.shape[0]) & (c >= 0) & (c < free.shape[1])
+    out = np.zeros(len(p), bool)
+    out[ok] = free[r[ok], c[ok]]
     return out
 
 
@@ -127,12 +140,7 @@ def plan_stream(
     path = np.stack([np.interp(s, arc, poly[:, 0]), np.interp(s, arc, poly[:, 1])], axis=1)
 
     def is_free(p: np.ndarray) -> np.ndarray:
-        c = np.floor((p[:, 0] - origin_m[0]) / resolution_m).astype(np.int64)
-        r = np.floor((p[:, 1] - origin_m[1]) / resolution_m).astype(np.int64)
-        ok = (r >= 0) & (r < free.shape[0]) & (c >= 0) & (c < free.shape[1])
-        out = np.zeros(len(p), bool)
-        out[ok] = free[r[ok], c[ok]]
-        return out
+        return _free_at(p, free, origin_m, resolution_m)
 
     smooth = ndimage.gaussian_filter1d(path, 6.0, axis=0, mode="nearest")
     bad = ~is_free(smooth)
@@ -167,7 +175,7 @@ def plan_stream(
     if still.any():
         yaw[still] = yaw[~still][-1] if (~still).any() else 0.0
     jitter = np.clip(math.radians(8.0) * _lowpass_noise(rng, frames, 5.0), -math.radians(20), math.radians(20))
-    yaw = np.arctan2(np.sin(yaw + jitter), np.cos(yaw + jitter))
+    yaw = wrap_angle(yaw + jitter)
     t = np.arange(frames) * dt_s
     node_id = nearest_node(nodes_xy, xy)
     # difficult flags
@@ -255,11 +263,7 @@ def plan_node_path(
     route = route[:n_nodes]
 
     def is_free(p: np.ndarray) -> bool:
-        if free is None:
-            return True
-        c = math.floor((p[0] - origin_m[0]) / resolution_m)
-        r = math.floor((p[1] - origin_m[1]) / resolution_m)
-        return 0 <= r < free.shape[0] and 0 <= c < free.shape[1] and bool(free[r, c])
+        return free is None or bool(_free_at(p[None, :], free, origin_m, resolution_m)[0])
 
     xy = np.empty((n_nodes, 2))
     yaw = np.empty(n_nodes)
@@ -282,9 +286,9 @@ def plan_node_path(
         for i, v in enumerate(route):
             views = np.asarray(view_yaw[v], np.float64)
             if views.size:
-                yaw[i] = views[np.argmin(np.abs(np.angle(np.exp(1j * (views - yaw[i])))))]
+                yaw[i] = views[np.argmin(np.abs(wrap_angle(views - yaw[i])))]
     noise = np.clip(rng.standard_normal(n_nodes), -3.0, 3.0) * jitter_yaw_rad
-    yaw = np.arctan2(np.sin(yaw + noise), np.cos(yaw + noise))
+    yaw = wrap_angle(yaw + noise)
     seen: set[int] = set()
     revisit = np.zeros(n_nodes, bool)
     for i, v in enumerate(route):

@@ -43,6 +43,7 @@ __all__ = [
     "generate",
     "nearest_rect",
     "parse_scene",
+    "wrap_angle",
 ]
 
 WALL_THICKNESS_M = 0.12  # interior and exterior walls, m
@@ -798,3 +799,8 @@ def nearest_rect(rects: np.ndarray, xy: np.ndarray) -> np.ndarray:
         out[closer] = i
         best[closer] = d[closer]
     return out
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Angles (rad) wrapped to (-pi, pi]; of a difference, the signed smallest turn."""
+    return np.arctan2(np.sin(a), np.cos(a))
