@@ -46,24 +46,24 @@ def _config_sections(args: argparse.Namespace) -> dict[str, Any]:
     return apply_overrides(data, sets) if sets else data
 
 
-def _section_config(args: argparse.Namespace, section: str, cls: type) -> Any:
+def _section_config(args: argparse.Namespace, section: str, cls: type, flags: tuple[str, ...] = ()) -> Any:
+    """``cls`` from the config file's ``section``, with the command-line ``flags`` that were given on top."""
     from pipeline.config import from_dict
 
-    return from_dict(cls, _config_sections(args).get(section, {}), section)
+    values = dict(_config_sections(args).get(section, {}))
+    for key in flags:
+        if getattr(args, key) is not None:
+            values[key] = getattr(args, key)
+    return from_dict(cls, values, section)
 
 
 # ---------------------------------------------------------------------------------------- commands
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from pipeline.config import SimConfig, from_dict, to_dict
+    from pipeline.config import SimConfig
 
-    base = to_dict(_section_config(args, "sim", SimConfig))
-    for key in ("seed", "width", "height", "scale", "streams", "stream_frames"):
-        value = getattr(args, key)
-        if value is not None:
-            base[key] = value
-    cfg = from_dict(SimConfig, base, "sim")
+    cfg = _section_config(args, "sim", SimConfig, ("seed", "width", "height", "scale", "streams", "stream_frames"))
     fn = _stage("pipeline.sim.dataset", "main", "simulate")
     out = fn(cfg, args.scene, Path(args.out))
     print(f"world {args.scene} written to {out}")
@@ -71,14 +71,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_paths(args: argparse.Namespace) -> int:
-    from pipeline.config import PathsConfig, from_dict, to_dict
+    from pipeline.config import PathsConfig
 
-    base = to_dict(_section_config(args, "paths", PathsConfig))
-    for key in ("paths", "nodes", "seed"):
-        value = getattr(args, key)
-        if value is not None:
-            base[key] = value
-    cfg = from_dict(PathsConfig, base, "paths")
+    cfg = _section_config(args, "paths", PathsConfig, ("paths", "nodes", "seed"))
     fn = _stage("pipeline.sim.paths", "main", "paths")
     out = fn(cfg, Path(args.world))
     print(f"{len(out)} node path(s) written to {Path(args.world) / 'streams'}")

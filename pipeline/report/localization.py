@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import RunLayout, read_json, write_json
+from pipeline.artifacts import DatasetLayout, RunLayout, read_json, write_json
 from pipeline.errors import UserError
 from pipeline.report.markdown import Section, fmt, fmt_pm
 
@@ -120,12 +120,12 @@ def _note(method: str) -> str:
     return METHOD_NOTES.get(method) or (f"K = {m.group(1)}" if m else method)
 
 
-def _world_of(run: RunLayout) -> str:
+def _dataset_of(run: RunLayout) -> Path | None:
+    """The dataset the run was built from (None when run.json does not lead to one)."""
     try:
-        root = run.dataset_root()
+        return run.dataset_root()
     except UserError:
-        root = None
-    return root.name if root is not None else run.root.name
+        return None
 
 
 def collect(runs: list[Path]) -> list[dict[str, Any]]:
@@ -135,11 +135,8 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
         run = RunLayout(Path(run_dir))
         if not run.localization_dir.is_dir():
             raise UserError(run.localization_dir, "no localization replays in this run (run `pipeline localize` first)")
-        world = _world_of(run)
-        try:
-            root = run.dataset_root()
-        except UserError:
-            root = None
+        root = _dataset_of(run)
+        world = root.name if root is not None else run.root.name
         oracle: dict[str, float | None] = {}
         found = 0
         for path in sorted(run.localization_dir.glob("*.json")):
@@ -185,8 +182,10 @@ def pose_oracle(dataset_root: Path, stream: str) -> float | None:
     under the node metric; None when the dataset or stream lacks poses."""
     import pyarrow.parquet as pq
 
-    images = Path(dataset_root) / "images.parquet"
-    frames = Path(dataset_root) / "streams" / stream / "frames.parquet"
+    from pipeline.sim.worlds import wrap_angle
+
+    layout = DatasetLayout(Path(dataset_root))
+    images, frames = layout.images, layout.stream(stream) / "frames.parquet"
     if not images.is_file() or not frames.is_file():
         return None
     need = {"node_id", "x_m", "y_m", "yaw_rad"}
@@ -198,7 +197,7 @@ def pose_oracle(dataset_root: Path, stream: str) -> float | None:
     hits = 0
     for x, y, yaw, node in zip(*(fr.column(c).to_numpy() for c in ("x_m", "y_m", "yaw_rad", "node_id")), strict=True):
         d = np.hypot(ix - x, iy - y)
-        facing = np.abs(np.angle(np.exp(1j * (iyaw - yaw)))) <= np.radians(ORACLE_MAX_YAW_DEG)
+        facing = np.abs(wrap_angle(iyaw - yaw)) <= np.radians(ORACLE_MAX_YAW_DEG)
         if facing.any():
             d = np.where(facing, d, np.inf)
         hits += int(inode[int(np.argmin(d))] == node)
