@@ -195,6 +195,17 @@ def schema() -> dict[str, Any]:
             "description": "Snakemake `paper` target: name of the report folder under reports_dir.",
         },
         "reports_dir": {"type": "string", "default": "reports", "description": "Where reports are written."},
+        "report_summary": {
+            "type": "string",
+            "description": (
+                "Snakemake `paper`: a Markdown file passed to `report --summary` (the report's 'How this was "
+                "produced' section); unset = the generated provenance only."
+            ),
+        },
+        "localization_summary": {
+            "type": "string",
+            "description": "Snakemake `localization_report`: the same as report_summary for the localization report.",
+        },
         "build": build,
     }
     for key, (cls, desc) in sections.items():

@@ -76,6 +76,21 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     assert res.returncode != 0
 
 
+def test_report_rules_pass_the_configured_summary(tmp_path):
+    base = "datadir: data/s\nworlds: [home-0]\nreplay_streams: [path]\npaths: {paths: 1, nodes: 5}\n"
+    cfg = tmp_path / "summary.yaml"
+    cfg.write_text(base + "report_summary: notes/how it ran.md\nlocalization_summary: notes/loc.md\n")
+    res = _snakemake(tmp_path, "-n", "-p", "paper", "localization_report", timeout=300, config=cfg)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out
+    assert "--summary 'notes/how it ran.md' --title 'Mapping benchmark (paper)'" in out
+    assert "--localization --out-root reports/localization --summary notes/loc.md" in out
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(base)
+    res = _snakemake(tmp_path, "-n", "-p", "paper", "localization_report", timeout=300, config=plain)
+    assert res.returncode == 0 and "--summary" not in res.stdout + res.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(2400)  # a full workflow run plus a build: ~3 min idle, 15+ min on a loaded 2-core VM
 def test_real_run_matches_build(tmp_path):

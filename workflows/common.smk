@@ -1,5 +1,6 @@
 # Shared helpers: config validation, paths, the CLI command. No rules here.
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -119,6 +120,12 @@ def noisy_world_of(wildcards):
 
 def reports_root(wildcards):
     return config.get("reports_dir", "reports")
+
+
+def summary_flag(key):
+    """`--summary FILE` for a report rule when config[key] names a file, else nothing."""
+    path = config.get(key)
+    return f"--summary {shlex.quote(path)}" if path else ""
 
 
 def features_preset(wildcards):

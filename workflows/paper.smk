@@ -16,9 +16,10 @@ rule paper:
         CONDA_ENV
     params:
         pipeline=PIPELINE,
+        summary=summary_flag("report_summary"),
         name=config.get("report_name", "paper"),
         root=reports_root,
         runs=all_runs(),
     shell:
-        "{params.pipeline} report {params.name} {params.runs} --out-root {params.root} "
+        "{params.pipeline} report {params.name} {params.runs} --out-root {params.root} {params.summary} "
         "--title 'Mapping benchmark ({params.name})' > {log} 2>&1"

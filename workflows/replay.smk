@@ -68,9 +68,10 @@ rule localization_report:
         CONDA_ENV
     params:
         pipeline=PIPELINE,
+        summary=summary_flag("localization_summary"),
         name=config.get("report_name", "paper"),
         root=lambda wildcards: f"{reports_root(wildcards)}/localization",
         runs=replay_runs(),
     shell:
-        "{params.pipeline} report {params.name} {params.runs} --localization --out-root {params.root} "
+        "{params.pipeline} report {params.name} {params.runs} --localization --out-root {params.root} {params.summary} "
         "--title 'Localization replay ({params.name})' > {log} 2>&1"

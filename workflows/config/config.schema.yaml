@@ -150,6 +150,13 @@ properties:
     type: string
     default: reports
     description: Where reports are written.
+  report_summary:
+    type: string
+    description: 'Snakemake `paper`: a Markdown file passed to `report --summary` (the report''s ''How this was produced''
+      section); unset = the generated provenance only.'
+  localization_summary:
+    type: string
+    description: 'Snakemake `localization_report`: the same as report_summary for the localization report.'
   build:
     type: object
     additionalProperties: false

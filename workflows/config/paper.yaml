@@ -13,6 +13,8 @@
 # (each mapped image and each replayed query frame is one extraction), which is why +noise and the
 # perturbed replays run on subsets; the hloc-style top-20 baseline (every pair verified, ~2.3x
 # RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py instead.
+# report_summary / localization_summary (unset here): the committed reports' hand-written summaries
+# describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
 report_name: paper
 worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
