@@ -70,6 +70,7 @@ __all__ = [
     "StepResult",
     "TransitionModel",
     "adaptive_lambda",
+    "adjacency_matrix",
     "distances_to",
     "load_map",
     "main",
@@ -92,7 +93,7 @@ IVF_PROBES = 16  # inverted lists visited per query
 # --------------------------------------------------------------------------------------------
 
 
-def _adjacency(n: int, i: np.ndarray, j: np.ndarray) -> sp.csr_matrix:
+def adjacency_matrix(n: int, i: np.ndarray, j: np.ndarray) -> sp.csr_matrix:
     """Binary symmetric adjacency [N x N] (float64 CSR) without self loops."""
     i = np.asarray(i, dtype=np.int64).ravel()
     j = np.asarray(j, dtype=np.int64).ravel()
@@ -131,7 +132,7 @@ class TransitionModel:
     @classmethod
     def from_edges(cls, n_vertices: int, i: np.ndarray, j: np.ndarray, hops: int = 3) -> TransitionModel:
         """Build from an undirected edge list (``i[k]``-``j[k]``, vertex indices 0..N-1)."""
-        a = _adjacency(int(n_vertices), i, j)
+        a = adjacency_matrix(int(n_vertices), i, j)
         model = cls(a, hops)
         model._matrix = model._build_matrix()
         return model
@@ -146,7 +147,7 @@ class TransitionModel:
         CSR arrays of ``T`` (``scipy.sparse.save_npz``, no pickle).
         """
         path = Path(cache_dir) / f"transition-K{hops}-{key}.npz"
-        a = _adjacency(int(n_vertices), i, j)
+        a = adjacency_matrix(int(n_vertices), i, j)
         if path.is_file():
             try:
                 t = sp.load_npz(path).tocsr()

@@ -170,6 +170,19 @@ def test_metrics_by_hand() -> None:
     assert metrics.reconverge_frames([True, False], 1) is None
 
 
+def test_route_support_by_hand() -> None:
+    # map: vertices 0-1-2-3-4 in a chain, vertex 5 isolated; nodes: 0->10, 1->10, 2->11, 3->12, 4->13, 5->14
+    adjacency = localize.adjacency_matrix(6, np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4]))
+    vertex_node = np.array([10, 10, 11, 12, 13, 14])
+    # steps: 10->11 (1 hop from vertex 1), 11->13 (2 hops), 13->14 (isolated), 14->15 (no vertex);
+    # repeated nodes and unknown frames are not steps
+    route = [10, 10, 11, None, 11, 13, 13, 14, 15]
+    assert metrics.route_support(adjacency, vertex_node, route, hops=1) == (4, 1)
+    assert metrics.route_support(adjacency, vertex_node, route, hops=2) == (4, 2)
+    assert metrics.route_support(adjacency, vertex_node, route, hops=0) == (4, 0)
+    assert metrics.route_support(adjacency, vertex_node, [10, 10], hops=3) == (0, 0)
+
+
 def _png(path: Path, value: int, size=(24, 16)) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.full(size[::-1], value, np.uint8)).save(path)

@@ -83,6 +83,8 @@ def test_report_from_real_replays(tmp_path, cli) -> None:
     assert f"{mean:.3f} ±" in row and "0.9549" in row
     assert "## BPL ablation" in readme and "| bpl-k1 |" in readme
     assert "## Per world (clean query streams)" in readme and "| world-a |" in readme
+    support = [r["route_support"] for r in report["records"] if r["method"] == "bpl"]
+    assert all(s is None or 0.0 <= s <= 1.0 for s in support) and "route steps in 3 hops" in readme
     assert "Perturbed conditions were not replayed" in readme
     assert "replays' wall time" in readme
     # a summary file opens the report; --wall-time replaces the summed wall time

@@ -50,8 +50,8 @@ from pipeline.localize import (
     Localizer,
     StepResult,
     TransitionModel,
-    _adjacency,
     _top,
+    adjacency_matrix,
     distances_to,
     normalized_entropy,
 )
@@ -157,7 +157,7 @@ class VPRLocalizer:
 
 
 def _closed_neighbourhood(n: int, i: np.ndarray, j: np.ndarray) -> sp.csr_matrix:
-    a = _adjacency(n, i, j) + sp.identity(n, format="csr")
+    a = adjacency_matrix(n, i, j) + sp.identity(n, format="csr")
     a = sp.csr_matrix(a)
     a.sort_indices()
     return a

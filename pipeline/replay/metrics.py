@@ -1,4 +1,5 @@
-"""Localization metrics: accuracy, within-k-hop accuracy, difficult frames, kidnap recovery.
+"""Localization metrics: accuracy, within-k-hop accuracy, difficult frames, kidnap recovery,
+and how much of a route the map's transition can carry.
 
 A frame is *correct* when the GT node of the MAP vertex is the frame's true node (stream
 frames record ``node_id`` = the nearest GT node), or, when the stream ships a per-frame set of
@@ -8,6 +9,12 @@ valid nodes (``valid_nodes.json``, e.g. the corridor data), when it lies in that
 :func:`kidnap_stream` splices two segments of a stream into a new stream directory and records
 the splice index in ``kidnap.json``; :func:`reconverge_frames` counts the frames from a kidnap
 until the estimate is correct again.
+
+:func:`route_support` is a property of the map, not of a localizer: of the route's steps (two
+consecutive frames whose true nodes differ), the share where some map vertex of the new node lies
+within K map edges of a map vertex of the previous node. BPL's prediction ``b T`` (K-hop
+transition) puts prior mass on the new node only on such steps; on the others the observation
+alone has to pull the belief there, against a prior that points elsewhere.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from pipeline.artifacts import read_table, write_json, write_table
 from pipeline.errors import UserError
@@ -28,6 +36,7 @@ __all__ = [
     "kidnap_indices",
     "kidnap_stream",
     "reconverge_frames",
+    "route_support",
     "summarize",
     "within_hops",
 ]
@@ -181,3 +190,39 @@ def kidnap_stream(
         write_json(out_dir / "valid_nodes.json", {"valid": [rows_valid[r] for r in rows]})
     write_json(out_dir / "kidnap.json", {"kidnap_frames": [k], "first": list(first), "second": list(second)})
     return out_dir
+
+
+def route_support(
+    adjacency: sp.spmatrix, vertex_node: np.ndarray, true_node: Sequence[int | None], hops: int
+) -> tuple[int, int]:
+    """(route steps, steps the K-hop map transition reaches) of one stream.
+
+    adjacency: [N x N] sparse map adjacency over vertices; vertex_node: [N] GT node of each vertex
+    (-1 unknown); true_node: per frame (None unknown). A step is a pair of consecutive frames with
+    known, different true nodes; it is *reached* when a vertex of the new node is within ``hops``
+    edges of a vertex of the previous node (a node without map vertices is never reached).
+    """
+    a = sp.csr_matrix(adjacency, dtype=np.float64)
+    vertices: dict[int, np.ndarray] = {}
+    for v, n in enumerate(np.asarray(vertex_node).tolist()):
+        if n >= 0:
+            vertices.setdefault(int(n), []).append(v)
+    vertices = {n: np.asarray(v, dtype=np.int64) for n, v in vertices.items()}
+    balls: dict[int, np.ndarray] = {}
+
+    def ball(node: int) -> np.ndarray:
+        if node not in balls:
+            x = np.zeros(a.shape[0], dtype=np.float64)
+            x[vertices.get(node, np.zeros(0, dtype=np.int64))] = 1.0
+            for _ in range(hops):
+                x = np.minimum(x + a @ x, 1.0)  # one more hop, kept as 0/1
+            balls[node] = x > 0
+        return balls[node]
+
+    steps = reached = 0
+    for prev, cur in zip(list(true_node)[:-1], list(true_node)[1:]):
+        if prev is None or cur is None or int(prev) == int(cur):
+            continue
+        steps += 1
+        reached += int(int(cur) in vertices and ball(int(prev))[vertices[int(cur)]].any())
+    return steps, reached

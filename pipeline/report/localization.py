@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json, write_json
+from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
 from pipeline.report.markdown import Section, fmt, fmt_pm
 
@@ -138,6 +139,8 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
         root = _dataset_of(run)
         world = root.name if root is not None else run.root.name
         oracle: dict[str, float | None] = {}
+        support: dict[str, float | None] = {}
+        graph: list = []  # the run's map, read on first use
         found = 0
         for path in sorted(run.localization_dir.glob("*.json")):
             s = read_json(path)
@@ -147,6 +150,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
             stream = s.get("stream") or path.stem
             if root is not None and stream not in oracle:
                 oracle[stream] = pose_oracle(root, str(stream))
+                support[stream] = map_route_support(run, root, str(stream), graph)
             records.append(
                 {
                     "run": str(run.root),
@@ -154,6 +158,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     "stream": stream,
                     "protocol": protocol_of(str(stream)),
                     "pose_oracle": oracle.get(stream),
+                    "route_support": support.get(stream),
                     "condition": s.get("condition", "clean"),
                     "method": s["method"],
                     "frames": int(s["frames"]),
@@ -202,6 +207,33 @@ def pose_oracle(dataset_root: Path, stream: str) -> float | None:
             d = np.where(facing, d, np.inf)
         hits += int(inode[int(np.argmin(d))] == node)
     return hits / max(fr.num_rows, 1)
+
+
+ROUTE_SUPPORT_HOPS = LocalizeConfig().hops  # K of the default BPL transition
+
+
+def map_route_support(run: RunLayout, dataset_root: Path, stream: str, graph: list) -> float | None:
+    """Share of the stream's route steps that the run's map carries within K hops
+    (:func:`pipeline.replay.metrics.route_support`, K = the default BPL's); None without node
+    ground truth or steps. ``graph`` caches the run's (adjacency, vertex_node) between streams."""
+    import pyarrow.parquet as pq
+
+    from pipeline.localize import adjacency_matrix, load_map
+    from pipeline.replay.metrics import route_support
+
+    frames = DatasetLayout(Path(dataset_root)).stream(stream) / "frames.parquet"
+    if not frames.is_file() or "node_id" not in pq.read_schema(frames).names:
+        return None
+    if not graph:
+        md = load_map(run)
+        graph.extend([adjacency_matrix(md.n, md.edge_i, md.edge_j), md.vertex_node])
+    adjacency, vertex_node = graph
+    if (vertex_node < 0).all():
+        return None
+    steps, reached = route_support(
+        adjacency, vertex_node, pq.read_table(frames).column("node_id").to_pylist(), ROUTE_SUPPORT_HOPS
+    )
+    return reached / steps if steps else None
 
 
 def _mean_std(values: list[float]) -> tuple[float | None, float | None]:
@@ -358,6 +390,8 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             vertices[r["world"]] = r["vertices"]
     oracle = aggregate([r for r in records if r["condition"] == "clean" and r["method"] == "bpl"], "pose_oracle")
     oracle_w = (oracle.get(("clean", "bpl")) or {"worlds": {}})["worlds"]
+    support = aggregate([r for r in records if r["condition"] == "clean" and r["method"] == "bpl"], "route_support")
+    support_w = (support.get(("clean", "bpl")) or {"worlds": {}})["worlds"]
     sections.append(
         Section(
             "Per world (clean query streams)",
@@ -365,15 +399,31 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
                 "pose oracle: the share of frames a localizer that knows every pose gets right (the map "
                 f"image nearest in position among those facing within {ORACLE_MAX_YAW_DEG:.0f}° of the frame), "
                 "the ceiling of image retrieval under this metric"
-                + (f"; mean {fmt(float(np.mean(list(oracle_w.values()))), 3)}." if oracle_w else " (no poses here).")
+                + (f"; mean {fmt(float(np.mean(list(oracle_w.values()))), 3)}." if oracle_w else " (no poses here)."),
+                f"route steps in K = {ROUTE_SUPPORT_HOPS} hops: of the stream's steps from one true node to another, the "
+                "share where the map links a vertex of the new node to one of the previous node within K edges, "
+                "i.e. where BPL's transition can move prior mass along the route at all (a property of the map)"
+                + (
+                    f"; mean {fmt(float(np.mean(list(support_w.values()))), 3)}."
+                    if support_w
+                    else " (no node ground truth here)."
+                ),
             ],
-            ["world", "map vertices", "query frames", "pose oracle", *world_methods],
+            [
+                "world",
+                "map vertices",
+                "query frames",
+                "pose oracle",
+                f"route steps in {ROUTE_SUPPORT_HOPS} hops",
+                *world_methods,
+            ],
             [
                 [
                     w,
                     str(vertices.get(w, "—")),
                     str(frames.get(w, "—")),
                     fmt(oracle_w.get(w), 3),
+                    fmt(support_w.get(w), 3),
                     *[fmt(acc[("clean", m)]["worlds"].get(w), 3) for m in world_methods],
                 ]
                 for w in worlds
