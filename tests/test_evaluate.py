@@ -107,6 +107,8 @@ def test_image_and_node_level_counts(tmp_path: Path) -> None:
     # node pairs predicted: 0-1, 1-2, 0-3, 1-3 (the same-node edge is dropped); true: 0-1, 1-2, 2-3
     assert (nd["tp"], nd["fp"], nd["fn"], nd["tn"]) == (2, 2, 1, 1)
     assert nd["same_node_edges_dropped"] == 1
+    # the false node edges 0-3 (3 GT hops along the chain 0-1-2-3) and 1-3 (2 hops)
+    assert nd["false_edges_by_gt_hops"] == {"2": 1, "3-5": 1, "6+": 0}
     assert ev["universe"]["excluded"] == {"rejected": 1, "not_in_dataset": 1, "no_node": 0}
     # the metrics table holds the same numbers
     t = read_table(run.metrics, "metrics").to_pylist()
@@ -163,6 +165,17 @@ def test_errors_on_missing_or_foreign_inputs(tmp_path: Path) -> None:
     )
     with pytest.raises(UserError, match="no accepted run image"):
         evaluate_main(EvaluateConfig(), other, gt)
+
+
+def test_false_edge_hops_bins() -> None:
+    from pipeline.evaluate.metrics import false_edge_hops
+
+    # GT: chain 0-1-...-7 and a separate pair 10-11
+    ga, gb = np.array([0, 1, 2, 3, 4, 5, 6, 10]), np.array([1, 2, 3, 4, 5, 6, 7, 11])
+    fp_a, fp_b = np.array([0, 0, 0, 2, 0, 3]), np.array([2, 5, 6, 7, 10, 99])
+    # 0-2: 2 hops; 0-5: 5; 0-6: 6 (beyond the cutoff); 2-7: 5; 0-10: not connected; 3-99: unknown node
+    assert false_edge_hops(fp_a, fp_b, ga, gb) == {"2": 1, "3-5": 2, "6+": 3}
+    assert false_edge_hops(np.array([], int), np.array([], int), ga, gb) == {"2": 0, "3-5": 0, "6+": 0}
 
 
 def test_count_true_pairs_matches_brute_force() -> None:

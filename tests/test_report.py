@@ -131,6 +131,10 @@ def test_report_files_hold_the_numbers(tmp_path: Path) -> None:
         assert "Wall time: 25.0 s" in text  # sum of the two run.json wall times
         assert "CPU(s)" in text
     assert "| Run |" in md and "<table>" in html
+    # ravel's one false node edge (0-2) is a near miss: its nodes share GT neighbour 1
+    assert ev["node"]["false_edges_by_gt_hops"] == {"2": 1, "3-5": 0, "6+": 0}
+    assert "## False node edges by ground-truth distance" in md
+    assert any(line.startswith("| ravel | clean | 1 | 1.0 | 1.000 | 0.000 | 0.000 |") for line in md.splitlines()), md
     wc = ev["wall_crossing"]
     assert wc["available"] and wc["crossing"] == 1  # 0 -> 5 crosses the inner wall at y = 2 m
     for png in ("pr_scatter.png", "per_world_f1.png", "graph_ravel.png", "calibration_ravel.png", "graph_top2.png"):

@@ -36,7 +36,7 @@ __all__ = ["DEFINITIONS", "EVALUATION_VERSION", "evaluate", "main"]
 
 log = logging.getLogger(__name__)
 
-EVALUATION_VERSION = 1  # bump when a definition below changes (invalidates cached evaluations)
+EVALUATION_VERSION = 2  # bump when a definition below changes (invalidates cached evaluations)
 
 DEFINITIONS = {
     "universe": "run images with status 'ok' whose path equals a dataset file with a known node_id",
@@ -52,6 +52,8 @@ DEFINITIONS = {
     "accuracy": "(tp+tn)/pairs",
     "structure": "hop-count statistics on the largest connected component; exact up to 2000 vertices, "
     "sampled BFS sources above (diameter is then a lower bound)",
+    "false_node_edges_by_gt_hops": "false positive node pairs counted by the GT-graph hop distance between "
+    "their nodes: 2 (a near miss: they share a GT neighbour), 3-5, 6+ (farther, or not connected)",
     "wall_crossing": "share of predicted edges whose straight segment between the two camera positions "
     "passes a cell of the raw occupancy grid equal to 1, sampled every resolution/2 (end points excluded)",
 }
@@ -95,9 +97,10 @@ def evaluate(cfg: EvaluateConfig, run: RunLayout, gt: DatasetLayout) -> dict[str
 
     image_m, a, b, is_true = em.image_level(universe, ga, gb, pi, pj, cfg.true_edge)
     node_m, pred_keys, true_keys = em.node_level(universe, ga, gb, pi, pj)
-
     observed = np.unique(universe.node)
     k = max(int(observed.size), 1)
+    fp_keys = pred_keys[~np.isin(pred_keys, true_keys)]
+    node_m["false_edges_by_gt_hops"] = em.false_edge_hops(observed[fp_keys // k], observed[fp_keys % k], ga, gb)
     structure = {
         "image_graph": es.graph_structure(universe.size, a, b),
         "node_graph": es.graph_structure(int(observed.size), pred_keys // k, pred_keys % k),

@@ -32,6 +32,7 @@ __all__ = [
     "confusion",
     "count_true_image_pairs",
     "dedupe_pairs",
+    "false_edge_hops",
     "image_level",
     "join_images",
     "node_level",
@@ -293,3 +294,39 @@ def node_level(
         }
     )
     return out, pred_keys, true_keys
+
+
+FALSE_EDGE_HOP_BINS = ("2", "3-5", "6+")  # GT hops between the two nodes of a false node edge
+
+
+def false_edge_hops(fp_a: np.ndarray, fp_b: np.ndarray, gt_a: np.ndarray, gt_b: np.ndarray) -> dict[str, int]:
+    """How far apart in the GT graph the two nodes of each false node edge are.
+
+    fp_a, fp_b: [F] node ids of the false positive node pairs; gt_a, gt_b: [E] GT edges (node ids).
+    Returns counts per bin of :data:`FALSE_EDGE_HOP_BINS`: 2 hops (a near miss: the nodes share a
+    neighbour), 3-5, and 6+ (farther, or not connected at all). A breadth-first search of depth 5
+    per distinct source node; no node x node matrix.
+    """
+    cutoff = 5
+    adj: dict[int, list[int]] = {}
+    for a, b in zip(np.asarray(gt_a).tolist(), np.asarray(gt_b).tolist()):
+        if a != b:
+            adj.setdefault(a, []).append(b)
+            adj.setdefault(b, []).append(a)
+    depth_from: dict[int, dict[int, int]] = {}
+
+    def depths(src: int) -> dict[int, int]:
+        if src not in depth_from:
+            seen, frontier = {src: 0}, [src]
+            for d in range(1, cutoff + 1):
+                frontier = [m for v in frontier for m in adj.get(v, ()) if m not in seen]
+                frontier = list(dict.fromkeys(frontier))
+                seen.update((m, d) for m in frontier)
+            depth_from[src] = seen
+        return depth_from[src]
+
+    counts = dict.fromkeys(FALSE_EDGE_HOP_BINS, 0)
+    for a, b in zip(np.asarray(fp_a).tolist(), np.asarray(fp_b).tolist()):
+        h = depths(a).get(b)
+        counts["6+" if h is None else "2" if h <= 2 else "3-5"] += 1
+    return counts

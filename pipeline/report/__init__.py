@@ -289,6 +289,43 @@ def _structure_table(records: list[dict[str, Any]]) -> Section:
     )
 
 
+def _false_edge_table(records: list[dict[str, Any]]) -> Section | None:
+    """Where the false node edges land: GT hops between their nodes, per method (simulated worlds)."""
+    from pipeline.evaluate.metrics import FALSE_EDGE_HOP_BINS
+
+    groups: dict[tuple[str, bool], list[dict[str, int]]] = {}
+    for r in records:
+        hops = (r.get("node") or {}).get("false_edges_by_gt_hops")
+        if hops and r.get("category") in ("home", "commercial"):
+            groups.setdefault((r["method_key"], bool(r.get("noise"))), []).append(hops)
+    if not groups:
+        return None
+    rows = []
+    for (method, noise), hs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        total = sum(sum(h.values()) for h in hs)
+        shares = [sum(h[b] for h in hs) / total if total else None for b in FALSE_EDGE_HOP_BINS]
+        rows.append(
+            [
+                method,
+                "+noise" if noise else "clean",
+                str(len(hs)),
+                fmt(total / len(hs), 1),
+                *[fmt(x, 3) for x in shares],
+            ]
+        )
+    return Section(
+        "False node edges by ground-truth distance",
+        [
+            "For each false positive node edge, the hop distance in the GT graph between its two nodes; shares pooled "
+            "over the runs of a method (simulated worlds only). 2 hops: a near miss (the nodes share a GT neighbour, "
+            "about 1 m apart at the 0.5 m node spacing: views that really overlap); 6+: farther, or not connected "
+            "(perceptual aliasing, or one long sight line such as a corridor)."
+        ],
+        ["Method", "Condition", "Runs", "false edges / run", *[f"{b} hops" for b in FALSE_EDGE_HOP_BINS]],
+        rows,
+    )
+
+
 def _calibration_table(records: list[dict[str, Any]]) -> Section:
     rows = []
     for r in records:
@@ -497,6 +534,9 @@ def main(
 
     sections = [*opening_sections(meta), _provenance(meta, records, machine_info())]
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
+    false_edges = _false_edge_table(records)
+    if false_edges is not None:
+        sections.append(false_edges)
     sections.append(_calibration_table(records))
     sections.append(_pearson_table(records))
     real = _real_table(records)
