@@ -367,7 +367,7 @@ ALGORITHM_VERSIONS: dict[str, int] = {
     "features": 1,
     "descriptors": 1,
     "calibration": 1,
-    "retrieval": 1,
+    "retrieval": 2,  # 2: radius test, cap order and stored distance all from the exact numpy distances
     "verify": 1,
     "graph": 1,
 }

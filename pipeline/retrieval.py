@@ -6,10 +6,15 @@ L2-normalised descriptors; ``d_VPR`` is read from ``calibration.json``), nearest
 may end up with more than ``max_per_image`` candidates. Top-k mode (baselines): the k nearest of each
 image, union of both directions.
 
-FAISS ``IndexFlatL2`` works in SQUARED L2: the radius passed to ``range_search`` is ``r**2`` (widened by a
-relative 1e-5 so the bound is inclusive, ``distance <= r``, despite float32 rounding) and returned
-distances are square-rooted before they are stored. Queries run in batches so memory stays
-O(batch * N) even when the radius covers everything; no N x N array is ever built. ``index = 'hnsw'``
+FAISS finds the neighbours, numpy decides: FAISS/BLAS sums distances in an order that depends on the
+thread count, so its low bits can differ between machines and ``OMP_NUM_THREADS`` settings. Every hit is
+therefore re-scored with numpy's fixed-order reduction (:func:`exact_distances`), and the radius test,
+the nearest-first cap and the stored distance all use that exact value. FAISS only has to return a
+superset: ``range_search`` runs at a radius widened by a relative 1e-4, top-k asks for 8 more neighbours
+than it keeps. ``IndexFlatL2`` works in SQUARED L2; the exact radius test is ``d**2 <= r**2`` widened by a
+relative 1e-5 (inclusive, ``distance <= r``, despite float32 rounding) and stored distances are plain L2.
+Queries run in batches so memory stays O(batch * N) even when the radius covers everything; no N x N
+array is ever built. ``index = 'hnsw'``
 (approximate, for large collections) searches ``IndexHNSWFlat`` with k = cap + 1 and keeps the hits
 within the radius; its graph is built by several threads, so its (approximate) result may vary
 slightly between runs: use ``flat`` where tables must be bit-for-bit reproducible.
@@ -83,9 +88,7 @@ def _finish(
 def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """L2 distances [P] of the pairs (a, b) of rows of ``x`` [N x D], in chunks of ``chunk`` pairs.
 
-    FAISS decides which pairs are candidates; the distance stored is recomputed here with numpy's
-    fixed-order reduction, because FAISS/BLAS sums in an order that depends on the thread count
-    and the stored table must be bit-identical whatever OMP_NUM_THREADS says.
+    numpy's fixed-order reduction: the same bits whatever the thread count (unlike FAISS/BLAS).
     """
     out = np.empty(len(a), np.float32)
     for s in range(0, len(a), chunk):
@@ -94,10 +97,21 @@ def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 40
     return out
 
 
-def _cap_sorted(q: int, idx: np.ndarray, d2: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
-    """Neighbours of query q without itself, nearest first (ties by index), at most ``cap`` (0 = all)."""
-    keep = (idx != q) & (idx >= 0)
-    idx, d2 = idx[keep], d2[keep]
+_SUPERSET_RADIUS = 1e-4  # relative widening of the squared radius FAISS searches (exact test after)
+_SUPERSET_K = 8  # extra neighbours top-k asks FAISS for before the exact re-ranking
+
+
+def _cap_sorted(
+    x: np.ndarray, q: int, idx: np.ndarray, cap: int, r2: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Neighbours of query q among FAISS hits ``idx``, without itself, by exact squared distance:
+    within ``r2`` when given, nearest first (ties by index), at most ``cap`` (0 = all)."""
+    idx = idx[(idx != q) & (idx >= 0)].astype(np.int64)
+    d = exact_distances(x, np.full(len(idx), q, np.int64), idx)
+    d2 = d.astype(np.float64) ** 2
+    if r2 is not None:
+        keep = d2 <= r2
+        idx, d2 = idx[keep], d2[keep]
     order = np.lexsort((idx, d2))
     if cap > 0:
         order = order[:cap]
@@ -129,10 +143,9 @@ def radius_pairs(
         hnsw = faiss.IndexHNSWFlat(x.shape[1], 32)
         hnsw.hnsw.efSearch = max(64, 2 * k)
         hnsw.add(x)
-        d2, idx = hnsw.search(x, k)
+        _, idx = hnsw.search(x, k)
         for q in range(n):
-            ok = d2[q] <= r2
-            nb, nd = _cap_sorted(q, idx[q][ok], d2[q][ok], cap)
+            nb, nd = _cap_sorted(x, q, idx[q], cap, r2)
             rows.append(np.full(len(nb), q, np.int64))
             cols.append(nb.astype(np.int64))
             d2s.append(nd)
@@ -144,10 +157,10 @@ def radius_pairs(
     batch = max(1, min(n, _MAX_BATCH_RESULTS // n))
     starts = range(0, n, batch)
     for s in progress(starts, desc="retrieval", total=len(starts), unit="batch"):
-        lims, d2, idx = flat.range_search(x[s : s + batch], r2)
+        lims, _, idx = flat.range_search(x[s : s + batch], r2 * (1 + _SUPERSET_RADIUS) + 1e-6)
         for qq in range(len(lims) - 1):
             q = s + qq
-            nb, nd = _cap_sorted(q, idx[lims[qq] : lims[qq + 1]], d2[lims[qq] : lims[qq + 1]], cap)
+            nb, nd = _cap_sorted(x, q, idx[lims[qq] : lims[qq + 1]], cap, r2)
             rows.append(np.full(len(nb), q, np.int64))
             cols.append(nb.astype(np.int64))
             d2s.append(nd)
@@ -163,11 +176,11 @@ def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
         return _finish([], [], [])
     flat = faiss.IndexFlatL2(x.shape[1])
     flat.add(x)
-    kk = min(n, k + 1)
-    d2, idx = flat.search(x, kk)
+    kk = min(n, k + 1 + _SUPERSET_K)
+    _, idx = flat.search(x, kk)
     rows, cols, d2s = [], [], []
     for q in range(n):
-        nb, nd = _cap_sorted(q, idx[q], d2[q], k)
+        nb, nd = _cap_sorted(x, q, idx[q], k)
         rows.append(np.full(len(nb), q, np.int64))
         cols.append(nb.astype(np.int64))
         d2s.append(nd)
@@ -230,7 +243,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         a, b, d = topk_pairs(x, rc.k)
         radius = None
         what = f"top-{rc.k}"
-    d = exact_distances(x, a, b)
     st = degree_stats(len(ids), a, b)
     log.info(
         "retrieval %s: %d candidate pairs over %d images; per image min %d / mean %.1f / max %d",

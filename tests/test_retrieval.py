@@ -71,6 +71,31 @@ def test_topk_union(x: np.ndarray) -> None:
     assert as_set(a, b) == expected
 
 
+def test_selection_and_distances_are_the_exact_numpy_ones() -> None:
+    """Ties in the exact distance are broken by index, the same with 1 or 2 FAISS threads."""
+    import faiss
+
+    from pipeline.retrieval import exact_distances
+
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(400, 64)).astype(np.float32)
+    x = np.concatenate([v, v[:100]])  # exact duplicates: many neighbours at identical distances
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    r = float(np.quantile(brute(x[:60])[np.triu_indices(60, 1)], 0.3))
+    out, before = {}, faiss.omp_get_max_threads()
+    try:
+        for threads in (1, 2):
+            faiss.omp_set_num_threads(threads)
+            out[threads] = (radius_pairs(x, r, max_per_image=3), topk_pairs(x, 4))
+    finally:
+        faiss.omp_set_num_threads(before)
+    for (a1, b1, d1), (a2, b2, d2) in zip(out[1], out[2]):
+        assert np.array_equal(a1, a2) and np.array_equal(b1, b2) and np.array_equal(d1, d2)
+        assert np.array_equal(d1, exact_distances(x, a1, b1))  # stored = numpy's fixed-order distance
+    d = out[1][0][2]
+    assert np.all(d <= r * (1 + 1e-5))
+
+
 def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
     from pipeline import retrieval
     from pipeline.config import build_config
