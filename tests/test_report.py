@@ -160,6 +160,20 @@ def test_report_gt_argument_and_errors(tmp_path: Path) -> None:
         main("a/b", [run.root], out_root=tmp_path / "rep")
 
 
+def test_report_refreshes_a_stale_evaluation_recorded_from_another_directory(tmp_path: Path) -> None:
+    gt = make_world(tmp_path / "home-3")
+    run = make_run(tmp_path / "r", gt, "fast", [(0, 1), (0, 5)])
+    main("a", [run.root], out_root=tmp_path / "rep")
+    ev = read_json(run.evaluation)
+    assert ev["dataset"] == str(gt.root.resolve())
+    # as an older version wrote it from another working directory: relative path, stale config hash
+    ev["dataset"] = "data/somewhere/home-3"
+    del ev["node"]["false_edges_by_gt_hops"]
+    write_json(run.evaluation, ev, config_hash="old", input_fingerprint="old")
+    main("a", [run.root], out_root=tmp_path / "rep")
+    assert read_json(run.evaluation)["node"]["false_edges_by_gt_hops"] == {"2": 1, "3-5": 0, "6+": 0}
+
+
 def test_report_without_ground_truth(tmp_path: Path) -> None:
     run = RunLayout(tmp_path / "plain")
     write_json(run.run_json, {"images_root": str(tmp_path), "dataset_root": None, "preset": "paper"})

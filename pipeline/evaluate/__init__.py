@@ -139,7 +139,7 @@ def evaluate(cfg: EvaluateConfig, run: RunLayout, gt: DatasetLayout) -> dict[str
         "definitions": DEFINITIONS,
         "config": to_dict(cfg),
         "run": str(run.root),
-        "dataset": str(gt.root),
+        "dataset": str(Path(gt.root).resolve()),
     }
 
 

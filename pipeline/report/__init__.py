@@ -81,7 +81,10 @@ def _evaluation(run: RunLayout, gt: DatasetLayout | None, explicit: bool) -> dic
     existing = read_json(run.evaluation) if run.evaluation.is_file() else None
     if gt is None or not gt.gt_edges.is_file() or not run.edges.is_file():
         return existing
-    other = existing is not None and Path(existing.get("dataset", "")).resolve() != Path(gt.root).resolve()
+    recorded = Path(existing.get("dataset", "")) if existing is not None else None
+    # another dataset on purpose = one that exists here and is not the run's (a relative path
+    # recorded from another working directory does not count)
+    other = recorded is not None and recorded.is_dir() and recorded.resolve() != Path(gt.root).resolve()
     if other and not explicit:
         return existing  # evaluated on purpose against another dataset: keep it
     # (re)evaluate with the recorded settings; skipped by evaluate itself when still fresh
