@@ -1,25 +1,28 @@
-# The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/).
-# Mapping: the ten benchmark worlds at full scale, every method of the paper's mapping tables, clean;
-# +noise on four of them; the KITTI drive with pose ground truth. Localization: BPL, its ablations and
-# the baselines on every world's continuous stream and five node paths (RAVEL map); the four query
-# perturbations on two home and two commercial worlds. This is exactly the committed run. Not in it,
-# for the 2-core time budget: +noise on the other six worlds (add them to noise_worlds) and RAVEL
-# with the second global encoder (add `cnn-gem: fast+cnn-gem` to methods and leave it out of
-# noise_methods): ~1.5 h more here, most of it ALIKED on the noisy images and the CNN forward passes.
+# The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/): what the
+# committed reports hold (two exceptions at the end of this header). Mapping: the ten benchmark
+# worlds at full scale, every method of the paper's mapping tables, clean and +noise; RAVEL with the
+# second global encoder (cnn-gem, clean only, for the Pearson-r-per-encoder table); the KITTI drive
+# with pose ground truth. Localization: BPL, its ablations and the baselines on every world's
+# continuous stream and five node paths (RAVEL map), and the four query perturbations on every world.
 #
-# Sized for this project's 2-core machine, where ALIKED runs at ~0.45 s per 320x240 image and MNN +
+# Time on this project's 2-core VM (measured, see the reports' "How this was produced"): clean mapping
+# ~2.5 h, +noise ~1 h more, cnn-gem ~20 min, the replays ~2.5 h: about 6 h in all, beyond the 2.5 h
+# the issue asks for. To stay inside it, narrow the subsets on the command line, e.g.
+#   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
+# or run `make paper-small` (<= 20 min). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
-# (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates
-# (each mapped image and each replayed query frame is one extraction), which is why +noise and the
-# perturbed replays run on subsets; the hloc-style top-20 baseline (every pair verified, ~2.3x
-# RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py instead.
+# (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
+# mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
+# pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
+# The committed localization report has the continuous streams' perturbations on four worlds only
+# (home-0, home-1, commercial-0, commercial-1), the node paths' on all ten; and its KITTI rows have
+# no cnn-gem run (posed collections are mapped with every method, this one included).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
 report_name: paper
 worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
 conditions: [clean, noise]
-noise_worlds: [home-0, home-1, home-3, commercial-3]
 methods:
   ravel: fast
   ravel-factor: fast+loop-factor
@@ -28,6 +31,8 @@ methods:
   topk-ann: fast+topk-ann
   no-msf: fast+no-msf
   no-msf-avp: fast+no-msf-avp
+  cnn-gem: fast+cnn-gem
+noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
 # Two query protocols: the paper's (node paths: five random paths of 20 nodes per world, one query
 # at each visited node, `pipeline paths`) and our harder continuous trajectories (stream00).
@@ -37,7 +42,6 @@ paths:
   nodes: 20
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, vpr, seq, placenav]
-localize_perturbed_worlds: [home-0, home-1, commercial-0, commercial-1]
 localize_perturbed_methods: [bpl, vpr, seq, placenav]
 # Real data with pose ground truth (KITTI drive, 51 frames): mapped by every method above and
 # evaluated against overlaps derived from the poses (3 m / 60 degrees, docs/evaluation.md).
