@@ -66,7 +66,7 @@ def load_descriptors(run: RunLayout, ok_only: bool = True) -> tuple[np.ndarray, 
 
 
 def _finish(
-    rows: list[np.ndarray], cols: list[np.ndarray], d2: list[np.ndarray]
+    rows: list[np.ndarray], cols: list[np.ndarray], dists: list[np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Union of directed hits -> unique undirected pairs (row indices, i < j) with L2 distance."""
     if not rows:
@@ -74,7 +74,7 @@ def _finish(
         return z, z, np.zeros(0, np.float32)
     r = np.concatenate(rows)
     c = np.concatenate(cols)
-    d = np.sqrt(np.maximum(np.concatenate(d2), 0.0)).astype(np.float32)
+    d = np.concatenate(dists).astype(np.float32)
     a, b = np.minimum(r, c), np.maximum(r, c)
     keep = a != b
     a, b, d = a[keep], b[keep], d[keep]
@@ -104,18 +104,17 @@ _SUPERSET_K = 8  # extra neighbours top-k asks FAISS for before the exact re-ran
 def _cap_sorted(
     x: np.ndarray, q: int, idx: np.ndarray, cap: int, r2: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Neighbours of query q among FAISS hits ``idx``, without itself, by exact squared distance:
-    within ``r2`` when given, nearest first (ties by index), at most ``cap`` (0 = all)."""
+    """Neighbours of query q among FAISS hits ``idx`` and their exact L2 distances, without q itself:
+    within squared radius ``r2`` when given, nearest first (ties by index), at most ``cap`` (0 = all)."""
     idx = idx[(idx != q) & (idx >= 0)].astype(np.int64)
     d = exact_distances(x, np.full(len(idx), q, np.int64), idx)
-    d2 = d.astype(np.float64) ** 2
     if r2 is not None:
-        keep = d2 <= r2
-        idx, d2 = idx[keep], d2[keep]
-    order = np.lexsort((idx, d2))
+        keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
+        idx, d = idx[keep], d[keep]
+    order = np.lexsort((idx, d))
     if cap > 0:
         order = order[:cap]
-    return idx[order], d2[order]
+    return idx[order], d[order]
 
 
 def radius_pairs(
@@ -137,7 +136,7 @@ def radius_pairs(
     cap = max(0, int(max_per_image))
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
-    d2s: list[np.ndarray] = []
+    dists: list[np.ndarray] = []
     if index == "hnsw":
         k = min(n, (cap if cap > 0 else 256) + 1)
         hnsw = faiss.IndexHNSWFlat(x.shape[1], 32)
@@ -148,8 +147,8 @@ def radius_pairs(
             nb, nd = _cap_sorted(x, q, idx[q], cap, r2)
             rows.append(np.full(len(nb), q, np.int64))
             cols.append(nb.astype(np.int64))
-            d2s.append(nd)
-        return _finish(rows, cols, d2s)
+            dists.append(nd)
+        return _finish(rows, cols, dists)
     if index != "flat":
         raise UserError("retrieval.index", f"'{index}' is not one of: flat, hnsw")
     flat = faiss.IndexFlatL2(x.shape[1])
@@ -163,8 +162,8 @@ def radius_pairs(
             nb, nd = _cap_sorted(x, q, idx[lims[qq] : lims[qq + 1]], cap, r2)
             rows.append(np.full(len(nb), q, np.int64))
             cols.append(nb.astype(np.int64))
-            d2s.append(nd)
-    return _finish(rows, cols, d2s)
+            dists.append(nd)
+    return _finish(rows, cols, dists)
 
 
 def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -178,13 +177,13 @@ def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     flat.add(x)
     kk = min(n, k + 1 + _SUPERSET_K)
     _, idx = flat.search(x, kk)
-    rows, cols, d2s = [], [], []
+    rows, cols, dists = [], [], []
     for q in range(n):
         nb, nd = _cap_sorted(x, q, idx[q], k)
         rows.append(np.full(len(nb), q, np.int64))
         cols.append(nb.astype(np.int64))
-        d2s.append(nd)
-    return _finish(rows, cols, d2s)
+        dists.append(nd)
+    return _finish(rows, cols, dists)
 
 
 def _union(
