@@ -140,7 +140,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
         world = root.name if root is not None else run.root.name
         oracle: dict[str, float | None] = {}
         support: dict[str, float | None] = {}
-        graph: list = []  # the run's map, read on first use
+        graph: tuple | None = None  # the run's map (adjacency, vertex_node), read on first use
         found = 0
         for path in sorted(run.localization_dir.glob("*.json")):
             s = read_json(path)
@@ -150,7 +150,8 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
             stream = s.get("stream") or path.stem
             if root is not None and stream not in oracle:
                 oracle[stream] = pose_oracle(root, str(stream))
-                support[stream] = map_route_support(run, root, str(stream), graph)
+                graph = graph or map_graph(run)
+                support[stream] = map_route_support(*graph, root, str(stream))
             records.append(
                 {
                     "run": str(run.root),
@@ -212,22 +213,25 @@ def pose_oracle(dataset_root: Path, stream: str) -> float | None:
 ROUTE_SUPPORT_HOPS = LocalizeConfig().hops  # K of the default BPL transition
 
 
-def map_route_support(run: RunLayout, dataset_root: Path, stream: str, graph: list) -> float | None:
-    """Share of the stream's route steps that the run's map carries within K hops
+def map_graph(run: RunLayout) -> tuple[Any, np.ndarray]:
+    """The run's map as (sparse vertex adjacency, GT node of each vertex, -1 unknown)."""
+    from pipeline.localize import adjacency_matrix, load_map
+
+    md = load_map(run)
+    return adjacency_matrix(md.n, md.edge_i, md.edge_j), md.vertex_node
+
+
+def map_route_support(adjacency: Any, vertex_node: np.ndarray, dataset_root: Path, stream: str) -> float | None:
+    """Share of the stream's route steps that the map (:func:`map_graph`) carries within K hops
     (:func:`pipeline.replay.metrics.route_support`, K = the default BPL's); None without node
-    ground truth or steps. ``graph`` caches the run's (adjacency, vertex_node) between streams."""
+    ground truth or steps."""
     import pyarrow.parquet as pq
 
-    from pipeline.localize import adjacency_matrix, load_map
     from pipeline.replay.metrics import route_support
 
     frames = DatasetLayout(Path(dataset_root)).stream(stream) / "frames.parquet"
     if not frames.is_file() or "node_id" not in pq.read_schema(frames).names:
         return None
-    if not graph:
-        md = load_map(run)
-        graph.extend([adjacency_matrix(md.n, md.edge_i, md.edge_j), md.vertex_node])
-    adjacency, vertex_node = graph
     if (vertex_node < 0).all():
         return None
     steps, reached = route_support(

@@ -14,9 +14,10 @@
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# The committed localization report has the continuous streams' perturbations on four worlds only
-# (home-0, home-1, commercial-0, commercial-1), the node paths' on all ten; and its KITTI rows have
-# no cnn-gem run (posed collections are mapped with every method, this one included).
+# Where the committed reports differ from a full run of this file: the localization report has the
+# continuous streams' perturbations on four worlds only (home-0, home-1, commercial-0, commercial-1),
+# the node paths' on all ten; the mapping report's KITTI rows have no cnn-gem run (posed collections
+# are mapped with every method, this one included).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
