@@ -203,6 +203,7 @@ class SimConfig:
     robot_radius_m: float = 0.2  # obstacle inflation of the ground-truth skeleton, m
     jpeg_quality: int = 92  # JPEG quality of the written images (0-100)
     figures: bool = True  # write floorplan.png and contact_sheet.png into the dataset
+    surface_detail: float = 0.3  # amplitude of the non-periodic surface wear on every albedo (0 = off, sim-1 look)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -107,3 +107,23 @@ def test_agent(two_runs):
     assert not agent.collides(*agent.pose[:2])
     agent.kidnap(x1, y1, 1.0)
     assert agent.pose[:2] == (x1, y1)
+
+
+def test_reloaded_renderer_reproduces_the_images(two_runs):
+    """load_renderer (node paths, rollouts) renders with the dataset's own surface wear."""
+    import cv2
+
+    from pipeline.sim.render import load_renderer
+
+    lay, _ = two_runs
+    assert read_json(lay.world_json)["config"]["surface_detail"] == CFG.surface_detail > 0
+    r = load_renderer(lay.root)
+    assert r.surface_detail == CFG.surface_detail
+    imgs = read_table(lay.images, "dataset_images").to_pydict()
+    i = len(imgs["file"]) // 2
+    again = r.render(imgs["x_m"][i], imgs["y_m"][i], imgs["yaw_rad"][i]).astype(np.float64)
+    stored = cv2.imread(str(lay.images_dir / imgs["file"][i]))[..., ::-1].astype(np.float64)
+    assert np.abs(again - stored).mean() < 3.0  # JPEG (quality 92) round trip only
+    r.surface_detail = 0.0  # without the wear the picture differs
+    plain = r.render(imgs["x_m"][i], imgs["y_m"][i], imgs["yaw_rad"][i]).astype(np.float64)
+    assert np.abs(plain - stored).mean() > np.abs(again - stored).mean() + 1.0

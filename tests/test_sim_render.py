@@ -57,3 +57,45 @@ def test_render_shape_and_lighting():
     assert img[36, 48].max() > 0  # lit surface
     back = r.render(0.0, 0.0, math.pi)  # nothing behind the camera but the floor / open sky
     assert back.shape == img.shape
+
+
+def _wear_renderer(detail: float, seed: int = 0) -> Renderer:
+    world = _box_world()
+    tex = np.full((16, 16, 3), 200, np.uint8)
+    return Renderer(
+        build_mesh(world),
+        [tex],
+        world.to_json()["rooms"],
+        Camera(97, 73, 90.0),
+        surface_detail=detail,
+        detail_seed=seed,
+    )
+
+
+def test_surface_wear_modulates_the_albedo_within_its_amplitude():
+    plain = _wear_renderer(0.0).render(0.0, 0.0, 0.0).astype(np.float64)
+    worn = _wear_renderer(0.3).render(0.0, 0.0, 0.0).astype(np.float64)
+    face = plain[20:50, 30:66, 1]  # the box's front face, 2 m ahead, uniform texture
+    ratio = worn[20:50, 30:66, 1] / face
+    assert face.min() > 40  # lit, far from the uint8 limits
+    assert ratio.min() >= 0.69 and ratio.max() <= 1.31  # 1 + 0.3 g with g in [-1, 1] (+ rounding)
+    assert ratio.std() > 0.02  # the wear is visible
+    # same seed -> same pixels; another seed -> another pattern
+    assert np.array_equal(worn, _wear_renderer(0.3).render(0.0, 0.0, 0.0))
+    assert not np.array_equal(worn, _wear_renderer(0.3, seed=1).render(0.0, 0.0, 0.0))
+
+
+def test_surface_wear_has_no_texture_period():
+    from pipeline.sim.render import _value_noise3
+
+    table = np.random.default_rng(0).uniform(-1, 1, 1 << 16).astype(np.float32)
+    rng = np.random.default_rng(1)
+    pts = [rng.uniform(-20, 20, 4000), rng.uniform(-20, 20, 4000), rng.uniform(0, 2.5, 4000)]
+    g = _value_noise3(table, pts, 0.1)
+    assert g.min() >= -1.0 and g.max() <= 1.0 and g.std() > 0.2
+    for period in (0.5, 0.8, 1.0, 1.5, 2.0, 3.0):  # the worlds' texture repeats (uv_m) and their multiples
+        shifted = _value_noise3(table, [pts[0] + period, pts[1], pts[2]], 0.1)
+        assert abs(np.corrcoef(g, shifted)[0, 1]) < 0.1
+    # continuous: a point 1 mm away has nearly the same value
+    near = _value_noise3(table, [pts[0] + 0.001, pts[1], pts[2]], 0.1)
+    assert np.abs(near - g).max() < 0.1

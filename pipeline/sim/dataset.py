@@ -43,7 +43,7 @@ __all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_loo
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = "sim-1"  # bump when the generator or recipe changes what a seed produces
+GENERATOR_VERSION = "sim-2"  # bump when the generator or recipe changes what a seed produces (sim-2: surface wear)
 PAPER_IMAGES = {
     "home": (540, 226, 332, 216, 342),
     "commercial": (474, 398, 298, 388, 380),
@@ -195,7 +195,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
     mesh = render.build_mesh(world)
     mesh.save(out / render.MESH_FILE)
     camera = render.Camera(cfg.width, cfg.height, cfg.hfov_deg)
-    renderer = render.Renderer(mesh, tex_imgs, wj["rooms"], camera)
+    renderer = render.Renderer(mesh, tex_imgs, wj["rooms"], camera, surface_detail=cfg.surface_detail, detail_seed=seed)
     write_json(layout.camera_json, camera.to_json(), config_hash=chash, input_fingerprint=fp)
     # occupancy
     p = gt.params

@@ -26,6 +26,15 @@ do not alias into noise). Lighting: the hit point's room (from a 2D room-label r
 a point light with colour, power and an ambient term; diffuse Lambert ``max(0, n . l)`` with an
 inverse-square-like falloff ``1 / (1 + (d / 2.5 m)^2)``; no shadows.
 
+Surface wear (``surface_detail`` > 0, worlds of generator ``sim-2`` on): the albedo is multiplied
+by ``1 + surface_detail * g(p)``, where ``g`` is a non-periodic value noise in [-1, 1] of the hit
+point's *world* position ``p`` (two octaves, 0.1 m and 0.4 m lattice cells, a hashed lattice, so
+nothing repeats). The textures still tile every ``uv_m`` metres, but two stretches of the same
+wallpaper now differ in their stains and shading, as two stretches of a real wall do; without it a
+camera shifted by one texture period sees the same picture, and the matcher's RANSAC accepts the
+shifted copy (the false edges measured in reports/paper). The fine octave fades out where a pixel
+covers more than half a cell, so distant walls do not turn into pixel noise.
+
 Implementation: the mip levels of all textures live in one uint8 atlas of wrap-padded tiles and
 the bilinear read is a single ``cv2.remap`` (fixed-point weights, 1/32 texel), the per-triangle
 data is one ``[rows x T]`` table gathered once per frame, and the light vectors are expanded
@@ -260,13 +269,25 @@ class Renderer:
     buffers are reused between calls, so one renderer must not be shared between threads.
     """
 
-    def __init__(self, mesh: Mesh, textures: list[np.ndarray], rooms: list[dict[str, Any]], camera: Camera) -> None:
+    def __init__(
+        self,
+        mesh: Mesh,
+        textures: list[np.ndarray],
+        rooms: list[dict[str, Any]],
+        camera: Camera,
+        surface_detail: float = 0.0,
+        detail_seed: int = 0,
+    ) -> None:
         import open3d as o3d
 
         from pipeline.sim.textures import mip_levels
 
         self.mesh = mesh
         self.camera = camera
+        self.surface_detail = float(surface_detail)
+        self._detail_table = (
+            np.random.default_rng([detail_seed, 9127]).uniform(-1.0, 1.0, _DETAIL_TABLE).astype(np.float32)
+        )
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
             o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.triangles.astype(np.uint32))
@@ -398,10 +419,56 @@ class Renderer:
         lam = np.maximum(nl / dist, 0.0)
         fall = 1.0 / (1.0 + dist2 * np.float32(1.0 / _FALLOFF_M**2))
         shade = a[_R_AMB] + a[_R_POW] * (0.35 + 1.1 * lam) * fall
+        if self.surface_detail > 0.0:
+            # world position of each hit: origin + t * d (the origin is the same for every ray)
+            o = rays[0, :3]
+            pts = [o[i] + t * self._dirs[i] for i in range(3)]
+            shade *= 1.0 + np.float32(self.surface_detail) * self._wear(pts, t)
         factor = np.take(self._tri_rgb, idx, axis=0)  # [N x 3], zero for misses
         factor *= shade[:, None]
         # albedo x light, rounded and saturated to uint8 in one pass
         return cv2.multiply(albedo, factor.reshape(H, W, 3), dtype=cv2.CV_8U)
+
+    def _wear(self, pts: list[np.ndarray], t: np.ndarray) -> np.ndarray:
+        """Non-periodic surface wear ``g(p)`` in [-1, 1] at world points ``pts`` (3 arrays ``[N]``): ``[N]``."""
+        foot = t * np.float32(1.0 / self.camera.fx)  # metres covered by one pixel at the hit
+        fine = _value_noise3(self._detail_table, pts, _DETAIL_CELLS_M[0])
+        coarse = _value_noise3(self._detail_table, pts, _DETAIL_CELLS_M[1], salt=1)
+        # band limit: the fine octave fades out between 1/4 and 1/2 cell per pixel
+        w = np.clip(2.0 - foot * np.float32(4.0 / _DETAIL_CELLS_M[0]), 0.0, 1.0)
+        return 0.6 * w * fine + 0.4 * coarse
+
+
+_DETAIL_TABLE = 1 << 16  # random values of the wear's hashed lattice
+_DETAIL_CELLS_M = (0.1, 0.4)  # lattice cells of the wear's two octaves, m
+
+
+def _value_noise3(table: np.ndarray, pts: list[np.ndarray], cell_m: float, salt: int = 0) -> np.ndarray:
+    """Trilinear value noise on a hashed integer lattice of ``cell_m`` cells: ``[N]`` float32 in [-1, 1].
+
+    The lattice value at integer point (i, j, k) is ``table[hash(i, j, k, salt)]``; the hash mixes
+    the three coordinates with large odd multipliers, so the pattern has no period at world scale.
+    """
+    mask = np.int64(len(table) - 1)
+    base, frac = [], []
+    for c in pts:
+        s = c.astype(np.float64) / cell_m
+        f = np.floor(s)
+        base.append(f.astype(np.int64))
+        u = (s - f).astype(np.float32)
+        frac.append(u * u * (3.0 - 2.0 * u))  # smoothstep: no creases at the cell borders
+    out = np.zeros(len(pts[0]), np.float32)
+    for dx in (0, 1):
+        hx = (base[0] + dx) * np.int64(73856093)
+        wx = frac[0] if dx else 1.0 - frac[0]
+        for dy in (0, 1):
+            hxy = hx ^ ((base[1] + dy) * np.int64(19349663))
+            wxy = wx * (frac[1] if dy else 1.0 - frac[1])
+            for dz in (0, 1):
+                h = hxy ^ ((base[2] + dz) * np.int64(83492791)) ^ np.int64(salt * 2654435761)
+                h ^= h >> np.int64(13)
+                out += wxy * (frac[2] if dz else 1.0 - frac[2]) * table[h & mask]
+    return out
 
 
 # rows of the per-triangle table
@@ -499,4 +566,8 @@ def load_renderer(root: str | Path, width: int | None = None, height: int | None
             raise UserError(p, "texture missing or unreadable")
         textures.append(np.ascontiguousarray(img[..., ::-1]))
     camera = Camera(int(width or cam["width"]), int(height or cam["height"]), float(cam["hfov_deg"]))
-    return Renderer(Mesh.load(mesh_path), textures, world["rooms"], camera)
+    # datasets of generator sim-1 have no surface wear (the key is absent from their config)
+    detail = float(world.get("config", {}).get("surface_detail", 0.0))
+    return Renderer(
+        Mesh.load(mesh_path), textures, world["rooms"], camera, surface_detail=detail, detail_seed=int(world["seed"])
+    )

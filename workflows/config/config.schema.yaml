@@ -503,6 +503,10 @@ properties:
         type: boolean
         default: true
         description: write floorplan.png and contact_sheet.png into the dataset
+      surface_detail:
+        type: number
+        default: 0.3
+        description: amplitude of the non-periodic surface wear on every albedo (0 = off, sim-1 look)
     description: Simulated worlds (pipeline.config.SimConfig).
   paths:
     type: object
