@@ -305,24 +305,17 @@ def false_edge_hops(fp_a: np.ndarray, fp_b: np.ndarray, gt_a: np.ndarray, gt_b: 
     fp_a, fp_b: [F] node ids of the false positive node pairs; gt_a, gt_b: [E] GT edges (node ids).
     Returns counts per bin of :data:`FALSE_EDGE_HOP_BINS`: 2 hops (a near miss: the nodes share a
     neighbour), 3-5, and 6+ (farther, or not connected at all). A breadth-first search of depth 5
-    per distinct source node; no node x node matrix.
+    (networkx) per distinct source node; no node x node matrix.
     """
-    cutoff = 5
-    adj: dict[int, list[int]] = {}
-    for a, b in zip(np.asarray(gt_a).tolist(), np.asarray(gt_b).tolist()):
-        if a != b:
-            adj.setdefault(a, []).append(b)
-            adj.setdefault(b, []).append(a)
+    import networkx as nx
+
+    gt = nx.Graph()
+    gt.add_edges_from((a, b) for a, b in zip(np.asarray(gt_a).tolist(), np.asarray(gt_b).tolist()) if a != b)
     depth_from: dict[int, dict[int, int]] = {}
 
     def depths(src: int) -> dict[int, int]:
         if src not in depth_from:
-            seen, frontier = {src: 0}, [src]
-            for d in range(1, cutoff + 1):
-                frontier = [m for v in frontier for m in adj.get(v, ()) if m not in seen]
-                frontier = list(dict.fromkeys(frontier))
-                seen.update((m, d) for m in frontier)
-            depth_from[src] = seen
+            depth_from[src] = nx.single_source_shortest_path_length(gt, src, cutoff=5) if src in gt else {src: 0}
         return depth_from[src]
 
     counts = dict.fromkeys(FALSE_EDGE_HOP_BINS, 0)

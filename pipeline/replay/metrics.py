@@ -69,6 +69,9 @@ def within_hops(
     valid: Sequence[set[int]] | None = None,
 ) -> list[bool | None]:
     """Per frame: the estimated node is within ``hops`` GT-graph hops of a true node."""
+    import networkx as nx
+
+    gt = nx.Graph(adjacency)
     out: list[bool | None] = []
     cache: dict[int, set[int]] = {}
     for e, truth in zip(np.asarray(estimate_node).tolist(), _truth_sets(true_node, valid)):
@@ -79,11 +82,7 @@ def within_hops(
             out.append(False)
             continue
         if e not in cache:
-            ball, frontier = {e}, {e}
-            for _ in range(hops):
-                frontier = {m for v in frontier for m in adjacency.get(v, ())} - ball
-                ball |= frontier
-            cache[e] = ball
+            cache[e] = set(nx.single_source_shortest_path_length(gt, e, cutoff=hops)) if e in gt else {e}
         out.append(bool(cache[e] & truth))
     return out
 
