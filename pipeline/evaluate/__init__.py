@@ -99,8 +99,6 @@ def evaluate(cfg: EvaluateConfig, run: RunLayout, gt: DatasetLayout) -> dict[str
     node_m, pred_keys, true_keys = em.node_level(universe, ga, gb, pi, pj)
     observed = np.unique(universe.node)
     k = max(int(observed.size), 1)
-    fp_keys = pred_keys[~np.isin(pred_keys, true_keys)]
-    node_m["false_edges_by_gt_hops"] = em.false_edge_hops(observed[fp_keys // k], observed[fp_keys % k], ga, gb)
     structure = {
         "image_graph": es.graph_structure(universe.size, a, b),
         "node_graph": es.graph_structure(int(observed.size), pred_keys // k, pred_keys % k),

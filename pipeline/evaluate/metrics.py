@@ -261,7 +261,8 @@ def image_level(
 def node_level(
     universe: Universe, gt_a: np.ndarray, gt_b: np.ndarray, pred_i: np.ndarray, pred_j: np.ndarray
 ) -> tuple[dict[str, Any], np.ndarray, np.ndarray]:
-    """Node-level confusion counts over the nodes that hold at least one universe image.
+    """Node-level confusion counts over the nodes that hold at least one universe image, and where
+    the false node edges land in the GT graph (``false_edges_by_gt_hops``, :func:`false_edge_hops`).
 
     Returns (metrics dict, keys of the predicted node pairs [P] and of the true node pairs [T]) with
     keys ``min * K + max`` over positions in ``np.unique(universe.node)`` (K observed nodes).
@@ -279,7 +280,8 @@ def node_level(
     nb = np.searchsorted(observed, universe.node[b])
     same = int(np.count_nonzero(na == nb))
     pred_keys = dedupe_pairs(na, nb, max(k, 1))
-    tp = int(np.count_nonzero(np.isin(pred_keys, true_keys)))
+    is_true = np.isin(pred_keys, true_keys)
+    tp = int(np.count_nonzero(is_true))
     fp = int(pred_keys.size - tp)
     fn = int(true_keys.size - tp)
     tn = k * (k - 1) // 2 - tp - fp - fn
@@ -292,6 +294,10 @@ def node_level(
             "same_node_edges_dropped": same,
             "gt_edges_unobservable": unobservable,
         }
+    )
+    fp_keys = pred_keys[~is_true]
+    out["false_edges_by_gt_hops"] = false_edge_hops(
+        observed[fp_keys // max(k, 1)], observed[fp_keys % max(k, 1)], ga, gb
     )
     return out, pred_keys, true_keys
 
