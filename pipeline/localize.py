@@ -17,8 +17,8 @@ Where the paper's main text and its appendix disagree, both variants are impleme
 choice             main text (§BPL)                             appendix (Alg. 1 + derivation)
 =================  ===========================================  ==============================================
 distance           squared L2 ``||z_t - z_i||^2`` (*default*)   Alg. 1: squared L2; prose: "Euclidean" (``l2``)
-lambda             fixed, 5 (impl. details say 10)              adaptive ``ln(delta) / (q97.5(d) - q2.5(d))``,
-                                                                delta = 5 (*default*)
+lambda             fixed, 5; impl. details: 10 (*default*, 10)  adaptive ``ln(delta) / (q97.5(d) - q2.5(d))``,
+                                                                delta = 5 (``lambda_mode = adaptive``)
 fusion weight      ``w_p = 1 - H_n(b_{t-1})`` of the PRIOR      piecewise in ``eta = H_n(bbar_t)`` of the
                    belief (``fusion = entropy``)                PREDICTED belief (*default*, ``piecewise``)
 =================  ===========================================  ==============================================
