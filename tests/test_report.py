@@ -102,6 +102,7 @@ def make_run(root: Path, gt: DatasetLayout, preset: str, edges: list[tuple[int, 
 
 def test_report_files_hold_the_numbers(tmp_path: Path) -> None:
     gt = make_world(tmp_path / "home-0")
+    write_json(gt.world_json, {"generator": "sim-2", "config": {"surface_detail": 0.3}})  # as the simulator writes
     # ravel: edges 0-1 (same node), 1-2 (node 0-1), 3-4 (node 1-2): all true; one false 0-5 (node 0-2)
     ravel = make_run(tmp_path / "ravel", gt, "paper", [(0, 1), (1, 2), (3, 4), (0, 5)])
     top2 = make_run(tmp_path / "top2", gt, "top2", [(0, 1), (0, 4), (1, 5), (2, 3)])
@@ -130,6 +131,7 @@ def test_report_files_hold_the_numbers(tmp_path: Path) -> None:
         assert "0.7104" in text  # the paper's RAVEL precision beside ours
         assert "Wall time: 25.0 s" in text  # sum of the two run.json wall times
         assert "CPU(s)" in text
+        assert "generator sim-2 (surface_detail 0.3): 1 world(s)" in text  # provenance names the world generator
     assert "| Run |" in md and "<table>" in html
     # ravel's one false node edge (0-2) is a near miss: its nodes share GT neighbour 1
     assert ev["node"]["false_edges_by_gt_hops"] == {"2": 1, "3-5": 0, "6+": 0}

@@ -24,6 +24,7 @@ import platform
 import re
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -158,6 +159,8 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
         "wall_time_s": info.get("wall_time_s"),
         "stages": {k: v.get("wall_time_s") for k, v in (info.get("stages") or {}).items()},
     }
+    if dataset is not None:
+        rec.update(world_generator(dataset.root))
     o = dict(overrides or {})
     rec.update({k: o[k] for k in ("method", "world", "category", "noise") if k in o})
     rec.setdefault("category", category_of(rec["world"]))
@@ -190,6 +193,15 @@ def collect_run(run_dir: Path, gt: Path | None = None, overrides: dict[str, Any]
     return rec
 
 
+def world_generator(dataset_root: Path) -> dict[str, Any]:
+    """``{"generator", "surface_detail"}`` of a simulated dataset (from world.json); ``{}`` for real ones."""
+    world_json = DatasetLayout(Path(dataset_root)).world_json
+    if not world_json.is_file():
+        return {}
+    wj = read_json(world_json)
+    return {"generator": wj.get("generator"), "surface_detail": (wj.get("config") or {}).get("surface_detail", 0.0)}
+
+
 def opening_sections(meta: dict[str, Any]) -> list[Section]:
     """The 'How this was produced' section from ``meta["summary"]`` (paragraphs), if given."""
     paras = meta.get("summary") or []
@@ -212,6 +224,15 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
         f"Wall time: {fmt(wall, 1)} s ({source})",
         f"Generated: {time.strftime('%Y-%m-%d %H:%M:%S %Z')}",
     ]
+    worlds = Counter(  # one count per simulated dataset (docs/worlds.md: sim-2 adds the surface wear)
+        {
+            r.get("gt"): f"{r['generator']} (surface_detail {r.get('surface_detail', 0.0)})"
+            for r in records
+            if r.get("generator")
+        }.values()
+    )
+    if worlds:
+        text.append("Simulated worlds: " + ", ".join(f"generator {k}: {v} world(s)" for k, v in sorted(worlds.items())))
     if meta.get("notes"):
         text.append(str(meta["notes"]))
     return Section("Provenance", text)

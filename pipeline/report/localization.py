@@ -537,7 +537,7 @@ def main(
     meta: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``<out_root>/<name>/`` (README.md, index.html, report.json, belief.png); return it."""
-    from pipeline.report import _provenance, machine_info, opening_sections
+    from pipeline.report import _provenance, machine_info, opening_sections, world_generator
     from pipeline.report import html as html_render
     from pipeline.report import markdown as md_render
 
@@ -553,7 +553,9 @@ def main(
     if "wall_time_s" not in meta and walls and all(w is not None for w in walls):
         meta["wall_time_s"] = float(sum(walls))
         meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
-    sections = [*opening_sections(meta), _provenance(meta, [], machine_info())]
+    roots = {_dataset_of(RunLayout(Path(r))) for r in runs}
+    worlds = [{"gt": str(root), **world_generator(root)} for root in sorted(roots - {None})]  # for the provenance
+    sections = [*opening_sections(meta), _provenance(meta, worlds, machine_info())]
     sections += protocol_tables(records)
     if belief_figure(records, out / "belief.png"):
         sections.append(Section("Figures", figures=[("belief.png", "BPL belief over time; red dots: wrong node")]))
