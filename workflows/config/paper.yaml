@@ -4,10 +4,15 @@
 # second global encoder (cnn-gem, clean only, for the Pearson-r-per-encoder table); the KITTI drive
 # with pose ground truth. Localization: BPL, its ablations and the baselines on every world's
 # continuous stream and five node paths (RAVEL map), and the four query perturbations on every world.
+# Worlds: reports/paper and reports/localization/paper ran on generator sim-1 (periodic textures);
+# this commit draws sim-2 (non-periodic surface wear, docs/worlds.md), whose clean mapping is in
+# reports/paper-sim2 (and its node-path replays in reports/localization/paper-sim2).
 #
 # Time on this project's 2-core VM (measured, see the reports' "How this was produced"): clean mapping
-# ~2.5 h, +noise ~1 h more, cnn-gem ~20 min, the replays ~2.5 h: about 6 h in all, beyond the 2.5 h
-# the issue asks for. To stay inside it, narrow the subsets on the command line, e.g.
+# of the ten worlds with the 7 methods and KITTI 1 h 05 min (sim-2 worlds, reports/paper-sim2; the
+# sim-1 run took ~2.5 h while the VM was shared and the run restarted), +noise ~1 h more, cnn-gem
+# ~20 min, the replays ~2.5 h: about 5 h in all, beyond the 2.5 h the issue asks for. To stay
+# inside it, narrow the subsets on the command line, e.g.
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
 # or run `make paper-small` (<= 20 min). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
