@@ -441,6 +441,7 @@ class Renderer:
 
 _DETAIL_TABLE = 1 << 16  # random values of the wear's hashed lattice
 _DETAIL_CELLS_M = (0.1, 0.4)  # lattice cells of the wear's two octaves, m
+_HASH_MULTIPLIERS = tuple(np.int64(m) for m in (73856093, 19349663, 83492791))  # x, y, z lattice hash
 
 
 def _value_noise3(table: np.ndarray, pts: list[np.ndarray], cell_m: float, salt: int = 0) -> np.ndarray:
@@ -450,24 +451,25 @@ def _value_noise3(table: np.ndarray, pts: list[np.ndarray], cell_m: float, salt:
     the three coordinates with large odd multipliers, so the pattern has no period at world scale.
     """
     mask = np.int64(len(table) - 1)
-    base, frac = [], []
-    for c in pts:
+    salt_h = np.int64(salt * 2654435761)
+    hashed, weight = [], []  # per axis: the two corners' hash terms and trilinear weights
+    for c, mult in zip(pts, _HASH_MULTIPLIERS, strict=True):
         s = c.astype(np.float64) / cell_m
         f = np.floor(s)
-        base.append(f.astype(np.int64))
+        i = f.astype(np.int64)
+        hashed.append((i * mult, (i + 1) * mult))
         u = (s - f).astype(np.float32)
-        frac.append(u * u * (3.0 - 2.0 * u))  # smoothstep: no creases at the cell borders
+        u = u * u * (3.0 - 2.0 * u)  # smoothstep: no creases at the cell borders
+        weight.append((1.0 - u, u))
     out = np.zeros(len(pts[0]), np.float32)
     for dx in (0, 1):
-        hx = (base[0] + dx) * np.int64(73856093)
-        wx = frac[0] if dx else 1.0 - frac[0]
         for dy in (0, 1):
-            hxy = hx ^ ((base[1] + dy) * np.int64(19349663))
-            wxy = wx * (frac[1] if dy else 1.0 - frac[1])
+            hxy = hashed[0][dx] ^ hashed[1][dy]
+            wxy = weight[0][dx] * weight[1][dy]
             for dz in (0, 1):
-                h = hxy ^ ((base[2] + dz) * np.int64(83492791)) ^ np.int64(salt * 2654435761)
+                h = hxy ^ hashed[2][dz] ^ salt_h
                 h ^= h >> np.int64(13)
-                out += wxy * (frac[2] if dz else 1.0 - frac[2]) * table[h & mask]
+                out += wxy * weight[2][dz] * table[h & mask]
     return out
 
 
