@@ -198,8 +198,10 @@ def world_generator(dataset_root: Path) -> dict[str, Any]:
     world_json = DatasetLayout(Path(dataset_root)).world_json
     if not world_json.is_file():
         return {}
+    from pipeline.sim.render import surface_detail_of
+
     wj = read_json(world_json)
-    return {"generator": wj.get("generator"), "surface_detail": (wj.get("config") or {}).get("surface_detail", 0.0)}
+    return {"generator": wj.get("generator"), "surface_detail": surface_detail_of(wj)}
 
 
 def opening_sections(meta: dict[str, Any]) -> list[Section]:

@@ -155,6 +155,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
             records.append(
                 {
                     "run": str(run.root),
+                    "dataset": str(root) if root is not None else None,
                     "world": world,
                     "stream": stream,
                     "protocol": protocol_of(str(stream)),
@@ -553,8 +554,8 @@ def main(
     if "wall_time_s" not in meta and walls and all(w is not None for w in walls):
         meta["wall_time_s"] = float(sum(walls))
         meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
-    roots = {_dataset_of(RunLayout(Path(r))) for r in runs}
-    worlds = [{"gt": str(root), **world_generator(root)} for root in sorted(roots - {None})]  # for the provenance
+    roots = sorted({r["dataset"] for r in records if r["dataset"]})
+    worlds = [{"gt": root, **world_generator(Path(root))} for root in roots]  # for the provenance
     sections = [*opening_sections(meta), _provenance(meta, worlds, machine_info())]
     sections += protocol_tables(records)
     if belief_figure(records, out / "belief.png"):

@@ -65,6 +65,7 @@ __all__ = [
     "Renderer",
     "build_mesh",
     "load_renderer",
+    "surface_detail_of",
     "world_from_cam",
 ]
 
@@ -568,8 +569,17 @@ def load_renderer(root: str | Path, width: int | None = None, height: int | None
             raise UserError(p, "texture missing or unreadable")
         textures.append(np.ascontiguousarray(img[..., ::-1]))
     camera = Camera(int(width or cam["width"]), int(height or cam["height"]), float(cam["hfov_deg"]))
-    # datasets of generator sim-1 have no surface wear (the key is absent from their config)
-    detail = float(world.get("config", {}).get("surface_detail", 0.0))
     return Renderer(
-        Mesh.load(mesh_path), textures, world["rooms"], camera, surface_detail=detail, detail_seed=int(world["seed"])
+        Mesh.load(mesh_path),
+        textures,
+        world["rooms"],
+        camera,
+        surface_detail=surface_detail_of(world),
+        detail_seed=int(world["seed"]),
     )
+
+
+def surface_detail_of(world: dict[str, Any]) -> float:
+    """The surface wear a dataset was rendered with, from its world.json; 0 for generator sim-1
+    datasets (their config has no such key)."""
+    return float((world.get("config") or {}).get("surface_detail", 0.0))
