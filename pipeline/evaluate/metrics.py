@@ -274,12 +274,13 @@ def node_level(
     unobservable = int(np.count_nonzero(~seen))
     ta = np.searchsorted(observed, ga[seen])
     tb = np.searchsorted(observed, gb[seen])
-    true_keys = dedupe_pairs(ta, tb, max(k, 1))
+    width = max(k, 1)  # key = min * width + max
+    true_keys = dedupe_pairs(ta, tb, width)
     a, b, _ = _universe_pairs(universe, pred_i, pred_j)
     na = np.searchsorted(observed, universe.node[a])
     nb = np.searchsorted(observed, universe.node[b])
     same = int(np.count_nonzero(na == nb))
-    pred_keys = dedupe_pairs(na, nb, max(k, 1))
+    pred_keys = dedupe_pairs(na, nb, width)
     is_true = np.isin(pred_keys, true_keys)
     tp = int(np.count_nonzero(is_true))
     fp = int(pred_keys.size - tp)
@@ -296,9 +297,7 @@ def node_level(
         }
     )
     fp_keys = pred_keys[~is_true]
-    out["false_edges_by_gt_hops"] = false_edge_hops(
-        observed[fp_keys // max(k, 1)], observed[fp_keys % max(k, 1)], ga, gb
-    )
+    out["false_edges_by_gt_hops"] = false_edge_hops(observed[fp_keys // width], observed[fp_keys % width], ga, gb)
     return out, pred_keys, true_keys
 
 
