@@ -3,8 +3,9 @@
 The filter keeps a belief ``b_t`` over the map's vertices (the accepted images of a run) and
 runs one prediction-correction cycle per query frame:
 
-1. prediction ``bbar_t = b_{t-1} T`` with ``T`` the row-normalised K-hop reachability
-   ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never dense);
+1. prediction ``bbar_t = (1 - eps) b_{t-1} T + eps / N`` with ``T`` the row-normalised K-hop
+   reachability ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never
+   dense) and ``eps = cfg.jump`` (our addition, see below);
 2. likelihood ``L_i = exp(-lambda d_i)`` of the query descriptor ``z_t`` against every vertex
    descriptor ``z_i`` (or a FAISS shortlist of them on large maps);
 3. fusion weights ``w_p`` / ``w_o = 1 - w_p`` from the normalised entropy of a belief;
@@ -25,6 +26,15 @@ fusion weight      ``w_p = 1 - H_n(b_{t-1})`` of the PRIOR      piecewise in ``e
 
 ``lambda_fixed`` defaults to 10 (implementation details); the main text's 5 is one config
 value away. ``fusion = fixed`` is the ablation "without adaptive fusion".
+
+**The jump share** ``eps`` (``cfg.jump``, default 0.05; 0 = the paper's filter, method
+``bpl-nojump``) is not in the paper. Without it a vertex farther than K map edges from every
+vertex the belief holds has prediction 0, hence log-posterior -inf whatever its likelihood: a
+step the map lacks an edge for (or a kidnap) leaves the filter on the wrong place until the
+diffusion creeps back. Spreading ``eps`` of the predicted mass uniformly (the classic
+kidnapped-robot prior) bounds that cost: a frame whose likelihood clearly prefers an
+unconnected vertex moves the belief there within a step or two. The value was chosen on the
+``paper-small`` worlds' node paths (docs/localization.md), not on the benchmark worlds.
 
 Poses are not used here; where they appear (ground truth), they follow the project convention:
 ``x_m``, ``y_m`` on the floor plane, ``yaw_rad`` counter-clockwise from +x, camera poses named by
@@ -369,6 +379,8 @@ class BPLFilter:
             raise UserError("localize.shortlist_fill", f"'{cfg.shortlist_fill}' is not one of: sample, floor")
         if not 0.0 <= cfg.fixed_w_p <= 1.0:
             raise UserError("localize.fixed_w_p", "must lie in [0, 1]")
+        if not 0.0 <= cfg.jump < 1.0:
+            raise UserError("localize.jump", f"must lie in [0, 1), got {cfg.jump}")
         self.transition = transition
         self.cfg = cfg
         self.descriptors = z
@@ -510,6 +522,9 @@ class BPLFilter:
         if self.sparse:
             return self._update_sparse(descriptor)
         pred = self.transition.predict(self._b)
+        if self.cfg.jump > 0.0:  # (1 - eps) b T + eps / N: every vertex stays reachable
+            pred *= 1.0 - self.cfg.jump
+            pred += self.cfg.jump / self.n
         log_pred = self._log_pred
         with np.errstate(divide="ignore"):
             np.log(pred, out=log_pred)  # -inf where unreachable
@@ -573,6 +588,9 @@ class BPLFilter:
         g = np.union1d(ball, cand)
         pred = np.full(g.size, bg)
         pred[np.searchsorted(g, ball)] += excess
+        if self.cfg.jump > 0.0:  # the uniform jump share, on the explicit vertices and the background
+            pred = (1.0 - self.cfg.jump) * pred + self.cfg.jump / n
+            bg = (1.0 - self.cfg.jump) * bg + self.cfg.jump / n
         np.maximum(pred, 1e-300, out=pred)
         log_pred = np.log(pred)
         n_bg = n - g.size

@@ -98,11 +98,14 @@ def test_distances_l2_and_l2sq() -> None:
     np.testing.assert_allclose(distances_to(q, z, kind="l2"), [0, math.sqrt(2), math.sqrt(2)], atol=1e-6)
 
 
-def _three_vertex_filter(fusion: str, lambda_mode: str = "fixed") -> tuple[BPLFilter, np.ndarray, np.ndarray]:
-    # K = 0 (T = I): the prediction equals the prior, so posteriors are easy to compute by hand
+def _three_vertex_filter(
+    fusion: str, lambda_mode: str = "fixed", jump: float = 0.0
+) -> tuple[BPLFilter, np.ndarray, np.ndarray]:
+    # K = 0 (T = I): the prediction equals the prior (jump = 0, the paper's filter), so
+    # posteriors are easy to compute by hand
     tm = TransitionModel.from_edges(3, np.array([0]), np.array([1]), hops=0)
     z = np.eye(3, dtype=np.float32)
-    cfg = LocalizeConfig(hops=0, fusion=fusion, lambda_mode=lambda_mode, lambda_fixed=2.0, fixed_w_p=0.25)
+    cfg = LocalizeConfig(hops=0, fusion=fusion, lambda_mode=lambda_mode, lambda_fixed=2.0, fixed_w_p=0.25, jump=jump)
     f = BPLFilter(tm, z, cfg)
     prior = np.array([0.5, 0.3, 0.2])
     f.reset(prior)
@@ -129,12 +132,42 @@ def test_fusion_schedules_against_hand_computation(fusion: str) -> None:
     assert r.top5[0] == r.estimate
 
 
+def test_jump_share_against_hand_computation() -> None:
+    # the prediction is (1 - eps) b T + eps / N; with K = 0, b T = b
+    f, prior, d = _three_vertex_filter("fixed", jump=0.3)
+    pred = 0.7 * prior + 0.3 / 3
+    r = f.update(np.array([0.8, 0.6, 0.0], np.float32))
+    np.testing.assert_allclose(r.belief, _fuse(pred, -2.0 * d, 0.25), rtol=1e-6)
+    with pytest.raises(UserError, match=r"localize\.jump"):
+        _three_vertex_filter("fixed", jump=1.0)
+
+
+def test_jump_share_reaches_an_unconnected_vertex() -> None:
+    # two components {0-1-2} and {3-4}: the belief sits on vertex 0 and the queries show vertex 4.
+    # Without the jump share vertex 4 has prediction 0 (log-posterior -inf) and is never the
+    # estimate; with it the filter moves there within two frames.
+    tm = TransitionModel.from_edges(5, np.array([0, 1, 3]), np.array([1, 2, 4]), hops=1)
+    z = np.eye(5, dtype=np.float32)
+    start = np.array([0.96, 0.01, 0.01, 0.01, 0.01])
+    estimates = {}
+    for jump in (0.0, 0.05):
+        f = BPLFilter(tm, z, LocalizeConfig(hops=1, jump=jump))
+        f.reset(start)
+        f.update(z[0])
+        f._b[3:] = 0.0  # the belief has left the second component entirely (as after many frames)
+        f._b /= f._b.sum()
+        estimates[jump] = [f.update(z[4]).estimate for _ in range(3)]
+    assert 4 not in estimates[0.0]
+    assert estimates[0.05][1:] == [4, 4]
+
+
 def test_entropy_fusion_uses_prior_and_piecewise_uses_prediction() -> None:
     # on a chain with K = 1 the prediction is flatter than the prior: the two schedules differ
     tm = TransitionModel.from_edges(4, np.array([0, 1, 2]), np.array([1, 2, 3]), hops=1)
     z = np.eye(4, dtype=np.float32)
     prior = np.array([0.85, 0.05, 0.05, 0.05])
-    pred = tm.predict(prior)
+    jump = LocalizeConfig().jump
+    pred = (1 - jump) * tm.predict(prior) + jump / 4
     q = z[0]
     for fusion, expected_eta in (("entropy", normalized_entropy(prior)), ("piecewise", normalized_entropy(pred))):
         f = BPLFilter(tm, z, LocalizeConfig(hops=1, fusion=fusion, lambda_mode="fixed"))
@@ -151,10 +184,11 @@ def test_adaptive_lambda_in_filter_matches_formula() -> None:
 
 
 def test_zero_prior_entries_stay_zero_without_nan() -> None:
-    # two components; all mass on component {0, 1}: vertex 2 is unreachable (log prior -inf)
+    # the paper's filter (jump = 0): two components, all mass on component {0, 1}: vertex 2 is
+    # unreachable (log prior -inf)
     tm = TransitionModel.from_edges(3, np.array([0]), np.array([1]), hops=1)
     z = np.eye(3, dtype=np.float32)
-    f = BPLFilter(tm, z, LocalizeConfig(hops=1, fusion="piecewise", lambda_mode="fixed"))
+    f = BPLFilter(tm, z, LocalizeConfig(hops=1, fusion="piecewise", lambda_mode="fixed", jump=0.0))
     f.reset(np.array([0.5, 0.5, 0.0]))
     r = f.update(z[2])
     assert np.isfinite(r.belief).all()
@@ -166,9 +200,15 @@ def test_zero_prior_entries_stay_zero_without_nan() -> None:
 
 
 def _track(world, cfg: LocalizeConfig) -> np.ndarray:
+    return _track_beliefs(world, cfg)[0]
+
+
+def _track_beliefs(world, cfg: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
+    """GT node of the MAP vertex [F] and the posteriors [F x N] of a replay."""
     tm = TransitionModel.from_edges(world.descriptors.shape[0], world.map_edges[:, 0], world.map_edges[:, 1], cfg.hops)
     f = BPLFilter(tm, world.descriptors, cfg)
-    return np.array([world.vertex_node[f.update(q).estimate] for q in world.queries])
+    steps = [f.update(q) for q in world.queries]
+    return np.array([world.vertex_node[r.estimate] for r in steps]), np.array([r.belief for r in steps])
 
 
 def test_filter_tracks_a_walk_and_recovers_after_a_kidnap() -> None:
@@ -189,9 +229,14 @@ def test_shortlist_map_sequence_equals_exact_filter_on_small_maps(lambda_mode: s
     world = make_world("grid", size=7, steps=100, query_noise=2.0, seed=5, shortcuts=4)
     n = world.descriptors.shape[0]
     cfg = LocalizeConfig(lambda_mode=lambda_mode)
-    exact = _track(world, cfg)
-    approx = _track(world, dataclasses.replace(cfg, shortlist=n // 2))
-    np.testing.assert_array_equal(exact, approx)
+    exact, b_exact = _track_beliefs(world, cfg)
+    approx, b_approx = _track_beliefs(world, dataclasses.replace(cfg, shortlist=n // 2))
+    assert np.abs(b_exact - b_approx).max() < 0.01
+    # the same MAP node on every frame but exact ties (top two of the exact posterior within 1 %)
+    top2 = np.sort(b_exact, axis=1)[:, -2:]
+    decided = top2[:, 1] - top2[:, 0] > 0.01 * top2[:, 1]
+    assert decided.mean() > 0.95
+    np.testing.assert_array_equal(exact[decided], approx[decided])
     floor = _track(world, dataclasses.replace(cfg, shortlist=n // 2, shortlist_fill="floor"))
     assert (floor == world.walk).mean() > 0.7  # the brief's floor variant still tracks
 

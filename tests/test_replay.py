@@ -66,6 +66,7 @@ def test_method_configs() -> None:
     assert method_config("bpl-fixed", cfg).fusion == "fixed"
     assert method_config("bpl-lambda-fixed", cfg).lambda_mode == "fixed"
     assert method_config("bpl-lambda-adaptive", cfg).lambda_mode == "adaptive"
+    assert cfg.jump > 0 and method_config("bpl-nojump", cfg).jump == 0.0
     main = method_config("bpl-main", cfg)
     assert (main.fusion, main.lambda_mode, main.lambda_fixed) == ("entropy", "fixed", 5.0)
     assert method_config("seq-w3", cfg) == cfg

@@ -87,15 +87,17 @@ ABLATION_ORDER = (
     "bpl-lambda-fixed",
     "bpl-lambda-adaptive",
     "bpl-main",
+    "bpl-nojump",
 )
 METHOD_NOTES = {
-    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (L2), piecewise entropy fusion",
+    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, uniform jump share",
     "bpl-k0": "K = 0 (no diffusion)",
     "bpl-fixed": "K = 3, fixed fusion weight (no adaptive fusion)",
     "bpl-entropy": "main-text fusion w_p = 1 - H",
     "bpl-lambda-fixed": "fixed lambda",
     "bpl-lambda-adaptive": "appendix adaptive lambda",
     "bpl-main": "main-text filter: squared L2, lambda = 5, w_p = 1 - H",
+    "bpl-nojump": "no uniform jump share (jump = 0): the paper's filter as written",
     "vpr": "single-frame VPR (MegaLoc row)",
     "seq": "sequence matching over a window (JIST row)",
     "seq-avg": "window-averaged descriptor",
@@ -119,6 +121,19 @@ def protocol_of(stream: str) -> str:
 def _note(method: str) -> str:
     m = re.fullmatch(r"bpl-k(\d)", method)
     return METHOD_NOTES.get(method) or (f"K = {m.group(1)}" if m else method)
+
+
+def _jump_note(records: list[dict[str, Any]]) -> str:
+    """Which uniform jump share (localize.jump) the default BPL rows ran with."""
+    jumps = sorted({float(r.get("jump", 0.0)) for r in records if r["method"] == "bpl"})
+    if not jumps:
+        return ""
+    if jumps == [0.0]:
+        return "BPL ran without the uniform jump share (jump = 0, the paper's filter)."
+    said = " and ".join(f"{j:g}" for j in jumps)
+    return (
+        f"BPL ran with the uniform jump share jump = {said} (docs/localization.md; 0 = the paper's filter, bpl-nojump)."
+    )
 
 
 def _dataset_of(run: RunLayout) -> Path | None:
@@ -170,6 +185,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     "accuracy_difficult": s.get("accuracy_difficult"),
                     "difficult_frames": s.get("difficult_frames"),
                     "mean_update_ms": s.get("mean_update_ms"),
+                    "jump": float((s.get("config") or {}).get("jump", 0.0)),  # replays before the field: none
                     "wall_s": s.get("wall_s"),
                     "table": str(path.with_suffix(".parquet")),
                 }
@@ -313,7 +329,8 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             [
                 f"Mean ± std over {len(worlds)} world(s) of the per-world accuracy (share of frames whose MAP "
                 "estimate is the frame's ground-truth node). Difficult frames: at junctions and on loops, as "
-                "the streams mark them. The paper's numbers come from its own scenes and VPR model."
+                "the streams mark them. The paper's numbers come from its own scenes and VPR model. "
+                + _jump_note(records)
             ],
             [
                 "method",

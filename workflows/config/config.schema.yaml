@@ -549,6 +549,11 @@ properties:
         type: integer
         default: 3
         description: K of the multi-hop transition sum_{m=0..K} A^m
+      jump:
+        type: number
+        default: 0.05
+        description: share of the prediction spread uniformly over all vertices (a step the map lacks, a kidnap; 0 = the paper's
+          filter)
       lambda_mode:
         type: string
         default: fixed
