@@ -7,14 +7,15 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
-.PHONY: help setup demo test lint fmt docs bench paper paper-small sensitivity clean
+.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-all paper-small sensitivity clean
 
 help:
 	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
 	@echo "make test         set up .venv and run lint + the test suite"
 	@echo "make lint         ruff, snakefmt --check, snakemake --lint"
 	@echo "make bench        benchmarks (results in reports/bench/)"
-	@echo "make paper-small  reduced paper benchmark (<= 20 min); make paper: the full one"
+	@echo "make paper-small  reduced paper benchmark (<= 20 min); make paper: the full mapping benchmark"
+	@echo "make paper-localization  the localization benchmark; make paper-all: both"
 	@echo "make sensitivity  hyperparameter sensitivity on the paper-small worlds"
 
 setup: $(STAMP)
@@ -55,7 +56,15 @@ paper-small: $(STAMP)
 sensitivity: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/sensitivity.yaml --cores 2 --forcerun paper -- paper
 
+# make paper: the mapping tables (reports/paper); make paper-localization: the localization tables
+# (reports/localization/paper, on the same RAVEL maps, built or reused); make paper-all: both.
 paper: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper -- paper
+
+paper-localization: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun localization_report -- localization_report
+
+paper-all: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper localization_report -- paper localization_report
 
 clean:
