@@ -32,7 +32,7 @@ point's *world* position ``p`` (two octaves, 0.1 m and 0.4 m lattice cells, a ha
 nothing repeats). The textures still tile every ``uv_m`` metres, but two stretches of the same
 wallpaper now differ in their stains and shading, as two stretches of a real wall do; without it a
 camera shifted by one texture period sees the same picture, and the matcher's RANSAC accepts the
-shifted copy (the false edges measured in reports/paper). The fine octave fades out as a pixel's
+shifted copy (the false edges measured in reports/paper-sim1). The fine octave fades out as a pixel's
 footprint grows from a quarter to half a cell, so distant walls do not turn into pixel noise.
 
 Implementation: the mip levels of all textures live in one uint8 atlas of wrap-padded tiles and

@@ -1,28 +1,27 @@
-# The paper benchmark (`make paper` -> reports/paper/ and reports/localization/paper/): what the
-# committed reports hold (two exceptions at the end of this header). Mapping: the ten benchmark
-# worlds at full scale, every method of the paper's mapping tables, clean and +noise; RAVEL with the
-# second global encoder (cnn-gem, clean only, for the Pearson-r-per-encoder table); the KITTI drive
-# with pose ground truth. Localization: BPL, its ablations and the baselines on every world's
-# continuous stream and five node paths (RAVEL map), and the four query perturbations on every world.
-# Worlds: reports/paper and reports/localization/paper ran on generator sim-1 (periodic textures);
-# this commit draws sim-2 (non-periodic surface wear, docs/worlds.md), whose clean mapping is in
-# reports/paper-sim2 (and its node-path replays in reports/localization/paper-sim2).
+# The paper benchmark. `make paper` -> reports/paper/ (mapping), `make paper-localization` ->
+# reports/localization/paper/ (localization, on the same RAVEL maps), `make paper-all` -> both.
+# Mapping: the ten benchmark worlds at full scale, every method of the paper's mapping tables, clean
+# and +noise; RAVEL with the second global encoder (cnn-gem, clean only, for the Pearson-r-per-encoder
+# table); the KITTI drive with pose ground truth. Localization: BPL, its ablations and the baselines
+# on every world's continuous stream and five node paths (RAVEL map), clean and under the four query
+# perturbations. The committed reports ran on generator sim-2 (docs/worlds.md);
+# reports/paper-sim1 and reports/localization/paper-sim1 keep the complete sim-1 run.
 #
-# Time on this project's 2-core VM (measured, see the reports' "How this was produced"): clean mapping
-# of the ten worlds with the 7 methods and KITTI 1 h 05 min (sim-2 worlds, reports/paper-sim2; the
-# sim-1 run took ~2.5 h while the VM was shared and the run restarted), +noise ~1 h more, cnn-gem
-# ~20 min, the replays ~2.5 h: about 5 h in all, beyond the 2.5 h the issue asks for. To stay
-# inside it, narrow the subsets on the command line, e.g.
+# Time on this project's 2-core VM (measured in parts, see the reports' "How this was produced"):
+# the clean mapping of the ten worlds with the 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per
+# world, cnn-gem ~2-3 min per world: `make paper` about 2 h (never run in one piece). The replays of
+# `make paper-localization`: the node paths' clean replays ~20 min once the maps exist, each query
+# perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
+# about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
 # or run `make paper-small` (<= 20 min). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# Where the committed reports differ from a full run of this file: the localization report has the
-# continuous streams' perturbations on four worlds only (home-0, home-1, commercial-0, commercial-1),
-# the node paths' on all ten; the mapping report's KITTI rows have no cnn-gem run (posed collections
-# are mapped with every method, this one included).
+# Where the committed reports differ from a full run of this file: +noise on six of the ten worlds
+# (home-0, home-1, home-3, commercial-0, commercial-2, commercial-3); the localization perturbations on
+# two of each world's five node paths (path00, path01) and none on the continuous streams.
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
