@@ -517,14 +517,17 @@ class BPLFilter:
             return piecewise_w_p(eta_pred), eta_pred
         return float(self.cfg.fixed_w_p), eta_pred
 
+    def _jumped(self, pred: Any) -> Any:
+        """``(1 - eps) pred + eps / N``: a prediction (array or one background value) with the
+        uniform jump share, so every vertex stays reachable; unchanged when ``cfg.jump = 0``."""
+        eps = self.cfg.jump
+        return pred if eps <= 0.0 else (1.0 - eps) * pred + eps / self.n
+
     def update(self, descriptor: np.ndarray) -> StepResult:
         """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
         if self.sparse:
             return self._update_sparse(descriptor)
-        pred = self.transition.predict(self._b)
-        if self.cfg.jump > 0.0:  # (1 - eps) b T + eps / N: every vertex stays reachable
-            pred *= 1.0 - self.cfg.jump
-            pred += self.cfg.jump / self.n
+        pred = self._jumped(self.transition.predict(self._b))
         log_pred = self._log_pred
         with np.errstate(divide="ignore"):
             np.log(pred, out=log_pred)  # -inf where unreachable
@@ -588,9 +591,7 @@ class BPLFilter:
         g = np.union1d(ball, cand)
         pred = np.full(g.size, bg)
         pred[np.searchsorted(g, ball)] += excess
-        if self.cfg.jump > 0.0:  # the uniform jump share, on the explicit vertices and the background
-            pred = (1.0 - self.cfg.jump) * pred + self.cfg.jump / n
-            bg = (1.0 - self.cfg.jump) * bg + self.cfg.jump / n
+        pred, bg = self._jumped(pred), self._jumped(bg)  # the explicit vertices and the background
         np.maximum(pred, 1e-300, out=pred)
         log_pred = np.log(pred)
         n_bg = n - g.size

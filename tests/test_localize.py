@@ -148,14 +148,11 @@ def test_jump_share_reaches_an_unconnected_vertex() -> None:
     # estimate; with it the filter moves there within two frames.
     tm = TransitionModel.from_edges(5, np.array([0, 1, 3]), np.array([1, 2, 4]), hops=1)
     z = np.eye(5, dtype=np.float32)
-    start = np.array([0.96, 0.01, 0.01, 0.01, 0.01])
+    start = np.array([0.96, 0.02, 0.02, 0.0, 0.0])  # no mass on the second component (as after many frames)
     estimates = {}
     for jump in (0.0, 0.05):
         f = BPLFilter(tm, z, LocalizeConfig(hops=1, jump=jump))
         f.reset(start)
-        f.update(z[0])
-        f._b[3:] = 0.0  # the belief has left the second component entirely (as after many frames)
-        f._b /= f._b.sum()
         estimates[jump] = [f.update(z[4]).estimate for _ in range(3)]
     assert 4 not in estimates[0.0]
     assert estimates[0.05][1:] == [4, 4]
