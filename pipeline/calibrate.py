@@ -5,7 +5,8 @@ Two anchors probe the collection: q0 (a seeded random 'ok' image with a descript
 (FAISS search over all descriptors, -1 "no result" labels excluded). Each anchor is matched against
 every other image with the verification matcher and RANSAC (:func:`pipeline.verify.verify_pairs`, so
 the results also seed the verification cache). The pooled inlier counts are split by 2-means
-(``faiss.Kmeans``, k = 2, seeded): S_h is the cluster with the higher centroid, S_l the other, and
+(``faiss.Kmeans``, k = 2, seeded; with ``cluster_zeros = False`` only the counts >= 1 are clustered
+and the 0-inlier pairs join S_l): S_h is the cluster with the higher centroid, S_l the other, and
 
     tau   = (min S_h + max S_l) / 2
     d_VPR = max over the pairs in S_h of the L2 distance between the two global descriptors.
@@ -93,26 +94,35 @@ def derive_thresholds(inliers: np.ndarray, distances: np.ndarray, cc: Calibratio
     d = np.asarray(distances, np.float64)
     n = len(c)
     out: Thresholds = {"labels": np.full(n, -1, np.int64), "cluster_sizes": None, "centroids": None}
+    # The clustered samples: all of them, or (cluster_zeros = False) those with at least one inlier.
+    # A 0 is often not a measured count but the verifier's "fewer than min_matches tentative matches".
+    use = np.ones(n, bool) if cc.cluster_zeros else c > 0
+    cu, m = c[use], int(use.sum())
+    what = "samples" if cc.cluster_zeros else "samples with >= 1 inlier"
     reason = ""
     if not cc.enabled:
         reason = "calibration disabled (calibration.enabled = false)"
-    elif n < 2 * max(1, cc.min_cluster_size):
-        reason = f"too few samples ({n} < {2 * max(1, cc.min_cluster_size)} = 2 x min_cluster_size)"
-    elif len(np.unique(c)) < 2:
-        reason = f"all {n} samples have the same inlier count ({c[0]:g})"
+    elif m < 2 * max(1, cc.min_cluster_size):
+        reason = f"too few {what} ({m} < {2 * max(1, cc.min_cluster_size)} = 2 x min_cluster_size)"
+    elif len(np.unique(cu)) < 2:
+        reason = f"all {m} {what} have the same inlier count ({cu[0]:g})"
     else:
         if cc.cluster_space not in ("linear", "log"):
             raise UserError("calibration.cluster_space", f"'{cc.cluster_space}' is not one of: linear, log")
         # Inlier counts are heavy-tailed: a few near-duplicate pairs (hundreds of inliers) pull the
         # high centroid so far up that every ordinary overlap (10-30 inliers) lands in S_l. In log
         # space the split falls between "no geometry" and "some geometry" instead.
-        labels, _ = two_means(np.log1p(c) if cc.cluster_space == "log" else c, cc.seed)
-        if labels.all() or not labels.any():
-            labels, _ = two_means(c, cc.seed)
-        cent = np.array([float(c[labels == 0].mean()), float(c[labels == 1].mean())])
-        sizes = {"high": int(labels.sum()), "low": int(n - labels.sum())}
+        lab_u, _ = two_means(np.log1p(cu) if cc.cluster_space == "log" else cu, cc.seed)
+        if lab_u.all() or not lab_u.any():
+            lab_u, _ = two_means(cu, cc.seed)
+        labels = np.zeros(n, np.int64)
+        labels[use] = lab_u
+        cent = np.array([float(cu[lab_u == 0].mean()), float(cu[lab_u == 1].mean())])
+        sizes = {"high": int(lab_u.sum()), "low": int(m - lab_u.sum())}
+        if not cc.cluster_zeros:
+            sizes["zeros_not_clustered"] = int(n - m)
         out.update(labels=labels, cluster_sizes=sizes, centroids={"low": float(cent[0]), "high": float(cent[1])})
-        if min(sizes.values()) < cc.min_cluster_size:
+        if min(sizes["high"], sizes["low"]) < cc.min_cluster_size:
             reason = f"a cluster is smaller than min_cluster_size {cc.min_cluster_size} ({sizes})"
         elif cent[1] - cent[0] < cc.min_cluster_gap:
             reason = f"centroids {cent[0]:.1f} and {cent[1]:.1f} are closer than min_cluster_gap {cc.min_cluster_gap}"

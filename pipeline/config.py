@@ -130,6 +130,7 @@ class CalibrationConfig:
     min_cluster_size: int = 2  # each 2-means cluster needs at least this many samples, count
     min_cluster_gap: float = 2.0  # centroids closer than this many inliers count as degenerate
     cluster_space: str = "log"  # 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
+    cluster_zeros: bool = True  # False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,6 +289,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # the two strong-loop reinsertion rules, selectable on top of any base preset
     "loop-factor": {"graph": {"loop_rule": "factor"}},
     "loop-kmeans": {"graph": {"loop_rule": "kmeans"}},
+    # 2-means on the anchor pairs with >= 1 inlier only (docs/mapping.md), selectable on any preset
+    "nonzero-tau": {"calibration": {"cluster_zeros": False}},
     # another global encoder on the same local features (Pearson r per encoder)
     "cnn-gem": {"descriptors": {"encoder": "cnn-gem"}},
 }

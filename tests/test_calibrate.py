@@ -118,3 +118,25 @@ def test_log_space_split_keeps_ordinary_overlaps_in_the_high_cluster() -> None:
     assert lin["cluster_sizes"]["high"] == 2 and lin["tau"] == pytest.approx((111 + 25) / 2)
     assert log["cluster_sizes"]["high"] == 9 and log["tau"] == pytest.approx((9 + 2) / 2)
     assert log["d_vpr"] == pytest.approx(distances[inliers > 5].max())
+
+
+def test_zero_inlier_pairs_can_be_left_out_of_the_clustering() -> None:
+    # 0 = "too few tentative matches": 40 of them, 6 weak aliased pairs (5-9) and 4 true overlaps (60-90)
+    inliers = np.r_[np.zeros(40), [5, 6, 7, 7, 8, 9], [60, 70, 80, 90]]
+    dist = np.r_[np.full(40, 1.3), np.full(6, 1.2), [0.5, 0.6, 0.7, 0.8]]
+    with_zeros = derive_thresholds(inliers, dist, CalibrationConfig())
+    assert with_zeros["tau"] == pytest.approx((5 + 0) / 2)  # S_h = every pair with any geometry
+    assert with_zeros["d_vpr"] == pytest.approx(1.2)
+    nonzero = derive_thresholds(inliers, dist, CalibrationConfig(cluster_zeros=False))
+    assert not nonzero["fallback_used"]
+    assert nonzero["tau"] == pytest.approx((60 + 9) / 2) and nonzero["d_vpr"] == pytest.approx(0.8)
+    assert nonzero["cluster_sizes"] == {"high": 4, "low": 6, "zeros_not_clustered": 40}
+    assert list(nonzero["labels"]) == [0] * 46 + [1] * 4  # the zeros are labelled S_l
+    assert nonzero["centroids"]["low"] == pytest.approx(7.0)
+
+
+def test_too_few_nonzero_pairs_fall_back() -> None:
+    inliers = np.r_[np.zeros(30), [40, 50, 60]]
+    th = derive_thresholds(inliers, np.linspace(0.2, 1.4, 33), CalibrationConfig(cluster_zeros=False))
+    assert th["fallback_used"] and "samples with >= 1 inlier" in th["fallback_reason"]
+    assert th["tau"] == 15.0

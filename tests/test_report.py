@@ -224,6 +224,7 @@ def test_paper_tables_aggregate_by_world_and_category() -> None:
     assert method_key("fast+no-msf") == "no-msf" and method_key("sift") == "ravel"
     assert method_key("fast+cnn-gem") == "ravel-cnn-gem" and method_key("fast+loop-factor") == "ravel-factor"
     assert method_key("fast+cnn-gem+top2") == "top2"
+    assert method_key("fast+nonzero-tau") == "ravel-nz" and method_key("fast+no-msf+nonzero-tau") == "no-msf-nz"
     assert category_of("commercial-3") == "commercial" and category_of("kitti") == "other"
 
 

@@ -135,19 +135,23 @@ _BASELINES = ("top2", "top5", "topk-ann", "no-msf-avp", "no-msf", "hloc")
 
 # preset parts that make RAVEL another method than the paper's RAVEL row: part -> key suffix
 _RAVEL_VARIANTS = {"loop-factor": "factor", "loop-kmeans": "kmeans", "cnn-gem": "cnn-gem"}
+# preset parts that change how tau is calibrated: they mark every calibrated method, baselines included
+_CALIBRATION_VARIANTS = {"nonzero-tau": "nz"}
 
 
 def method_key(preset: str) -> str:
     """Which paper method a preset (possibly chained, ``fast+no-msf``) stands for: the last
     baseline/ablation part of the chain, else ``ravel``, or ``ravel-<variant>`` when the chain
     changes the loop rule or the global encoder (``fast+loop-factor`` -> ``ravel-factor``,
-    ``fast+cnn-gem`` -> ``ravel-cnn-gem``): those runs stay out of the RAVEL row."""
+    ``fast+cnn-gem`` -> ``ravel-cnn-gem``): those runs stay out of the RAVEL row. A calibration
+    variant marks baselines too (``fast+no-msf+nonzero-tau`` -> ``no-msf-nz``)."""
     parts = [p for p in str(preset).split("+") if p]
+    calib = [_CALIBRATION_VARIANTS[p] for p in parts if p in _CALIBRATION_VARIANTS]
     for part in reversed(parts):
         if part in _BASELINES:
-            return part
+            return "-".join([part, *calib])
     variants = [_RAVEL_VARIANTS[p] for p in parts if p in _RAVEL_VARIANTS]
-    return "-".join(["ravel", *variants])
+    return "-".join(["ravel", *variants, *calib])
 
 
 def category_of(world: str) -> str:

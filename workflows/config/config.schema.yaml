@@ -297,9 +297,13 @@ properties:
             type: string
             default: log
             description: 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
+          cluster_zeros:
+            type: boolean
+            default: true
+            description: False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
           ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
-          cluster_space: ''str'' = ''log'')'
+          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True)'
       retrieval:
         type: object
         additionalProperties: false

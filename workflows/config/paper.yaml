@@ -37,6 +37,9 @@ methods:
   no-msf: fast+no-msf
   no-msf-avp: fast+no-msf-avp
   cnn-gem: fast+cnn-gem
+  # tau from 2-means on the anchor pairs with >= 1 inlier (docs/mapping.md): a paper-scale tau
+  ravel-nz: fast+nonzero-tau
+  no-msf-nz: fast+no-msf+nonzero-tau
 noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
 # Two query protocols: the paper's (node paths: five random paths of 20 nodes per world, one query
