@@ -137,6 +137,11 @@ def test_report_files_hold_the_numbers(tmp_path: Path) -> None:
     assert ev["node"]["false_edges_by_gt_hops"] == {"2": 1, "3-5": 0, "6+": 0}
     assert "## False node edges by ground-truth distance" in md
     assert any(line.startswith("| ravel | clean | 1 | 1.0 | 1.000 | 0.000 | 0.000 |") for line in md.splitlines()), md
+    # methods at a glance: node pairs 0-1, 1-2 true and 0-2 false (P 2/3, R 1, F1 0.8); image graph
+    # {0, 1, 2, 5} + {3, 4}: 2 components, the largest 4 of 6 images
+    assert "## Methods at a glance" in md
+    glance = f"| ravel | clean | 1 | 0.667 | 1.000 | 0.800 | {ev['image']['f1']:.3f} | 2.0 | 0.667 |"
+    assert glance in md, md
     wc = ev["wall_crossing"]
     assert wc["available"] and wc["crossing"] == 1  # 0 -> 5 crosses the inner wall at y = 2 m
     for png in ("pr_scatter.png", "per_world_f1.png", "graph_ravel.png", "calibration_ravel.png", "graph_top2.png"):

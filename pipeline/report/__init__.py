@@ -315,6 +315,49 @@ def _structure_table(records: list[dict[str, Any]]) -> Section:
     )
 
 
+def _method_means_table(records: list[dict[str, Any]]) -> Section | None:
+    """Every method key (paper rows and our variants) as means over its simulated-world runs: node
+    P/R/F1, image F1, and how whole the map is (components, largest component share of the images)."""
+    groups: dict[tuple[str, bool], list[dict[str, Any]]] = {}
+    for r in records:
+        if r.get("node") and r.get("category") in ("home", "commercial"):
+            groups.setdefault((r["method_key"], bool(r.get("noise"))), []).append(r)
+    if not groups:
+        return None
+
+    def value(r: dict[str, Any], column: str) -> float | None:
+        graph = (r.get("structure") or {}).get("image_graph") or {}
+        v = {
+            "node P": r["node"].get("precision"),
+            "node R": r["node"].get("recall"),
+            "node F1": r["node"].get("f1"),
+            "image F1": (r.get("image") or {}).get("f1"),
+            "components": graph.get("components"),
+            "largest share": graph.get("largest_component_share"),
+        }[column]
+        return None if v is None else float(v)
+
+    columns = ("node P", "node R", "node F1", "image F1", "components", "largest share")
+    rows = []
+    for (method, noise), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        cells = []
+        for column in columns:
+            vals = [v for v in (value(r, column) for r in rs) if v is not None]
+            cells.append(fmt(sum(vals) / len(vals) if vals else None, 1 if column == "components" else 3))
+        rows.append([method, "+noise" if noise else "clean", str(len(rs)), *cells])
+    return Section(
+        "Methods at a glance",
+        [
+            "Means over the simulated-world runs of each method (paper rows and our variants alike; a variant is "
+            "the preset chain's last part, e.g. ravel-factor, ravel-cnn-gem, ravel-nz = tau from the non-zero "
+            "anchor pairs). Components and largest share are those of the predicted image graph: node-level F1 "
+            "does not see a map that falls apart, and a map is for navigating."
+        ],
+        ["Method", "Condition", "Runs", *columns],
+        rows,
+    )
+
+
 def _false_edge_table(records: list[dict[str, Any]]) -> Section | None:
     """Where the false node edges land: GT hops between their nodes, per method (simulated worlds)."""
     from pipeline.evaluate.metrics import FALSE_EDGE_HOP_BINS
@@ -559,6 +602,9 @@ def main(
         records.append(rec)
 
     sections = [*opening_sections(meta), _provenance(meta, records, machine_info())]
+    means = _method_means_table(records)
+    if means is not None:
+        sections.append(means)
     sections += [_level_table(records, "image"), _level_table(records, "node"), _structure_table(records)]
     false_edges = _false_edge_table(records)
     if false_edges is not None:
