@@ -9,7 +9,8 @@
 #
 # Time on this project's 2-core VM (measured in parts, see the reports' "How this was produced"):
 # the clean mapping of the ten worlds with the 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per
-# world, cnn-gem ~2-3 min per world: `make paper` about 2 h (never run in one piece). The replays of
+# world, cnn-gem ~2-3 min per world, ravel-nz + no-msf-nz ~1 min per world: `make paper` about
+# 2 h 10 min (never run in one piece). The replays of
 # `make paper-localization`: the node paths' clean replays ~20 min once the maps exist, each query
 # perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
 # about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
@@ -19,9 +20,9 @@
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# Where the committed reports differ from a full run of this file: +noise on six of the ten worlds
-# (home-0, home-1, home-3, commercial-0, commercial-2, commercial-3); the localization perturbations on
-# two of each world's five node paths (path00, path01) and none on the continuous streams.
+# Where the committed reports differ from a full run of this file: reports/paper has everything;
+# reports/localization/paper lacks the perturbations of the continuous streams (and of some node
+# paths: its summary says which).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
