@@ -217,7 +217,12 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
     if wall is None:
         times = [r["wall_time_s"] for r in records if r.get("wall_time_s") is not None]
         wall = sum(times) if times else None
-        source = f"sum of {len(times)} run(s)' build wall time (run.json)" if times else "unknown"
+        source = (
+            f"sum over {len(times)} run(s) of the stage times in run.json, each stage's last invocation: a stage "
+            "found up to date counts its check, not its first computation; pass --wall-time for the real figure"
+            if times
+            else "unknown"
+        )
     text = [
         f"Command: `{command}`",
         f"Git commit: `{meta.get('git_commit') or git_commit() or 'unknown'}`",
