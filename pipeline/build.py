@@ -174,14 +174,23 @@ def main(
             if fn is None:
                 raise NotImplementedStage(f"build stage {name}")
             log.info("stage %s ...", name)
+            started_ns = time.time_ns()
             t0 = time.perf_counter()
-            fn(cfg, run)
+            out = fn(cfg, run)
             dt = time.perf_counter() - t0
-            info["stages"][name] = {
-                "wall_time_s": round(dt, 3),
-                "finished_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            }
-            log.info("stage %s done in %.1f s", name, dt)
+            now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+            prev = info["stages"].get(name) or {}
+            # A stage that found its output up to date left the file as it was: keep the time of the
+            # computation that made it, so run.json's stage times say what the map cost.
+            kept = isinstance(out, Path) and out.is_file() and out.stat().st_mtime_ns < started_ns
+            if kept and "wall_time_s" in prev:
+                info["stages"][name] = {**prev, "checked_at": now}
+                log.info(
+                    "stage %s up to date (computed in %.1f s, %s)", name, prev["wall_time_s"], prev.get("finished_at")
+                )
+            else:
+                info["stages"][name] = {"wall_time_s": round(dt, 3), "finished_at": now}
+                log.info("stage %s done in %.1f s", name, dt)
             write_json(run.run_json, info, config_hash=info["build_hash"])
         info["wall_time_s"] = round(sum(s["wall_time_s"] for s in info["stages"].values()), 3)
         info["last_build_wall_time_s"] = round(time.perf_counter() - t_all, 3)

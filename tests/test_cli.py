@@ -7,7 +7,7 @@ import json
 import pytest
 
 from pipeline import build, cli
-from pipeline.artifacts import RunLayout, write_json, write_table
+from pipeline.artifacts import RunLayout, read_json, write_json, write_table
 from pipeline.config import build_config
 
 COMMANDS = [
@@ -109,8 +109,16 @@ def test_algorithm_version_bump_redoes_the_stage_and_what_follows(image_folder, 
     build.main(cfg, image_folder, run.root, until="descriptors")
     before = {p: read_meta(p)["config_hash"] for p in (run.images, run.descriptors)}
     mtime = run.descriptors.stat().st_mtime_ns
+    stages = read_json(run.run_json)["stages"]
     build.main(cfg, image_folder, run.root, until="descriptors")  # same code: nothing redone
     assert run.descriptors.stat().st_mtime_ns == mtime
+    again = read_json(run.run_json)["stages"]
+    # an up-to-date stage keeps the time of the computation that made its output, and says it checked
+    assert again["descriptors"]["wall_time_s"] == stages["descriptors"]["wall_time_s"]
+    assert (
+        again["descriptors"]["finished_at"] == stages["descriptors"]["finished_at"]
+        and "checked_at" in again["descriptors"]
+    )
     bumped = {**config_mod.ALGORITHM_VERSIONS, "descriptors": config_mod.ALGORITHM_VERSIONS["descriptors"] + 1}
     monkeypatch.setattr(config_mod, "ALGORITHM_VERSIONS", bumped)  # encode.py imports it per call
     build.main(cfg, image_folder, run.root, until="descriptors")

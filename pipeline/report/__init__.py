@@ -218,8 +218,8 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
         times = [r["wall_time_s"] for r in records if r.get("wall_time_s") is not None]
         wall = sum(times) if times else None
         source = (
-            f"sum over {len(times)} run(s) of the stage times in run.json, each stage's last invocation: a stage "
-            "found up to date counts its check, not its first computation; pass --wall-time for the real figure"
+            f"sum over {len(times)} run(s) of their stages' computation times in run.json; work shared between "
+            "runs (feature caches, simulation, evaluation) is not in it: pass --wall-time for a workflow's figure"
             if times
             else "unknown"
         )
