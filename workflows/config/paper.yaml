@@ -21,8 +21,7 @@
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
 # Where the committed reports differ from a full run of this file: reports/paper has everything;
-# reports/localization/paper lacks the perturbations of the continuous streams (and of some node
-# paths: its summary says which).
+# reports/localization/paper lacks the perturbations of the continuous streams.
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
