@@ -124,3 +124,38 @@ def test_algorithm_version_bump_redoes_the_stage_and_what_follows(image_folder, 
     build.main(cfg, image_folder, run.root, until="descriptors")
     assert read_meta(run.images)["config_hash"] == before[run.images]  # upstream untouched
     assert read_meta(run.descriptors)["config_hash"] != before[run.descriptors]  # the bumped stage redone
+
+
+def test_runs_sharing_a_feature_cache_share_the_vlad_descriptors(image_folder, tmp_path, monkeypatch):
+    import shutil
+
+    from PIL import Image
+
+    from pipeline.artifacts import read_table
+    from pipeline.descriptors import encode
+
+    cfg = build_config("fast")
+    cache = tmp_path / "cache" / "features"
+    first = RunLayout(tmp_path / "first")
+    build.main(cfg, image_folder, first.root, until="descriptors", feature_cache=cache)
+    entries = list((cache / "vlad").iterdir())
+    assert len(entries) == 1 and (entries[0] / "descriptors.parquet").is_file()
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("the second run fitted a vocabulary instead of reusing the shared one")
+
+    monkeypatch.setattr(encode, "_fit", no_fit)
+    second = RunLayout(tmp_path / "second")  # another method on the same images: copies, computes nothing
+    build.main(build_config("fast+no-msf"), image_folder, second.root, until="descriptors", feature_cache=cache)
+    assert second.descriptors.read_bytes() == first.descriptors.read_bytes()
+    assert second.vocabulary.read_bytes() == first.vocabulary.read_bytes()
+    monkeypatch.undo()
+
+    # another image list (one photo more) is another entry, computed for itself
+    grown = tmp_path / "grown"
+    shutil.copytree(image_folder, grown)
+    Image.open(next(image_folder.glob("*.jpg"))).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(grown / "new.jpg")
+    third = RunLayout(tmp_path / "third")
+    build.main(cfg, grown, third.root, until="descriptors", feature_cache=cache)
+    assert len(list((cache / "vlad").iterdir())) == 2
+    assert read_table(third.descriptors, "descriptors").num_rows == 7

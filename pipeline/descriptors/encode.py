@@ -22,6 +22,7 @@ frames are described exactly as the map images were.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -270,6 +271,15 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("descriptors: up to date (%s)", run.descriptors)
         return Path(run.descriptors)
 
+    shared = _shared_entry(run, cfg_hash, rows) if encoder == Encoder.VLAD else None
+    if (
+        shared is not None
+        and _copy_from_shared(shared, run)
+        and artifacts.is_fresh(run.descriptors, cfg_hash, input_fp())
+    ):
+        log.info("descriptors: copied from the shared cache %s (same config and images)", shared)
+        return Path(run.descriptors)
+
     ids = np.array([r[0] for r in rows], dtype=np.int32)
     t0 = time.perf_counter()
     extra: dict[str, Any] = {"encoder": encoder.value}
@@ -322,4 +332,58 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     artifacts.write_table(
         run.descriptors, "descriptors", table, config_hash=cfg_hash, input_fingerprint=input_fp(), extra=extra
     )
+    if shared is not None:
+        _publish_to_shared(run, shared)
     return Path(run.descriptors)
+
+
+# VLAD vocabulary + descriptors shared by the runs of one feature cache (every method of a benchmark
+# on one world encodes the same images with the same vocabulary). Only when RUN/features is a link
+# to a shared store (``build --feature-cache DIR``): the entry is DIR/vlad/<key>/, key = hash of the
+# descriptors config, the images table's fingerprint and the (image_id, sha256) list, so a run reuses
+# an entry only for exactly its own images and settings; a copied table still has to pass the
+# stage's own freshness check, else the stage computes as usual.
+_SHARED_FILES = ("descriptors.parquet", "vocabulary.npy", "vocabulary.json", "vocabulary.pca.npz")
+
+
+def _shared_entry(run: RunLayout, cfg_hash: str, rows: list[tuple[int, str, str]]) -> Path | None:
+    from pipeline.artifacts import file_fingerprint, fingerprint
+
+    if not run.features_dir.is_symlink():
+        return None
+    key = fingerprint(cfg_hash, file_fingerprint(run.images), [(i, sha) for i, sha, _ in rows])
+    return run.features_dir.resolve() / "vlad" / key
+
+
+def _run_file(run: RunLayout, name: str) -> Path:
+    npy, sidecar, pca = Vocabulary.paths(run.vocabulary)
+    return {"descriptors.parquet": run.descriptors, "vocabulary.npy": npy, "vocabulary.json": sidecar}.get(name, pca)
+
+
+def _copy_from_shared(entry: Path, run: RunLayout) -> bool:
+    import shutil
+
+    if not (entry / "descriptors.parquet").is_file():
+        return False
+    for name in _SHARED_FILES:
+        if (entry / name).is_file():
+            shutil.copyfile(entry / name, _run_file(run, name))
+    return True
+
+
+def _publish_to_shared(run: RunLayout, entry: Path) -> None:
+    """Copy this run's vocabulary and descriptors into ``entry`` (a temporary folder renamed into place)."""
+    import shutil
+    import tempfile
+
+    if entry.exists():
+        return
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=".tmp-"))
+    try:
+        for name in _SHARED_FILES:
+            if _run_file(run, name).is_file():
+                shutil.copyfile(_run_file(run, name), tmp / name)
+        os.replace(tmp, entry)
+    except OSError:  # another run published the same entry first
+        shutil.rmtree(tmp, ignore_errors=True)
