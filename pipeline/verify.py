@@ -245,11 +245,23 @@ def _run_chunks(
             cluster.close()
 
 
-def _clean_temporaries(folder: Path) -> None:
-    """Remove temporary files a killed writer left behind (finished files are renamed, never partial)."""
+STALE_TEMPORARY_S = 3600.0  # a chunk's temporary file older than this was left by a killed writer, s
+
+
+def _clean_temporaries(folder: Path, older_than_s: float = STALE_TEMPORARY_S) -> None:
+    """Remove temporary files a killed writer left behind (finished files are renamed, never partial).
+
+    Only those older than ``older_than_s``: the cache folder is shared by concurrent runs (every
+    method of a benchmark world), and a younger temporary may be another process's write in flight.
+    """
     if folder.is_dir():
+        now = time.time()
         for p in folder.glob(".*.tmp*"):
-            p.unlink(missing_ok=True)
+            try:
+                if now - p.stat().st_mtime > older_than_s:
+                    p.unlink(missing_ok=True)
+            except FileNotFoundError:  # renamed into place meanwhile
+                pass
 
 
 def _load_cache(folder: Path) -> pd.DataFrame:

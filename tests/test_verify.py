@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -191,12 +193,18 @@ def test_resume_after_partial_run_gives_identical_outputs(tmp_path: Path, images
     for p in chunks[::2]:
         p.unlink()
         p.with_suffix(".npz").unlink()
-    (chunks[0].parent / ".chunk-000000-x.parquet.abc.tmp.parquet").write_bytes(b"partial")
+    stale = chunks[0].parent / ".chunk-000000-x.parquet.abc.tmp.parquet"
+    stale.write_bytes(b"partial")
+    old = time.time() - 2 * verify.STALE_TEMPORARY_S
+    os.utime(stale, (old, old))
+    # a young temporary may be another run's write in flight (the cache is shared): left alone
+    in_flight = chunks[0].parent / ".chunk-000001-y.parquet.def.tmp.parquet"
+    in_flight.write_bytes(b"writing")
     verify.main(cfg, run)
     graph.main(build_config("sift", {"graph": {"fixed_tau": 15}}), run)
     pd.testing.assert_frame_equal(table(run.verified, "verified"), full_v)
     pd.testing.assert_frame_equal(table(run.edges, "edges"), full_e)
-    assert not list(chunks[0].parent.glob(".*tmp*"))
+    assert not stale.exists() and in_flight.exists()
 
 
 def test_killed_subprocess_resumes(tmp_path: Path, images) -> None:
