@@ -14,7 +14,7 @@ help:
 	@echo "make test         set up .venv and run lint + the test suite"
 	@echo "make lint         ruff, snakefmt --check, snakemake --lint"
 	@echo "make bench        benchmarks (results in reports/bench/)"
-	@echo "make paper-small  reduced paper benchmark (<= 20 min); make paper: the full mapping benchmark"
+	@echo "make paper-small  reduced paper benchmark (about 20 min); make paper: the full mapping benchmark"
 	@echo "make paper-localization  the localization benchmark; make paper-all: both"
 	@echo "make sensitivity  hyperparameter sensitivity on the paper-small worlds"
 

@@ -15,7 +15,7 @@
 # perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
 # about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
-# or run `make paper-small` (<= 20 min). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
+# or run `make paper-small` (20 min 23 s measured). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
