@@ -343,9 +343,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
 # descriptors config, the images table's fingerprint and the (image_id, sha256) list, so a run reuses
 # an entry only for exactly its own images and settings; a copied table still has to pass the
 # stage's own freshness check, else the stage computes as usual.
-_SHARED_FILES = ("descriptors.parquet", "vocabulary.npy", "vocabulary.json", "vocabulary.pca.npz")
-
-
 def _shared_entry(run: RunLayout, cfg_hash: str, rows: list[tuple[int, str, str]]) -> Path | None:
     from pipeline.artifacts import file_fingerprint, fingerprint
 
@@ -355,19 +352,19 @@ def _shared_entry(run: RunLayout, cfg_hash: str, rows: list[tuple[int, str, str]
     return run.features_dir.resolve() / "vlad" / key
 
 
-def _run_file(run: RunLayout, name: str) -> Path:
-    npy, sidecar, pca = Vocabulary.paths(run.vocabulary)
-    return {"descriptors.parquet": run.descriptors, "vocabulary.npy": npy, "vocabulary.json": sidecar}.get(name, pca)
+def _shareable(run: RunLayout) -> list[Path]:
+    """The run's files an entry holds, under the same names: the descriptors table and the vocabulary's files."""
+    return [Path(run.descriptors), *Vocabulary.paths(run.vocabulary)]
 
 
 def _copy_from_shared(entry: Path, run: RunLayout) -> bool:
     import shutil
 
-    if not (entry / "descriptors.parquet").is_file():
+    if not (entry / run.descriptors.name).is_file():
         return False
-    for name in _SHARED_FILES:
-        if (entry / name).is_file():
-            shutil.copyfile(entry / name, _run_file(run, name))
+    for dst in _shareable(run):
+        if (entry / dst.name).is_file():
+            shutil.copyfile(entry / dst.name, dst)
     return True
 
 
@@ -381,9 +378,9 @@ def _publish_to_shared(run: RunLayout, entry: Path) -> None:
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=entry.parent, prefix=".tmp-"))
     try:
-        for name in _SHARED_FILES:
-            if _run_file(run, name).is_file():
-                shutil.copyfile(_run_file(run, name), tmp / name)
+        for src in _shareable(run):
+            if src.is_file():
+                shutil.copyfile(src, tmp / src.name)
         os.replace(tmp, entry)
     except OSError:  # another run published the same entry first
         shutil.rmtree(tmp, ignore_errors=True)

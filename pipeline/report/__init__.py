@@ -330,24 +330,24 @@ def _method_means_table(records: list[dict[str, Any]]) -> Section | None:
     if not groups:
         return None
 
-    def value(r: dict[str, Any], column: str) -> float | None:
-        graph = (r.get("structure") or {}).get("image_graph") or {}
-        v = {
-            "node P": r["node"].get("precision"),
-            "node R": r["node"].get("recall"),
-            "node F1": r["node"].get("f1"),
-            "image F1": (r.get("image") or {}).get("f1"),
-            "components": graph.get("components"),
-            "largest share": graph.get("largest_component_share"),
-        }[column]
-        return None if v is None else float(v)
+    def values(r: dict[str, Any]) -> list[Any]:  # one record's cells, in the order of ``columns``
+        node, graph = r["node"], (r.get("structure") or {}).get("image_graph") or {}
+        return [
+            node.get("precision"),
+            node.get("recall"),
+            node.get("f1"),
+            (r.get("image") or {}).get("f1"),
+            graph.get("components"),
+            graph.get("largest_component_share"),
+        ]
 
     columns = ("node P", "node R", "node F1", "image F1", "components", "largest share")
     rows = []
     for (method, noise), rs in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0])):
+        table = [values(r) for r in rs]
         cells = []
-        for column in columns:
-            vals = [v for v in (value(r, column) for r in rs) if v is not None]
+        for k, column in enumerate(columns):
+            vals = [float(row[k]) for row in table if row[k] is not None]
             cells.append(fmt(sum(vals) / len(vals) if vals else None, 1 if column == "components" else 3))
         rows.append([method, "+noise" if noise else "clean", str(len(rs)), *cells])
     return Section(
