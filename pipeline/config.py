@@ -237,6 +237,7 @@ class LocalizeConfig:
     shortlist_index: str = "auto"  # faiss shortlist index: flat | ivf (PCA-64) | hnsw | auto (ivf from 5000 vertices)
     lambda_sample: int = 1024  # shortlist mode: seeded vertex sample for the adaptive-lambda quantiles, count
     belief_support: int = 0  # shortlist mode: S explicit belief entries + a uniform rest (0 = dense belief), count
+    query_pyramid: int = 1  # query scales 2^(-k/2), k < this: each frame is also encoded shrunk (a nearer view); distance = min over scales (1 = off), count
     seed: int = 0  # seed of the query perturbations and of the lambda sample
 
 

@@ -88,7 +88,9 @@ __all__ = [
     "output_path",
     "piecewise_w_p",
     "query_descriptors",
+    "query_scales",
     "replay",
+    "scale_match",
 ]
 
 log = logging.getLogger(__name__)
@@ -229,15 +231,32 @@ class TransitionModel:
 
 
 def distances_to(
-    query: np.ndarray, descriptors: np.ndarray, sq_norms: np.ndarray | None = None, kind: str = "l2sq"
+    query: np.ndarray,
+    descriptors: np.ndarray,
+    sq_norms: np.ndarray | None = None,
+    kind: str = "l2sq",
+    scale_match: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Distances [N] from ``query`` [D] to ``descriptors`` [N x D] without an N x N anything.
 
     ``kind = 'l2sq'``: squared L2 (range [0, 4] for unit vectors); ``'l2'``: plain L2 ([0, 2]).
+
+    A query pyramid [S x D] (one row per scale, :func:`query_scales`) is as far from a vertex as
+    its nearest row, after each row's distances are put in the units of row 0: a shrunk frame
+    has fewer keypoints, so its descriptor is farther from every vertex and a raw minimum would
+    nearly always pick row 0. Row s is mapped affinely so that its median and its 2.5-97.5 %
+    spread over the vertices equal row 0's (:func:`scale_match`, the quantiles of the adaptive
+    lambda); ``scale_match`` passes that map in, computed on other vertices (the shortlist's
+    sample), otherwise it comes from ``descriptors`` themselves.
     """
-    q = np.asarray(query, dtype=np.float32).ravel()
+    q = np.asarray(query, dtype=np.float32)
     if sq_norms is None:
         sq_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+    if q.ndim == 2 and q.shape[0] > 1:
+        rows = _row_distances(q, descriptors, sq_norms, kind)
+        gain, offset = scale_match if scale_match is not None else _scale_match(rows)
+        return (rows * gain[:, None] + offset[:, None]).min(axis=0)
+    q = q.ravel()
     d = sq_norms + float(q @ q) - 2.0 * (descriptors @ q)
     d = np.maximum(d.astype(np.float64), 0.0)
     if kind == "l2":
@@ -245,6 +264,32 @@ def distances_to(
     if kind != "l2sq":
         raise UserError("localize.distance", f"'{kind}' is not one of: l2sq, l2")
     return d
+
+
+def _row_distances(q: np.ndarray, descriptors: np.ndarray, sq_norms: np.ndarray, kind: str) -> np.ndarray:
+    """Distances [S x N] of each query row [S x D] to every descriptor."""
+    return np.stack([distances_to(r, descriptors, sq_norms, kind) for r in q])
+
+
+def _scale_match(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row gain and offset [S] mapping each row of distances [S x N] to row 0's median and
+    2.5-97.5 % spread (identity for row 0, and for a row whose spread is zero)."""
+    stats = np.array([_quantiles(r, (0.025, 0.5, 0.975)) for r in rows])  # [S x 3]
+    spread = stats[:, 2] - stats[:, 0]
+    gain = np.where(spread > 1e-12, spread[0] / np.maximum(spread, 1e-12), 1.0)
+    offset = stats[0, 1] - gain * stats[:, 1]
+    return gain, offset
+
+
+def scale_match(
+    query: np.ndarray, descriptors: np.ndarray, sq_norms: np.ndarray | None = None, kind: str = "l2sq"
+) -> tuple[np.ndarray, np.ndarray]:
+    """The per-scale (gain, offset) that :func:`distances_to` applies to a query pyramid [S x D],
+    estimated on ``descriptors`` (e.g. a vertex sample)."""
+    q = np.asarray(query, dtype=np.float32).reshape(-1, np.asarray(descriptors).shape[1])
+    if sq_norms is None:
+        sq_norms = np.einsum("ij,ij->i", descriptors, descriptors)
+    return _scale_match(_row_distances(q, descriptors, sq_norms, kind))
 
 
 def _quantiles(d: np.ndarray, qs: tuple[float, ...]) -> list[float]:
@@ -471,11 +516,17 @@ class BPLFilter:
         t = self.transition.matrix
         return np.concatenate([t.indices[t.indptr[v] : t.indptr[v + 1]] for v in self._top5.tolist()])
 
+    def _query(self, descriptor: np.ndarray) -> np.ndarray:
+        """A query as rows [S x D]: one descriptor [D], or one per scale of a query pyramid."""
+        q = np.asarray(descriptor, dtype=np.float32)
+        if q.shape[-1] != self.dim or q.ndim > 2:
+            raise ValueError(f"query descriptor has shape {q.shape}, the map's descriptors {self.dim} dims")
+        return np.ascontiguousarray(q.reshape(-1, self.dim))
+
     def log_likelihood(self, descriptor: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-        """Log-likelihood [N] ``-lambda d_i`` of a query descriptor [D], and the lambda used."""
-        q = np.asarray(descriptor, dtype=np.float32).ravel()
-        if q.size != self.dim:
-            raise ValueError(f"query descriptor has {q.size} dims, the map {self.dim}")
+        """Log-likelihood [N] ``-lambda d_i`` of a query descriptor [D] (or [S x D], see
+        :func:`distances_to`), and the lambda used."""
+        q = self._query(descriptor)
         if out is None:
             out = np.empty(self.n)
         if not self.use_shortlist:
@@ -491,14 +542,13 @@ class BPLFilter:
     def _shortlist_terms(self, q: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
         """Shortlist likelihood: candidates [C] (may repeat), their log-likelihoods [C], fill, lambda."""
         assert self._index is not None
-        _, ids = self._index.search(q[None, :], self.cfg.shortlist)
-        short = ids[0][ids[0] >= 0]
+        _, ids = self._index.search(q, self.cfg.shortlist)
+        short = np.unique(ids[ids >= 0]) if q.shape[0] > 1 else ids[0][ids[0] >= 0]
         cand = np.concatenate([short, support])  # duplicates are harmless
-        d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance)
-        if self._sample is None:
-            d_sample = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
-        else:
-            d_sample = distances_to(q, self._sample_z, self._sample_sq, self.cfg.distance)
+        ref_z, ref_sq = (self.descriptors, self.sq_norms) if self._sample is None else (self._sample_z, self._sample_sq)
+        match = scale_match(q, ref_z, ref_sq, self.cfg.distance) if q.shape[0] > 1 else None
+        d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance, match)
+        d_sample = distances_to(q, ref_z, ref_sq, self.cfg.distance, match)
         lam = self._lambda(d_sample)
         d_worst = float(d_cand[: short.size].max()) if short.size else float(d_cand.max())
         beyond = d_sample[d_sample > d_worst]
@@ -578,9 +628,7 @@ class BPLFilter:
         doubly stochastic, e.g. on regular graphs); vertices dropped from the S explicit ones
         merge into the background. Cost per update depends on S, K and M, not on N.
         """
-        q = np.asarray(descriptor, dtype=np.float32).ravel()
-        if q.size != self.dim:
-            raise ValueError(f"query descriptor has {q.size} dims, the map {self.dim}")
+        q = self._query(descriptor)
         n, rows, vals, bg = self.n, self._rows, self._vals, self._bg
         # prediction: bbar = bg + T.T (f - bg) on the K-hop ball of the explicit vertices
         if rows.size:
@@ -775,8 +823,28 @@ def _read_rgb(path: Path) -> np.ndarray:
         raise UserError(path, f"not a readable image ({exc})") from None
 
 
-def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int) -> np.ndarray:
-    """Encode stream frames [F x D] with the map's encoder, perturbing each frame first."""
+def query_scales(levels: int) -> tuple[float, ...]:
+    """The scales of a query pyramid of ``levels`` levels: 1, 2^-1/2, 1/2, ... (half octaves)."""
+    if levels < 1:
+        raise UserError("localize.query_pyramid", f"must be >= 1, got {levels}")
+    return tuple(2.0 ** (-k / 2) for k in range(levels))
+
+
+def _shrink(rgb: np.ndarray, scale: float) -> np.ndarray:
+    """``rgb`` shrunk by ``scale`` (area filter); unchanged at scale 1."""
+    if scale == 1.0:
+        return rgb
+    import cv2
+
+    h, w = rgb.shape[:2]
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+
+
+def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int, scale: float = 1.0) -> np.ndarray:
+    """Encode stream frames [F x D] with the map's encoder, perturbing each frame first and then
+    shrinking it by ``scale``. The perturbation draws do not depend on ``scale``, so every scale
+    of a pyramid sees the same perturbed frames."""
     from pipeline.descriptors import QueryEncoder
 
     encoder = QueryEncoder(run)
@@ -787,11 +855,12 @@ def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int)
         apply = apply_condition
     rng = np.random.default_rng(seed)
     out = []
-    for f in progress(files, desc=f"encode {condition}", total=len(files), unit="frame"):
+    desc = f"encode {condition}" + ("" if scale == 1.0 else f" x{scale:.2f}")
+    for f in progress(files, desc=desc, total=len(files), unit="frame"):
         rgb = _read_rgb(f)
         if apply is not None:
             rgb = apply(rgb, condition, rng)
-        out.append(np.asarray(encoder.encode(rgb), dtype=np.float32))
+        out.append(np.asarray(encoder.encode(_shrink(rgb, scale)), dtype=np.float32))
     return np.stack(out)
 
 
@@ -817,18 +886,34 @@ def _exclusive(lock_path: Path) -> Iterator[None]:
 
 
 def query_descriptors(
-    md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int
+    md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int, pyramid: int = 1
 ) -> np.ndarray:
-    """Query descriptors [F x D] of a stream under a condition, cached per stream + condition.
+    """Query descriptors of a stream under a condition: [F x D], or [F x S x D] for a query
+    pyramid of S = ``pyramid`` > 1 scales (:func:`query_scales`), each cached on its own.
 
     A stream may ship ``descriptors.parquet`` (table 'descriptors', image_id = frame row), used
     as-is for the condition 'clean' (e.g. descriptors of an external VPR model that also made
-    the map). Otherwise frames are perturbed, encoded with the map's encoder and cached in
-    ``RUN/localization/queries/<stream>-<condition>.parquet`` so baselines and ablations reuse them.
+    the map; no pyramid). Otherwise frames are perturbed, shrunk to the scale, encoded with the
+    map's encoder and cached in ``RUN/localization/queries/<stream>-<condition>[-x<scale>].parquet``
+    so baselines and ablations reuse them.
     """
+    scales = query_scales(pyramid)
+    if len(scales) > 1:
+        return np.stack(
+            [_query_descriptors_at(md, stream_dir, n_frames, files, condition, seed, s) for s in scales], axis=1
+        )
+    return _query_descriptors_at(md, stream_dir, n_frames, files, condition, seed, 1.0)
+
+
+def _query_descriptors_at(
+    md: MapData, stream_dir: Path, n_frames: int, files: list[str], condition: str, seed: int, scale: float
+) -> np.ndarray:
+    """Query descriptors [F x D] of a stream under a condition at one scale (see :func:`query_descriptors`)."""
     stream_dir = Path(stream_dir)
     shipped = stream_dir / "descriptors.parquet"
     if condition == "clean" and shipped.is_file():
+        if scale != 1.0:
+            raise UserError(shipped, "a stream that ships its descriptors has no query pyramid (query_pyramid = 1)")
         ids, q = _read_descriptor_table(shipped)
         if ids.size != n_frames or not np.array_equal(np.sort(ids), np.arange(n_frames)):
             raise UserError(shipped, f"holds {ids.size} rows, expected one per frame (0..{n_frames - 1})")
@@ -836,8 +921,10 @@ def query_descriptors(
         source = shipped
     else:
         frames_fp = file_fingerprint(stream_dir / "frames.parquet")
-        cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}.parquet"
-        chash = config_hash("query-descriptors", condition, seed)
+        suffix = "" if scale == 1.0 else f"-x{scale:.3f}"
+        cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}{suffix}.parquet"
+        # scale 1 keeps the hash the single-scale cache always had, so existing caches stay valid
+        chash = config_hash("query-descriptors", condition, seed, *([] if scale == 1.0 else [round(scale, 6)]))
         vocab_fp = file_fingerprint(md.run.vocabulary) if md.run.vocabulary.is_file() else ""
         fp = fingerprint(frames_fp, md.descriptors_fp, vocab_fp)
         # Replays of one stream + condition (one per method, run in parallel by the workflow) share
@@ -851,7 +938,7 @@ def query_descriptors(
                 for p in paths:
                     if not p.is_file():
                         raise UserError(p, "frame image listed in frames.parquet is missing")
-                q = _encode_frames(md.run, paths, condition, seed)
+                q = _encode_frames(md.run, paths, condition, seed, scale)
                 write_table(
                     cache,
                     "descriptors",
@@ -859,7 +946,7 @@ def query_descriptors(
                     vector_dim=q.shape[1],
                     config_hash=chash,
                     input_fingerprint=fp,
-                    extra={"stream": str(stream_dir), "condition": condition},
+                    extra={"stream": str(stream_dir), "condition": condition, "scale": scale},
                 )
         source = cache
     if q.ndim != 2 or q.shape[1] != md.descriptors.shape[1]:
@@ -953,7 +1040,7 @@ def main(
     mcfg = method_config(method, cfg)  # validates the method name
     out = Path(out) if out is not None else output_path(run, stream_dir, condition, method)
     n_frames = len(data["t"])
-    queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, cfg.seed)
+    queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, cfg.seed, mcfg.query_pyramid)
     chash = config_hash(mcfg, method, condition)
     fp = fingerprint(md.edges_fp, md.descriptors_fp, file_fingerprint(stream_dir / "frames.parquet"), len(queries))
     summary_path = out.with_suffix(".json")

@@ -19,6 +19,7 @@ from pipeline.localize import (
     distances_to,
     normalized_entropy,
     piecewise_w_p,
+    scale_match,
 )
 from pipeline.replay.sources.sim import make_world
 
@@ -96,6 +97,48 @@ def test_distances_l2_and_l2sq() -> None:
     q = np.array([1, 0, 0], np.float32)
     np.testing.assert_allclose(distances_to(q, z, kind="l2sq"), [0, 2, 2], atol=1e-6)
     np.testing.assert_allclose(distances_to(q, z, kind="l2"), [0, math.sqrt(2), math.sqrt(2)], atol=1e-6)
+
+
+def test_distances_of_a_query_pyramid_are_scale_matched_then_the_minimum() -> None:
+    rng = np.random.default_rng(4)
+    z = rng.normal(size=(200, 8)).astype(np.float32)
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    rows = rng.normal(size=(3, 8)).astype(np.float32)
+    rows /= np.linalg.norm(rows, axis=1, keepdims=True)
+    single = np.stack([distances_to(r, z) for r in rows])
+    lo, med, hi = np.percentile(single, [2.5, 50, 97.5], axis=1)
+    gain = (hi[0] - lo[0]) / (hi - lo)
+    matched = (single - med[:, None]) * gain[:, None] + med[0]
+    np.testing.assert_allclose(distances_to(rows, z), matched.min(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(distances_to(rows[:1], z), single[0], rtol=1e-6)
+    # a row whose distances are an affine map of row 0's (a shorter copy of it) matches row 0 exactly
+    np.testing.assert_allclose(distances_to(np.stack([rows[0], 0.5 * rows[0]]), z), single[0], atol=1e-5)
+    # a match computed elsewhere (a vertex sample) is applied as given
+    g, o = scale_match(rows, z[:100])
+    np.testing.assert_allclose(
+        distances_to(rows, z[100:], scale_match=(g, o)), (single[:, 100:] * g[:, None] + o[:, None]).min(0), atol=1e-5
+    )
+
+
+def test_filter_with_a_query_pyramid() -> None:
+    """One row is the plain filter, and so is a pyramid whose second row is a shorter copy of
+    the first; a second row that is the true vertex's descriptor rescues a frame whose first
+    row points elsewhere."""
+    world = make_world("loop", size=20, steps=40, query_noise=2.0, seed=8)
+    tm = TransitionModel.from_edges(20, world.map_edges[:, 0], world.map_edges[:, 1], 3)
+    for cfg in (LocalizeConfig(), LocalizeConfig(shortlist=6)):
+        plain, one, copy = (BPLFilter(tm, world.descriptors, cfg) for _ in range(3))
+        for q in world.queries:
+            a = plain.update(q)
+            np.testing.assert_allclose(one.update(q[None, :]).belief, a.belief, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(copy.update(np.stack([q, 0.5 * q])).belief, a.belief, rtol=1e-4, atol=1e-9)
+        rng = np.random.default_rng(1)
+        wrong = world.descriptors[5] + 0.3 * rng.normal(size=world.descriptors.shape[1]).astype(np.float32)
+        wrong /= np.linalg.norm(wrong)
+        assert BPLFilter(tm, world.descriptors, cfg).update(wrong).estimate != 12
+        assert BPLFilter(tm, world.descriptors, cfg).update(np.stack([wrong, world.descriptors[12]])).estimate == 12
+    with pytest.raises(ValueError):
+        BPLFilter(tm, world.descriptors, LocalizeConfig()).update(np.ones((2, 3), np.float32))
 
 
 def _three_vertex_filter(

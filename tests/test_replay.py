@@ -110,9 +110,9 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
         Image.new("RGB", (8, 6)).save(stream / "images" / f)
     calls = []
 
-    def fake_encode(run_, files, condition, seed):
-        calls.append(condition)
-        return world.queries[: len(files)]
+    def fake_encode(run_, files, condition, seed, scale=1.0):
+        calls.append(condition if scale == 1.0 else (condition, round(scale, 3)))
+        return world.queries[: len(files)] * scale  # scale-dependent, so the pyramid's rows differ
 
     monkeypatch.setattr(localize, "_encode_frames", fake_encode)
     localize.main(LocalizeConfig(), run, stream, condition="rotation")
@@ -136,6 +136,33 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
         assert calls == ["rotation"]
     worker.join(timeout=60)
     assert results and calls == ["rotation", "rot+gauss"]
+
+    # a query pyramid reuses the scale-1 cache and caches each smaller scale on its own
+    localize.main(LocalizeConfig(), run, stream, condition="rotation", method="vpr-pyr3")
+    assert calls[2:] == [("rotation", 0.707), ("rotation", 0.5)]
+    assert (run.localization_dir / "queries" / "cam-rotation-x0.500.parquet").is_file()
+    localize.main(LocalizeConfig(), run, stream, condition="rotation", method="bpl-pyr2")
+    assert len(calls) == 4  # both scales cached
+    q = localize.query_descriptors(
+        localize.load_map(run, stream), stream, 80, frames.column("file").to_pylist(), "rotation", 0, pyramid=3
+    )
+    assert q.shape == (80, 3, world.queries.shape[1])
+    assert np.allclose(q[:, 1], world.queries[:80] * 2**-0.5, atol=1e-6)
+
+
+def test_query_pyramid_configs_and_scales() -> None:
+    cfg = LocalizeConfig()
+    assert cfg.query_pyramid == 1
+    assert method_config("bpl-pyr3", cfg).query_pyramid == 3
+    k2 = method_config("bpl-k2-pyr2", cfg)
+    assert (k2.hops, k2.query_pyramid) == (2, 2)
+    assert method_config("vpr-pyr2", cfg).query_pyramid == 2
+    assert localize.query_scales(1) == (1.0,)
+    assert np.allclose(localize.query_scales(3), (1.0, 0.70710678, 0.5))
+    with pytest.raises(UserError, match="query_pyramid"):
+        localize.query_scales(0)
+    with pytest.raises(UserError, match="unknown method"):
+        method_config("magic-pyr2", cfg)
 
 
 def test_kidnapped_stream_reports_reconvergence(synthetic, tmp_path) -> None:

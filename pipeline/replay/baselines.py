@@ -17,6 +17,9 @@ name                what
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
 ``seq-avg[-wN]``    JIST-style: the mean of the last N query descriptors (default 3) vs the map
 ``placenav``        PlaceNav-style discrete Bayes filter with a 1-hop transition
+``<name>-pyrN``     any of the above with a query pyramid of N scales (``query_pyramid = N``):
+                    each frame is encoded at 1, 2^-1/2, 1/2, ... of its size and a vertex is as
+                    far as the nearest of those descriptors (robustness to zoom / a nearer view)
 ==================  ===========================================================================
 
 The map is **unordered**, so "sequences" of map images do not exist: ``seq`` defines them with
@@ -97,6 +100,9 @@ DEFAULT_WINDOW = 5
 def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
     """The effective config of a method (BPL ablations override fields of ``cfg``)."""
     rep = dataclasses.replace
+    m = re.fullmatch(r"(.+)-pyr(\d)", method)
+    if m:
+        return rep(method_config(m.group(1), cfg), query_pyramid=int(m.group(2)))
     if method in ("bpl", "vpr", "placenav") or re.fullmatch(r"seq(-avg)?(-w\d+)?", method):
         return cfg
     m = re.fullmatch(r"bpl-k(\d)", method)
@@ -114,11 +120,14 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, jump=0.0)
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
-    raise UserError("--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN)")
+    raise UserError(
+        "--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN, <name>-pyrN)"
+    )
 
 
 def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
     """A ready localizer for ``method`` on map ``md`` (``cfg`` from :func:`method_config`)."""
+    method = re.sub(r"-pyr\d$", "", method)  # the pyramid is in cfg.query_pyramid
     if method.startswith("bpl"):
         return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
     if method == "vpr":
@@ -218,8 +227,8 @@ class WindowAverageLocalizer:
 
     def update(self, descriptor: np.ndarray) -> StepResult:
         self._recent.append(np.asarray(descriptor, dtype=np.float64))
-        q = np.mean(self._recent, axis=0)
-        q /= max(float(np.linalg.norm(q)), 1e-12)
+        q = np.mean(self._recent, axis=0)  # [D], or [S x D] for a query pyramid
+        q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
         d = distances_to(q, self.z, self.sq, self.cfg.distance)
         return _pseudo_result(d, self.cfg.lambda_fixed)
 

@@ -606,6 +606,11 @@ properties:
         type: integer
         default: 0
         description: 'shortlist mode: S explicit belief entries + a uniform rest (0 = dense belief), count'
+      query_pyramid:
+        type: integer
+        default: 1
+        description: 'query scales 2^(-k/2), k < this: each frame is also encoded shrunk (a nearer view); distance = min over
+          scales (1 = off), count'
       seed:
         type: integer
         default: 0

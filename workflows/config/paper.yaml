@@ -10,7 +10,10 @@
 # Time on this project's 2-core VM (measured in parts, see the reports' "How this was produced"):
 # the clean mapping of the ten worlds with the 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per
 # world, cnn-gem ~2-3 min per world, ravel-nz + no-msf-nz ~1 min per world: `make paper` about
-# 2 h 10 min (never run in one piece). The replays of
+# 2 h 10 min (never run in one piece; a one-piece start on a fresh VM on 2026-12-16 at commit 3417bb6,
+# beside a small side job, finished 4 of the 20 feature sets and 187 of the 1252 jobs in 53 min before
+# it was stopped for time, and Snakemake itself kept ~30 % of a core busy scheduling the DAG: expect
+# more than the sum of the parts). The replays of
 # `make paper-localization`: the node paths' clean replays ~20 min once the maps exist, each query
 # perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
 # about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
