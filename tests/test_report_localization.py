@@ -159,3 +159,16 @@ def test_pose_oracle_by_hand(tmp_path) -> None:
     )
     assert locrep.pose_oracle(ds, "s") == pytest.approx(2 / 3)
     assert locrep.pose_oracle(ds, "missing") is None
+
+
+def test_query_pyramid_variants_stand_beside_their_method() -> None:
+    recs = []
+    for w, base in (("a", 0.5), ("b", 0.7)):
+        for c in ("clean", *locrep.PERTURBED):
+            recs += [_rec(w, c, "bpl", base), _rec(w, c, "bpl-pyr3", base + 0.2), _rec(w, c, "vpr", base - 0.1)]
+    sec = next(s for s in locrep.tables(recs) if s.title == "Query pyramid")
+    assert sec.headers == ["condition", "bpl", "bpl-pyr3"]  # vpr has no pyramid variant here
+    crop = next(r for r in sec.rows if r[0] == "rot+crop")
+    assert crop[1].startswith("0.600 ±") and crop[2].startswith("0.800 ±")
+    assert sec.rows[-1][0] == "average of the 4 perturbations" and sec.rows[-1][2].startswith("0.800")
+    assert all(s.title != "Other methods (clean query streams)" for s in locrep.tables(recs))

@@ -452,7 +452,10 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             ],
         )
     )
-    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES]
+    pyramid = _pyramid_section(acc, methods, conditions)
+    if pyramid is not None:
+        sections.append(pyramid)
+    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES and not _PYRAMID.fullmatch(m)]
     if other:
         sections.append(
             Section(
@@ -463,6 +466,35 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             )
         )
     return sections
+
+
+_PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
+
+
+def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
+    """Each method beside its query-pyramid variants (``<name>-pyrS``), per condition."""
+    variants = [m for m in methods if _PYRAMID.fullmatch(m) and _PYRAMID.fullmatch(m)["base"] in methods]
+    if not variants:
+        return None
+    bases = [b for b in methods if any(_PYRAMID.fullmatch(v)["base"] == b for v in variants)]
+    cols = [m for b in bases for m in (b, *[v for v in variants if _PYRAMID.fullmatch(v)["base"] == b])]
+    rows = [[c, *[_cell(acc, c, m) for m in cols]] for c in conditions]
+    if any(c in conditions for c in PERTURBED):
+        avg = ["average of the 4 perturbations"]
+        for m in cols:
+            mean, std = _mean_std(_pooled(acc, m))
+            avg.append(fmt_pm(mean, std, 3))
+        rows.append(avg)
+    return Section(
+        "Query pyramid",
+        [
+            "`<name>-pyrS`: the method with each query frame also encoded shrunk to 2^-1/2, 1/2, ... of its size "
+            "(S scales), a vertex's distance the minimum over the scales after matching each scale's distance "
+            "quantiles to the full-size ones (docs/localization.md; not in the paper). Cells: mean ± std over worlds."
+        ],
+        ["condition", *cols],
+        rows,
+    )
 
 
 def protocol_tables(records: list[dict[str, Any]]) -> list[Section]:
