@@ -244,7 +244,7 @@ def distances_to(
     A query pyramid [S x D] (one row per scale, :func:`query_scales`) is as far from a vertex as
     its nearest row, after each row's distances are put in the units of row 0: a shrunk frame
     has fewer keypoints, so its descriptor is farther from every vertex and a raw minimum would
-    nearly always pick row 0. Row s is mapped affinely so that its median and its 2.5-97.5 %
+    mostly keep row 0. Row s is mapped affinely so that its median and its 2.5-97.5 %
     spread over the vertices equal row 0's (:func:`scale_match`, the quantiles of the adaptive
     lambda); ``scale_match`` passes that map in, computed on other vertices (the shortlist's
     sample), otherwise it comes from ``descriptors`` themselves.
