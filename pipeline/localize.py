@@ -90,7 +90,6 @@ __all__ = [
     "query_descriptors",
     "query_scales",
     "replay",
-    "scale_match",
 ]
 
 log = logging.getLogger(__name__)
@@ -245,17 +244,16 @@ def distances_to(
     its nearest row, after each row's distances are put in the units of row 0: a shrunk frame
     has fewer keypoints, so its descriptor is farther from every vertex and a raw minimum would
     mostly keep row 0. Row s is mapped affinely so that its median and its 2.5-97.5 %
-    spread over the vertices equal row 0's (:func:`scale_match`, the quantiles of the adaptive
-    lambda); ``scale_match`` passes that map in, computed on other vertices (the shortlist's
-    sample), otherwise it comes from ``descriptors`` themselves.
+    spread over the vertices equal row 0's (the quantiles of the adaptive lambda);
+    ``scale_match`` passes that (gain, offset) map in, computed on other vertices (the
+    shortlist's sample), otherwise it comes from ``descriptors`` themselves.
     """
     q = np.asarray(query, dtype=np.float32)
     if sq_norms is None:
         sq_norms = np.einsum("ij,ij->i", descriptors, descriptors)
     if q.ndim == 2 and q.shape[0] > 1:
         rows = _row_distances(q, descriptors, sq_norms, kind)
-        gain, offset = scale_match if scale_match is not None else _scale_match(rows)
-        return (rows * gain[:, None] + offset[:, None]).min(axis=0)
+        return _matched_min(rows, scale_match if scale_match is not None else _scale_match(rows))
     q = q.ravel()
     d = sq_norms + float(q @ q) - 2.0 * (descriptors @ q)
     d = np.maximum(d.astype(np.float64), 0.0)
@@ -281,15 +279,10 @@ def _scale_match(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gain, offset
 
 
-def scale_match(
-    query: np.ndarray, descriptors: np.ndarray, sq_norms: np.ndarray | None = None, kind: str = "l2sq"
-) -> tuple[np.ndarray, np.ndarray]:
-    """The per-scale (gain, offset) that :func:`distances_to` applies to a query pyramid [S x D],
-    estimated on ``descriptors`` (e.g. a vertex sample)."""
-    q = np.asarray(query, dtype=np.float32).reshape(-1, np.asarray(descriptors).shape[1])
-    if sq_norms is None:
-        sq_norms = np.einsum("ij,ij->i", descriptors, descriptors)
-    return _scale_match(_row_distances(q, descriptors, sq_norms, kind))
+def _matched_min(rows: np.ndarray, match: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Per vertex, the smallest of the rows of distances [S x N] after the (gain, offset) map."""
+    gain, offset = match
+    return (rows * gain[:, None] + offset[:, None]).min(axis=0)
 
 
 def _quantiles(d: np.ndarray, qs: tuple[float, ...]) -> list[float]:
@@ -546,9 +539,14 @@ class BPLFilter:
         short = np.unique(ids[ids >= 0]) if q.shape[0] > 1 else ids[0][ids[0] >= 0]
         cand = np.concatenate([short, support])  # duplicates are harmless
         ref_z, ref_sq = (self.descriptors, self.sq_norms) if self._sample is None else (self._sample_z, self._sample_sq)
-        match = scale_match(q, ref_z, ref_sq, self.cfg.distance) if q.shape[0] > 1 else None
+        match = None
+        if q.shape[0] > 1:  # a query pyramid: scales matched on the sample, then applied to the candidates
+            ref_rows = _row_distances(q, ref_z, ref_sq, self.cfg.distance)
+            match = _scale_match(ref_rows)
+            d_sample = _matched_min(ref_rows, match)
+        else:
+            d_sample = distances_to(q, ref_z, ref_sq, self.cfg.distance)
         d_cand = distances_to(q, self.descriptors[cand], self.sq_norms[cand], self.cfg.distance, match)
-        d_sample = distances_to(q, ref_z, ref_sq, self.cfg.distance, match)
         lam = self._lambda(d_sample)
         d_worst = float(d_cand[: short.size].max()) if short.size else float(d_cand.max())
         beyond = d_sample[d_sample > d_worst]

@@ -72,6 +72,7 @@ __all__ = [
     "WindowAverageLocalizer",
     "make_localizer",
     "method_config",
+    "split_pyramid",
 ]
 
 METHODS = (
@@ -95,14 +96,22 @@ METHODS = (
 # METHODS without the names that only restate the defaults (bpl-k3 = bpl-lambda-fixed = bpl).
 DISTINCT_METHODS = tuple(m for m in METHODS if m not in ("bpl-k3", "bpl-lambda-fixed"))
 DEFAULT_WINDOW = 5
+_PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
+
+
+def split_pyramid(method: str) -> tuple[str, int]:
+    """``(base method, query_pyramid)`` of a method name: ``bpl-k2-pyr3`` -> ``("bpl-k2", 3)``,
+    a name without the ``-pyrS`` suffix -> ``(method, 1)``."""
+    m = _PYRAMID.fullmatch(method)
+    return (m["base"], int(m["levels"])) if m else (method, 1)
 
 
 def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
     """The effective config of a method (BPL ablations override fields of ``cfg``)."""
     rep = dataclasses.replace
-    m = re.fullmatch(r"(.+)-pyr(\d)", method)
-    if m:
-        return rep(method_config(m.group(1), cfg), query_pyramid=int(m.group(2)))
+    base, levels = split_pyramid(method)
+    if base != method:
+        return rep(method_config(base, cfg), query_pyramid=levels)
     if method in ("bpl", "vpr", "placenav") or re.fullmatch(r"seq(-avg)?(-w\d+)?", method):
         return cfg
     m = re.fullmatch(r"bpl-k(\d)", method)
@@ -127,7 +136,7 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
 
 def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
     """A ready localizer for ``method`` on map ``md`` (``cfg`` from :func:`method_config`)."""
-    method = re.sub(r"-pyr\d$", "", method)  # the pyramid is in cfg.query_pyramid
+    method, _ = split_pyramid(method)  # the pyramid is in cfg.query_pyramid
     if method.startswith("bpl"):
         return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
     if method == "vpr":

@@ -33,6 +33,7 @@ import numpy as np
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json, write_json
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
+from pipeline.replay.baselines import split_pyramid
 from pipeline.report.markdown import Section, fmt, fmt_pm
 
 __all__ = ["PAPER_LOCALIZATION", "aggregate", "collect", "main", "tables"]
@@ -455,7 +456,7 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
     pyramid = _pyramid_section(acc, methods, conditions)
     if pyramid is not None:
         sections.append(pyramid)
-    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES and not _PYRAMID.fullmatch(m)]
+    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES and split_pyramid(m)[1] == 1]
     if other:
         sections.append(
             Section(
@@ -468,16 +469,12 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
     return sections
 
 
-_PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
-
-
 def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
     """Each method beside its query-pyramid variants (``<name>-pyrS``), per condition."""
-    variants = [m for m in methods if _PYRAMID.fullmatch(m) and _PYRAMID.fullmatch(m)["base"] in methods]
-    if not variants:
+    base_of = {m: b for m, (b, levels) in ((m, split_pyramid(m)) for m in methods) if levels > 1 and b in methods}
+    if not base_of:
         return None
-    bases = [b for b in methods if any(_PYRAMID.fullmatch(v)["base"] == b for v in variants)]
-    cols = [m for b in bases for m in (b, *[v for v in variants if _PYRAMID.fullmatch(v)["base"] == b])]
+    cols = [m for b in methods if b in base_of.values() for m in (b, *[v for v in base_of if base_of[v] == b])]
     rows = [[c, *[_cell(acc, c, m) for m in cols]] for c in conditions]
     if any(c in conditions for c in PERTURBED):
         avg = ["average of the 4 perturbations"]
