@@ -267,6 +267,18 @@ TABLES: dict[str, Table] = {
             C("subgoal", pa.int32(), "Current subgoal vertex."),
             C("replanned", pa.bool_(), "A replan happened at this step."),
         ),
+        _t(
+            "workflow_jobs",
+            1,
+            "Snakemake jobs of a workflow folder (`pipeline timings WORKDIR --out DIR`), one row per job.",
+            C("rule", pa.string(), "Snakemake rule."),
+            C("output", pa.string(), "First output file of the job (sorted), relative to the workflow folder."),
+            C("start_unix_s", pa.float64(), "Job start, seconds since 1970-01-01 UTC."),
+            C("end_unix_s", pa.float64(), "Job end, seconds since 1970-01-01 UTC."),
+            C("seconds", pa.float64(), "Job wall time, s."),
+            C("incomplete", pa.bool_(), "Snakemake marked the output incomplete (the job was interrupted)."),
+            where="WORKDIR/timings",
+        ),
     ]
 }
 del C

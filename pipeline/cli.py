@@ -225,6 +225,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     return insp.main(Path(args.run), as_json=args.json)
 
 
+def cmd_timings(args: argparse.Namespace) -> int:
+    from pipeline import timings
+
+    print(timings.main(Path(args.workdir), out_dir=args.out, title=args.title), end="")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from pipeline import demo
 
@@ -404,6 +411,14 @@ def make_parser() -> argparse.ArgumentParser:
     i.add_argument("run", metavar="RUN_DIR")
     i.add_argument("--json", action="store_true", help="machine-readable output")
     i.set_defaults(func=cmd_inspect)
+
+    tm = sub.add_parser(
+        "timings", parents=[common], help="where a Snakemake run's time went, per rule (from .snakemake/metadata)"
+    )
+    tm.add_argument("workdir", metavar="WORKDIR", help="the folder Snakemake ran in (holds .snakemake/)")
+    tm.add_argument("--out", metavar="DIR", help="also write DIR/workflow_jobs.parquet and DIR/timings.md")
+    tm.add_argument("--title", default="Workflow timings", help="heading of the Markdown")
+    tm.set_defaults(func=cmd_timings)
 
     d = sub.add_parser("demo", parents=[common], help="generate a small world, map it, evaluate and localize")
     d.add_argument("--out", default="data/demo", help="demo folder (world/ and run/ inside)")

@@ -20,6 +20,7 @@ COMMANDS = [
     "navigate",
     "report",
     "inspect",
+    "timings",
     "demo",
 ]
 
@@ -45,6 +46,7 @@ def test_missing_run_dir_is_one_line(cli, tmp_path):
         ["evaluate", str(tmp_path / "nope"), "--gt", str(tmp_path)],
         ["localize", str(tmp_path / "nope"), "--stream", str(tmp_path)],
         ["reconstruct", str(tmp_path / "nope")],
+        ["timings", str(tmp_path)],  # a folder Snakemake never ran in
     ):
         res = cli(*args)
         assert res.returncode == 2, args

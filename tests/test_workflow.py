@@ -9,7 +9,8 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.artifacts import read_json, read_meta
+from pipeline import timings
+from pipeline.artifacts import read_json, read_meta, read_table
 
 ROOT = Path(__file__).resolve().parent.parent
 SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
@@ -140,3 +141,25 @@ def test_real_run_matches_build(tmp_path):
     ea, eb = pq.read_table(run / "edges.parquet").to_pandas(), pq.read_table(other / "edges.parquet").to_pandas()
     assert ea.equals(eb)
     assert (run / "localization" / "stream00__clean__bpl.parquet").is_file()
+    _check_timings(tmp_path, run)
+
+
+def _check_timings(workdir, run):
+    """`pipeline timings` on the real run: one row per job (not per output), every stage rule there."""
+    text = timings.main(workdir, out_dir=workdir / "timings", title="Demo workflow")
+    jobs = read_table(workdir / "timings" / "workflow_jobs.parquet", "workflow_jobs").to_pandas()
+    assert (workdir / "timings" / "timings.md").read_text() == text
+    stages = ("map_ingest", "map_describe", "map_calibrate", "map_retrieve", "map_verify", "map_prune", "evaluate")
+    for rule in ("simulate", "shared_features", *stages):
+        assert rule in set(jobs["rule"]), rule
+        assert f"| {rule} |" in text, rule
+    # simulate writes several files but is one job; the map stages run once per run directory
+    assert (jobs["rule"] == "simulate").sum() == 1
+    assert (jobs["rule"] == "map_calibrate").sum() == 1
+    calib = jobs[jobs["rule"] == "map_calibrate"].iloc[0]
+    assert calib["output"] in {
+        str(p.relative_to(workdir)) for p in (run / "calibration.json", run / "calibration_samples.parquet")
+    }
+    assert (jobs["seconds"] >= 0).all() and (jobs["end_unix_s"] >= jobs["start_unix_s"]).all()
+    assert not jobs["incomplete"].any()
+    assert jobs["start_unix_s"].is_monotonic_increasing
