@@ -55,10 +55,13 @@ def test_hash_is_stable_and_sensitive():
 
 
 def test_yaml_configs_validate(tmp_path):
-    for name in ("default.yaml", "demo.yaml"):
-        data = C.load_yaml(ROOT / "workflows" / "config" / name)
+    configs = sorted(p for p in (ROOT / "workflows" / "config").glob("*.yaml") if p.name != "config.schema.yaml")
+    assert {"default.yaml", "demo.yaml", "paper.yaml", "localization-dev.yaml"} <= {p.name for p in configs}
+    for path in configs:  # every committed workflow config passes the schema and builds its sections
+        data = C.load_yaml(path)
         C.build_config(None, data.get("build", {}))
         C.from_dict(C.SimConfig, data.get("sim", {}), "sim")
+        C.from_dict(C.LocalizeConfig, data.get("localize", {}), "localize")
     bad = tmp_path / "bad.yaml"
     bad.write_text("worlds: [kitchen]\n")
     with pytest.raises(UserError, match=r"bad\.yaml"):

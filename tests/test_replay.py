@@ -290,3 +290,32 @@ def test_kitti_adapter_on_shared_data(tmp_path) -> None:
     imgs = read_table(ds.images, "dataset_images").to_pydict()
     fr = read_table(ds.stream("query") / "frames.parquet", "frames").to_pydict()
     assert len(imgs["file"]) + len(fr["file"]) == len(os.listdir(SHARED / "kitti_seq1" / "image_l"))
+
+
+def _oracle_module():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "oracle_prior.py"
+    spec = importlib.util.spec_from_file_location("oracle_prior", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_oracle_prior_script(tmp_path, capsys) -> None:
+    """scripts/oracle_prior.py: exact queries are always placed right from a perfect prior; noisy
+    ones are scored per step as right / one GT hop off / farther, and the table adds up."""
+    oracle = _oracle_module()
+    exact = make_world("loop", size=20, steps=30, query_noise=0.0, seed=3, alias_share=0.0)
+    run, ds = write_synthetic(exact, tmp_path / "exact")
+    steps = oracle.oracle_steps(run, ds.stream("walk"), "clean", "bpl", LocalizeConfig())
+    assert steps == [0] * 29  # every step t >= 1 of a stream whose frames all have truth
+    noisy = make_world("loop", size=30, steps=80, query_noise=2.2, seed=11, alias_share=0.3)
+    run, ds = write_synthetic(noisy, tmp_path / "noisy")
+    steps = oracle.oracle_steps(run, ds.stream("walk"), "clean", "bpl", LocalizeConfig())
+    assert len(steps) == 79 and set(steps) <= {0, 1, 2} and 0 < steps.count(0) < 79
+    assert oracle.main([str(run.root), "--streams", "walk", "--conditions", "clean"]) == 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| clean |"))
+    cells = [float(c) for c in row.strip("|").split("|")[2:]]
+    assert row.startswith("| clean | 79 |") and abs(sum(cells) - 1.0) < 2e-3
+    assert cells[0] == pytest.approx(steps.count(0) / 79, abs=1e-3)
