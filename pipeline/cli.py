@@ -228,7 +228,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_timings(args: argparse.Namespace) -> int:
     from pipeline import timings
 
-    print(timings.main(Path(args.workdir), out_dir=args.out, title=args.title), end="")
+    print(timings.main(Path(args.workdir), out_dir=args.out, title=args.title, group=args.group), end="")
     return 0
 
 
@@ -418,6 +418,12 @@ def make_parser() -> argparse.ArgumentParser:
     tm.add_argument("workdir", metavar="WORKDIR", help="the folder Snakemake ran in (holds .snakemake/)")
     tm.add_argument("--out", metavar="DIR", help="also write DIR/workflow_jobs.parquet and DIR/timings.md")
     tm.add_argument("--title", default="Workflow timings", help="heading of the Markdown")
+    tm.add_argument(
+        "--group",
+        metavar="REGEX",
+        help="also sum job time by the regex's first capture group in each output path, "
+        "e.g. 'runs/[^/]+/([^/]+)/' (condition) or 'runs/([^/]+)/' (world)",
+    )
     tm.set_defaults(func=cmd_timings)
 
     d = sub.add_parser("demo", parents=[common], help="generate a small world, map it, evaluate and localize")

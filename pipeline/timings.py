@@ -8,7 +8,8 @@ last wrote it). This command turns those records into
   or pandas, and
 - ``timings.md``: per rule the number of jobs, the summed job time, mean and longest job, and the
   share of all job time; above it the run's span (first start to last end), the summed job time and
-  their ratio (how many jobs ran at once on average).
+  their ratio (how many jobs ran at once on average); with ``--group REGEX`` also the job time per
+  first capture group of the regex in the output path (per world, condition, method, ...).
 
 A job with several outputs has one record per output; they share the job's hash and end time and
 count once. Records are those of the *last* time each output was made: for a run resumed after a
@@ -20,6 +21,7 @@ from __future__ import annotations
 import base64
 import json
 import logging
+import re
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,7 +31,7 @@ import pyarrow as pa
 from pipeline.artifacts import TABLES, atomic_path, read_table, write_table
 from pipeline.errors import UserError
 
-__all__ = ["RuleTime", "collect", "main", "per_rule", "render_markdown"]
+__all__ = ["RuleTime", "collect", "main", "per_group", "per_rule", "render_markdown"]
 
 log = logging.getLogger(__name__)
 
@@ -102,6 +104,23 @@ def per_rule(jobs: pa.Table) -> list[RuleTime]:
     return sorted(out, key=lambda t: (-t.seconds, t.rule))
 
 
+def per_group(jobs: pa.Table, pattern: str) -> list[tuple[str, int, float]]:
+    """(group, jobs, summed seconds) by the first capture group of ``pattern`` searched in each
+    job's output path (e.g. ``runs/[^/]+/([^/]+)/`` groups the map stages by condition); jobs
+    whose output does not match are the group '(other)'. Most expensive first."""
+    try:
+        rx = re.compile(pattern)
+    except re.error as exc:
+        raise UserError("--group", f"not a regular expression: {exc}") from None
+    if rx.groups < 1:
+        raise UserError("--group", f"the pattern '{pattern}' needs a capture group, e.g. 'runs/([^/]+)/'")
+    acc: dict[str, list[float]] = {}
+    for out, s in zip(jobs.column("output").to_pylist(), jobs.column("seconds").to_pylist(), strict=True):
+        m = rx.search(out)
+        acc.setdefault(m.group(1) if m else "(other)", []).append(s)
+    return sorted(((g, len(v), sum(v)) for g, v in acc.items()), key=lambda t: (-t[2], t[0]))
+
+
 def _utc(ts: float) -> str:
     return datetime.fromtimestamp(ts, tz=UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
@@ -111,7 +130,7 @@ def _hms(seconds: float) -> str:
     return f"{s // 3600} h {s % 3600 // 60:02d} min {s % 60:02d} s" if s >= 3600 else f"{s // 60} min {s % 60:02d} s"
 
 
-def render_markdown(jobs: pa.Table, title: str = "Workflow timings") -> str:
+def render_markdown(jobs: pa.Table, title: str = "Workflow timings", group: str | None = None) -> str:
     start = min(jobs.column("start_unix_s").to_pylist())
     end = max(jobs.column("end_unix_s").to_pylist())
     span = max(end - start, 1e-9)
@@ -131,13 +150,25 @@ def render_markdown(jobs: pa.Table, title: str = "Workflow timings") -> str:
     for r in rules:
         share = r.seconds / total if total > 0 else 0.0
         lines.append(f"| {r.rule} | {r.jobs} | {_hms(r.seconds)} | {share:.1%} | {r.mean_s:.1f} s | {r.max_s:.1f} s |")
+    if group:
+        lines += [
+            "",
+            f"By group (`{group}` on the output path):",
+            "",
+            "| group | jobs | job time | share |",
+            "|---|---|---|---|",
+        ]
+        for g, n, sec in per_group(jobs, group):
+            lines.append(f"| {g} | {n} | {_hms(sec)} | {sec / total if total > 0 else 0.0:.1%} |")
     return "\n".join(lines) + "\n"
 
 
-def main(workdir: str | Path, out_dir: str | Path | None = None, title: str = "Workflow timings") -> str:
+def main(
+    workdir: str | Path, out_dir: str | Path | None = None, title: str = "Workflow timings", group: str | None = None
+) -> str:
     """Collect the job records of ``workdir``; write the table and Markdown into ``out_dir`` if given."""
     jobs = collect(workdir)
-    text = render_markdown(jobs, title)
+    text = render_markdown(jobs, title, group)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
