@@ -163,3 +163,42 @@ def _check_timings(workdir, run):
     assert (jobs["seconds"] >= 0).all() and (jobs["end_unix_s"] >= jobs["start_unix_s"]).all()
     assert not jobs["incomplete"].any()
     assert jobs["start_unix_s"].is_monotonic_increasing
+
+
+def test_one_job_per_map_gives_the_same_maps(tmp_path):
+    """map_jobs: run — one `map_build` job per map instead of one per stage; followers wait for
+    the lead map of their world and condition; the maps equal a plain `build`'s."""
+    cfg = tmp_path / "run-mode.yaml"
+    cfg.write_text(
+        DEMO.read_text().replace("datadir: data/snakemake-demo", "datadir: data/run-mode")
+        + "map_jobs: run\nconditions: [clean, noise]\nnoise_methods: [ravel]\n"
+    )
+    cfg.write_text(cfg.read_text().replace("methods:\n  ravel: fast\n", "methods:\n  ravel: fast\n  top2: fast+top2\n"))
+    res = _snakemake(tmp_path, "--cores", "2", "paper", config=cfg)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    jobs = read_table(_timings_table(tmp_path), "workflow_jobs").to_pandas()
+    assert (jobs["rule"] == "map_build").sum() == 3  # clean ravel, clean top2, noise ravel
+    assert not jobs["rule"].isin(["map_ingest", "map_verify", "map_prune"]).any()
+    build = jobs[jobs["rule"] == "map_build"].set_index("output")
+    lead, follower = (build.filter(like=f"clean/{m}/", axis=0).iloc[0] for m in ("ravel", "top2"))
+    assert follower["start_unix_s"] >= lead["end_unix_s"] - 1e-6  # the follower waited for the lead
+    data = tmp_path / "data" / "run-mode"
+    run = data / "runs" / "home-0" / "clean" / "top2"
+    assert (run / "evaluation.json").is_file() and (run / "logs" / "build.log").is_file()
+    other = tmp_path / "build-top2"
+    world, cache = data / "worlds" / "home-0", data / "cache" / "home-0-clean" / "features"
+    cmd = ["build", str(world), "--out", str(other), "--preset", "fast+top2", "--config", str(cfg)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "--quiet", *cmd, "--feature-cache", str(cache)],
+        capture_output=True,
+        text=True,
+        timeout=1200,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("descriptors.parquet", "candidates.parquet", "verified.parquet", "edges.parquet"):
+        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], name
+
+
+def _timings_table(workdir):
+    timings.main(workdir, out_dir=workdir / "timings")
+    return workdir / "timings" / "workflow_jobs.parquet"

@@ -137,6 +137,30 @@ def shared_features_marker(wildcards):
     return f"{feature_cache_of(wildcards)}/features-run/images.parquet"
 
 
+def lead_method(scene, condition):
+    """The first method (config order) mapped on a world and condition."""
+    return next(m for s, c, m in mapping_runs() if s == scene and c == condition)
+
+
+def is_lead(wildcards):
+    return wildcards.method == lead_method(wildcards.scene, wildcards.condition)
+
+
+def lead_map_of(wildcards):
+    """map_jobs = run: every other map of a world and condition waits for the lead's, so the
+    verifications they share (calibration anchors, common candidate pairs) are computed once, by
+    the lead, with both cores, and are cache hits for the rest (which then run side by side).
+    """
+    if is_lead(wildcards):
+        return []
+    lead = lead_method(wildcards.scene, wildcards.condition)
+    return [f"{run_dir(wildcards.scene, wildcards.condition, lead)}/verified.parquet"]
+
+
+def map_build_threads(wildcards):
+    return 2 if is_lead(wildcards) else 1
+
+
 N_PATHS = int(config.get("paths", {}).get("paths", 5))
 
 

@@ -1,7 +1,11 @@
-# RAVEL mapping, one rule per stage. Each rule runs `pipeline build --until STAGE`: earlier stages
-# are already fresh and skip in milliseconds, so every step is also a command a user can run by
-# hand. All methods of one world and condition share one feature cache (content-addressed).
+# RAVEL mapping. config["map_jobs"] = "stage" (default): one rule per stage, each running
+# `pipeline build --until STAGE` (earlier stages are already fresh and skip), so every step is also a
+# command a user can run by hand. "run": one job per map (`map_build`, all stages in one process),
+# for benchmarks with hundreds of maps where starting a process per stage costs more than the
+# light stages themselves (docs/architecture.md). Same artifacts either way. All methods of one
+# world and condition share one feature cache and one verification cache (content-addressed).
 RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
+MAP_JOBS = config.get("map_jobs", "stage")
 
 
 rule shared_features:
@@ -26,132 +30,165 @@ rule shared_features:
         "--feature-cache {params.cache}/features --config {params.config} --until features > {log} 2>&1"
 
 
-rule map_ingest:
-    input:
-        world_images_of,
-        shared_features_marker,
-    output:
-        f"{RUN}/images.parquet",
-    log:
-        f"{RUN}/logs/ingest.log",
-    conda:
-        CONDA_ENV
-    threads: 1
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="ingest",
-    shell:
-        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
-        "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-        "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
+if MAP_JOBS == "stage":
+
+    rule map_ingest:
+        input:
+            world_images_of,
+            shared_features_marker,
+        output:
+            f"{RUN}/images.parquet",
+        log:
+            f"{RUN}/logs/ingest.log",
+        conda:
+            CONDA_ENV
+        threads: 1
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="ingest",
+        shell:
+            "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+            "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
+            "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
+
+    use rule map_ingest as map_describe with:
+        input:
+            f"{RUN}/images.parquet",
+        output:
+            f"{RUN}/descriptors.parquet",
+        log:
+            f"{RUN}/logs/describe.log",
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="descriptors",
+
+    use rule map_ingest as map_calibrate with:
+        input:
+            f"{RUN}/descriptors.parquet",
+        output:
+            f"{RUN}/calibration.json",
+            f"{RUN}/calibration_samples.parquet",
+        log:
+            f"{RUN}/logs/calibrate.log",
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="calibrate",
+
+    use rule map_ingest as map_retrieve with:
+        input:
+            f"{RUN}/calibration.json",
+        output:
+            f"{RUN}/candidates.parquet",
+        log:
+            f"{RUN}/logs/retrieve.log",
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="retrieval",
+
+    use rule map_ingest as map_verify with:
+        input:
+            f"{RUN}/candidates.parquet",
+        output:
+            f"{RUN}/verified.parquet",
+        log:
+            f"{RUN}/logs/verify.log",
+        threads: 2
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="verify",
+
+    use rule map_ingest as map_prune with:
+        input:
+            f"{RUN}/verified.parquet",
+        output:
+            f"{RUN}/edges.parquet",
+            f"{RUN}/graph_stats.json",
+        log:
+            f"{RUN}/logs/prune.log",
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+            until="graph",
+
+else:
+
+    rule map_build:
+        input:
+            world_images_of,
+            shared_features_marker,
+            lead_map_of,
+        output:
+            f"{RUN}/images.parquet",
+            f"{RUN}/descriptors.parquet",
+            f"{RUN}/calibration.json",
+            f"{RUN}/calibration_samples.parquet",
+            f"{RUN}/candidates.parquet",
+            f"{RUN}/verified.parquet",
+            f"{RUN}/edges.parquet",
+            f"{RUN}/graph_stats.json",
+        log:
+            f"{RUN}/logs/build.log",
+        conda:
+            CONDA_ENV
+        threads: map_build_threads
+        params:
+            pipeline=PIPELINE,
+            world=world_of,
+            run=run_of,
+            preset=preset_of,
+            overrides=overrides_of,
+            cache=feature_cache_of,
+            config=CONFIGFILE,
+        shell:
+            "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+            "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
+            "--set build.verify.workers={threads} {params.overrides} --until graph > {log} 2>&1"
 
 
-use rule map_ingest as map_describe with:
-    input:
-        f"{RUN}/images.parquet",
-    output:
-        f"{RUN}/descriptors.parquet",
-    log:
-        f"{RUN}/logs/describe.log",
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="descriptors",
-
-
-use rule map_ingest as map_calibrate with:
-    input:
-        f"{RUN}/descriptors.parquet",
-    output:
-        f"{RUN}/calibration.json",
-        f"{RUN}/calibration_samples.parquet",
-    log:
-        f"{RUN}/logs/calibrate.log",
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="calibrate",
-
-
-use rule map_ingest as map_retrieve with:
-    input:
-        f"{RUN}/calibration.json",
-    output:
-        f"{RUN}/candidates.parquet",
-    log:
-        f"{RUN}/logs/retrieve.log",
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="retrieval",
-
-
-use rule map_ingest as map_verify with:
-    input:
-        f"{RUN}/candidates.parquet",
-    output:
-        f"{RUN}/verified.parquet",
-    log:
-        f"{RUN}/logs/verify.log",
-    threads: 2
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="verify",
-
-
-use rule map_ingest as map_prune with:
-    input:
-        f"{RUN}/verified.parquet",
-    output:
-        f"{RUN}/edges.parquet",
-        f"{RUN}/graph_stats.json",
-    log:
-        f"{RUN}/logs/prune.log",
-    params:
-        pipeline=PIPELINE,
-        world=world_of,
-        run=run_of,
-        preset=preset_of,
-        overrides=overrides_of,
-        cache=feature_cache_of,
-        config=CONFIGFILE,
-        until="graph",
-
-
-use rule map_ingest as map_export with:
+rule map_export:
     input:
         f"{RUN}/edges.parquet",
     output:
         f"{RUN}/colmap/database.db",
     log:
         f"{RUN}/logs/export.log",
+    conda:
+        CONDA_ENV
     params:
         pipeline=PIPELINE,
         world=world_of,
@@ -160,7 +197,10 @@ use rule map_ingest as map_export with:
         overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
-        until="export",
+    shell:
+        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+        "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
+        "--set build.verify.workers={threads} {params.overrides} --until export > {log} 2>&1"
 
 
 rule perturb_world:

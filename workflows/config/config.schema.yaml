@@ -74,6 +74,14 @@ properties:
     default:
     - bpl
     description: Localization methods (bpl and baselines) replayed on every stream.
+  map_jobs:
+    type: string
+    enum:
+    - stage
+    - run
+    default: stage
+    description: 'Snakemake jobs per map: stage = one per stage (each a `build --until STAGE` a user can rerun), run = one
+      per map (all stages in one process; for benchmarks with hundreds of maps).'
   noise_worlds:
     type: array
     items:
