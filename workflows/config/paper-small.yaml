@@ -3,6 +3,9 @@
 # every method (LightGlue costs ~0.4-1 s per pair here), VLAD-32 descriptors.
 datadir: data/paper-small
 report_name: paper-small
+# one Snakemake job per map instead of one per stage (same maps; 0.86x the wall time on home-1,
+# reports/bench/workflow.md)
+map_jobs: run
 worlds: [home-1, commercial-1]
 conditions: [clean, noise]
 methods:

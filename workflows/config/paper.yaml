@@ -7,13 +7,16 @@
 # perturbations. The committed reports ran on generator sim-2 (docs/worlds.md);
 # reports/paper-sim1 and reports/localization/paper-sim1 keep the complete sim-1 run.
 #
-# Time on this project's 2-core VM (measured in parts, see the reports' "How this was produced"):
-# the clean mapping of the ten worlds with the 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per
-# world, cnn-gem ~2-3 min per world, ravel-nz + no-msf-nz ~1 min per world: `make paper` about
-# 2 h 10 min (never run in one piece; a one-piece start on a fresh VM on 2026-12-16 at commit 3417bb6,
-# beside a small side job, finished 4 of the 20 feature sets and 187 of the 1252 jobs in 53 min before
-# it was stopped for time, and Snakemake itself kept ~30 % of a core busy scheduling the DAG: expect
-# more than the sum of the parts). The replays of
+# Time on this project's 2-core VM: `make paper` has not completed in one piece. A one-piece run from
+# nothing on the idle VM (2026-12-16, commit e536a20, one job per stage) finished 7 of the 20 world x
+# condition sets in 65 min and was stopped: about 8 min per set, ~2 h 45 min for the whole, above the
+# issue's 2.5 h (reports/paper/attempt-timings.md: per rule, feature extraction ~4.6 min per set,
+# cnn-gem ~3 min per world, and 2.3 s of every stage job spent starting the process). Hence
+# `map_jobs: run` below (one job per map, same maps): 0.86x the wall time of one job per stage on a
+# paper-small world (reports/bench/workflow.md), which would put the whole near 2 h 20 min, not yet
+# measured in one piece. The parts behind the committed reports: clean mapping of the ten worlds
+# with 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per world, cnn-gem ~2-3 min per world,
+# ravel-nz + no-msf-nz ~1 min per world. The replays of
 # `make paper-localization`: the node paths' clean replays ~20 min once the maps exist, each query
 # perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
 # about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
@@ -29,6 +32,8 @@
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
 report_name: paper
+# one Snakemake job per map instead of one per stage (same maps; docs/architecture.md)
+map_jobs: run
 worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
 conditions: [clean, noise]
 methods:
