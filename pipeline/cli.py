@@ -113,7 +113,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 def cmd_reconstruct(args: argparse.Namespace) -> int:
 
     fn = _stage("pipeline.colmap_export", "reconstruct", "reconstruct")
-    out = fn(_existing_run(args.run))
+    out = fn(_existing_run(args.run), threads=args.threads)
     print(f"reconstruction written to {out}")
     return 0
 
@@ -343,6 +343,12 @@ def make_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("reconstruct", parents=[common], help="SfM with pycolmap on RUN/colmap/database.db")
     r.add_argument("run", metavar="RUN_DIR")
+    r.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="COLMAP mapper threads (default 1: repeatable; more or -1 = all cores: faster, not repeatable)",
+    )
     r.set_defaults(func=cmd_reconstruct)
 
     e = sub.add_parser("evaluate", parents=[common, cfg], help="score a map against ground truth")

@@ -226,9 +226,18 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     return run.colmap_db
 
 
-def reconstruct(run: RunLayout) -> Path:
-    """pycolmap.incremental_mapping on run.colmap_db; writes the models and run.sparse_dir/summary.json."""
+def reconstruct(run: RunLayout, threads: int = 1) -> Path:
+    """pycolmap.incremental_mapping on run.colmap_db; writes the models and run.sparse_dir/summary.json.
+
+    ``threads = 1`` (default) makes the reconstruction repeatable: COLMAP's RANSAC is seeded
+    (``random_seed = 0``) but its bundle adjustment (Ceres) sums in thread order, so with more
+    threads two runs on the same database can register different images. More threads (-1 = all
+    cores) is faster on large collections, not repeatable.
+    """
     import pycolmap
+
+    if threads == 0 or threads < -1:
+        raise UserError("--threads", f"must be a positive count or -1 (all cores), got {threads}")
 
     if not run.colmap_db.is_file():
         raise UserError(run.colmap_db, "file not found; run the COLMAP export first")
@@ -238,6 +247,7 @@ def reconstruct(run: RunLayout) -> Path:
     run.sparse_dir.mkdir(parents=True)
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = 0
+    opts.num_threads = threads
     opts.extract_colors = image_root.is_dir()
     recs = pycolmap.incremental_mapping(str(run.colmap_db), str(image_root), str(run.sparse_dir), opts)
     models = []

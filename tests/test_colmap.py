@@ -18,6 +18,7 @@ import pytest
 
 from pipeline.artifacts import RunLayout, read_table, write_json, write_table
 from pipeline.config import build_config
+from pipeline.errors import UserError
 from pipeline.features.store import LocalFeatures
 
 W, H, F = 640, 480, 420.0
@@ -136,6 +137,11 @@ def test_incremental_mapping_registers_images(exported) -> None:
     summary = json.loads((run.sparse_dir / "summary.json").read_text())
     assert summary["registered_images"] >= 3
     assert summary["points"] > 100 and summary["mean_reprojection_error_px"] < 2.0
+    # one mapper thread (the default) is repeatable: bundle adjustment sums in a fixed order
+    colmap_export.reconstruct(run)
+    assert json.loads((run.sparse_dir / "summary.json").read_text()) == summary
+    with pytest.raises(UserError, match="--threads"):
+        colmap_export.reconstruct(run, threads=0)
 
 
 def test_unknown_camera_gives_one_camera_per_image(tmp_path: Path) -> None:
