@@ -139,7 +139,9 @@ def test_incremental_mapping_registers_images(exported) -> None:
     assert summary["points"] > 100 and summary["mean_reprojection_error_px"] < 2.0
     # one mapper thread (the default) is repeatable: bundle adjustment sums in a fixed order
     colmap_export.reconstruct(run)
-    assert json.loads((run.sparse_dir / "summary.json").read_text()) == summary
+    again = json.loads((run.sparse_dir / "summary.json").read_text())
+    assert again.pop("_meta")["created_at"] and summary.pop("_meta")  # provenance differs in time only
+    assert again == summary
     with pytest.raises(UserError, match="--threads"):
         colmap_export.reconstruct(run, threads=0)
 
