@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from pipeline.artifacts import TABLES, atomic_path, read_table, write_table
+from pipeline.artifacts import TABLES, atomic_path, write_table
 from pipeline.errors import UserError
 
 __all__ = ["RuleTime", "collect", "main", "per_group", "per_rule", "render_markdown"]
@@ -76,14 +76,12 @@ def collect(workdir: str | Path) -> pa.Table:
             job = jobs[key]
             job["output"] = min(job["output"], output)
             job["start_unix_s"] = min(job["start_unix_s"], start)
-            job["seconds"] = max(0.0, job["end_unix_s"] - job["start_unix_s"])
             continue
         jobs[key] = {
             "rule": rule,
             "output": output,
             "start_unix_s": start,
             "end_unix_s": end,
-            "seconds": max(0.0, end - start),
             "incomplete": bool(rec.get("incomplete", False)),
         }
     if unreadable:
@@ -91,15 +89,15 @@ def collect(workdir: str | Path) -> pa.Table:
     if not jobs:
         raise UserError(meta_dir, "holds no readable Snakemake job records")
     rows = sorted(jobs.values(), key=lambda r: (r["start_unix_s"], r["output"]))
+    for r in rows:
+        r["seconds"] = max(0.0, r["end_unix_s"] - r["start_unix_s"])
     spec = TABLES["workflow_jobs"]
     return pa.table({c: [r[c] for r in rows] for c in spec.names}, schema=spec.schema())
 
 
 def per_rule(jobs: pa.Table) -> list[RuleTime]:
     """Summed, mean and longest job time per rule, the most expensive rule first."""
-    by_rule: dict[str, list[float]] = {}
-    for rule, s in zip(jobs.column("rule").to_pylist(), jobs.column("seconds").to_pylist(), strict=True):
-        by_rule.setdefault(rule, []).append(s)
+    by_rule = _seconds_by(jobs, jobs.column("rule").to_pylist())
     out = [RuleTime(r, len(v), sum(v), sum(v) / len(v), max(v)) for r, v in by_rule.items()]
     return sorted(out, key=lambda t: (-t.seconds, t.rule))
 
@@ -114,11 +112,17 @@ def per_group(jobs: pa.Table, pattern: str) -> list[tuple[str, int, float]]:
         raise UserError("--group", f"not a regular expression: {exc}") from None
     if rx.groups < 1:
         raise UserError("--group", f"the pattern '{pattern}' needs a capture group, e.g. 'runs/([^/]+)/'")
-    acc: dict[str, list[float]] = {}
-    for out, s in zip(jobs.column("output").to_pylist(), jobs.column("seconds").to_pylist(), strict=True):
-        m = rx.search(out)
-        acc.setdefault(m.group(1) if m else "(other)", []).append(s)
+    keys = [m.group(1) if m else "(other)" for m in map(rx.search, jobs.column("output").to_pylist())]
+    acc = _seconds_by(jobs, keys)
     return sorted(((g, len(v), sum(v)) for g, v in acc.items()), key=lambda t: (-t[2], t[0]))
+
+
+def _seconds_by(jobs: pa.Table, keys: list[str]) -> dict[str, list[float]]:
+    """The jobs' seconds grouped by ``keys`` (one key per job)."""
+    acc: dict[str, list[float]] = {}
+    for key, s in zip(keys, jobs.column("seconds").to_pylist(), strict=True):
+        acc.setdefault(key, []).append(s)
+    return acc
 
 
 def _utc(ts: float) -> str:
@@ -173,7 +177,6 @@ def main(
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         write_table(out / "workflow_jobs.parquet", "workflow_jobs", jobs)
-        read_table(out / "workflow_jobs.parquet", "workflow_jobs")  # round-trip check of the contract
         with atomic_path(out / "timings.md") as tmp:
             Path(tmp).write_text(text)
         log.info("wrote %s and %s (%d jobs)", out / "workflow_jobs.parquet", out / "timings.md", jobs.num_rows)
