@@ -6,6 +6,13 @@
 # world and condition share one feature cache and one verification cache (content-addressed).
 RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 MAP_JOBS = config.get("map_jobs", "stage")
+# The command of every map rule: `build` of one run up to params.until (the stage rules, map_build
+# and map_export differ only in that and in their outputs).
+MAP_BUILD = (
+    "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+    "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
+    "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
+)
 
 
 rule shared_features:
@@ -53,9 +60,7 @@ if MAP_JOBS == "stage":
             config=CONFIGFILE,
             until="ingest",
         shell:
-            "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
-            "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-            "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
+            MAP_BUILD
 
     use rule map_ingest as map_describe with:
         input:
@@ -174,10 +179,9 @@ else:
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
+            until="graph",
         shell:
-            "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
-            "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-            "--set build.verify.workers={threads} {params.overrides} --until graph > {log} 2>&1"
+            MAP_BUILD
 
 
 rule map_export:
@@ -197,10 +201,9 @@ rule map_export:
         overrides=overrides_of,
         cache=feature_cache_of,
         config=CONFIGFILE,
+        until="export",
     shell:
-        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
-        "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
-        "--set build.verify.workers={threads} {params.overrides} --until export > {log} 2>&1"
+        MAP_BUILD
 
 
 rule perturb_world:
