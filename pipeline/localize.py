@@ -77,6 +77,7 @@ __all__ = [
     "BPLFilter",
     "Localizer",
     "MapData",
+    "ReplayInputs",
     "StepResult",
     "TransitionModel",
     "adaptive_lambda",
@@ -90,6 +91,7 @@ __all__ = [
     "query_descriptors",
     "query_scales",
     "replay",
+    "replay_inputs",
 ]
 
 log = logging.getLogger(__name__)
@@ -1013,6 +1015,34 @@ def _valid_sets(stream_dir: Path, n_frames: int) -> list[set[int]] | None:
     return [{int(v) for v in row} for row in valid]
 
 
+@dataclass
+class ReplayInputs:
+    """Everything a replay of one stream needs (:func:`replay_inputs`)."""
+
+    map: MapData
+    stream: dict[str, Any]  # the stream's frames table, column -> list
+    cfg: LocalizeConfig  # the method's configuration (``method_config``)
+    queries: np.ndarray  # [F x D] query descriptors under the condition
+    true_node: list[int | None]  # GT node of each frame (None: unknown)
+    valid: list[set[int]] | None  # per frame, every node that counts as correct (valid_nodes.json)
+
+
+def replay_inputs(
+    cfg: LocalizeConfig, run: RunLayout, stream_dir: Path, condition: str = "clean", method: str = "bpl"
+) -> ReplayInputs:
+    """Read the map, the stream and its truth, and encode the stream's queries under ``condition``."""
+    from pipeline.replay.baselines import method_config
+
+    stream_dir = Path(stream_dir)
+    data = _read_stream(stream_dir)
+    md = load_map(run, stream_dir)
+    mcfg = method_config(method, cfg)  # validates the method name
+    n_frames = len(data["t"])
+    queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, mcfg.seed, mcfg.query_pyramid)
+    true_node = [None if v is None else int(v) for v in data["node_id"]]
+    return ReplayInputs(md, data, mcfg, queries, true_node, _valid_sets(stream_dir, n_frames))
+
+
 def main(
     cfg: LocalizeConfig,
     run: RunLayout,
@@ -1029,16 +1059,14 @@ def main(
     mean update latency. Skips when the output is fresh.
     """
     from pipeline.replay import metrics
-    from pipeline.replay.baselines import make_localizer, method_config
+    from pipeline.replay.baselines import make_localizer
 
     start = time.perf_counter()
     stream_dir = Path(stream_dir)
-    data = _read_stream(stream_dir)
-    md = load_map(run, stream_dir)
-    mcfg = method_config(method, cfg)  # validates the method name
+    inp = replay_inputs(cfg, run, stream_dir, condition, method)
+    md, data, mcfg, queries, true_node = inp.map, inp.stream, inp.cfg, inp.queries, inp.true_node
     out = Path(out) if out is not None else output_path(run, stream_dir, condition, method)
     n_frames = len(data["t"])
-    queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, cfg.seed, mcfg.query_pyramid)
     chash = config_hash(mcfg, method, condition)
     fp = fingerprint(md.edges_fp, md.descriptors_fp, file_fingerprint(stream_dir / "frames.parquet"), len(queries))
     summary_path = out.with_suffix(".json")
@@ -1049,10 +1077,8 @@ def main(
     localizer = make_localizer(method, mcfg, md)
     res = replay(localizer, queries, desc=f"{method} {stream_dir.name}")
     est_node = md.vertex_node[res["estimate"]]
-    true_node = [None if v is None else int(v) for v in data["node_id"]]
-    valid = _valid_sets(stream_dir, n_frames)
     has_gt = (md.vertex_node >= 0).any() and any(v is not None for v in true_node)
-    correct = metrics.correct_frames(est_node, true_node, valid) if has_gt else [None] * n_frames
+    correct = metrics.correct_frames(est_node, true_node, inp.valid) if has_gt else [None] * n_frames
     top5_ids = [[int(md.vertex_ids[v]) for v in row if v >= 0] for row in res["top5"]]
     write_table(
         out,
@@ -1092,7 +1118,7 @@ def main(
         difficult = [bool(x) for x in data.get("difficult", [None] * n_frames)]
         summary.update(
             metrics.summarize(
-                est_node, true_node, correct, valid=valid, gt_adjacency=md.gt_adjacency, difficult=difficult
+                est_node, true_node, correct, valid=inp.valid, gt_adjacency=md.gt_adjacency, difficult=difficult
             )
         )
         summary["reconverge_frames"] = [metrics.reconverge_frames(correct, k) for k in kidnaps]

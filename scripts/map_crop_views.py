@@ -81,17 +81,9 @@ class TwoViewDistances:
 
 
 def accuracy(run: RunLayout, stream_dir: Path, condition: str, method: str) -> float:
-    md = loc.load_map(run, stream_dir)
-    data = loc._read_stream(stream_dir)
-    n = len(data["t"])
-    cfg = baselines.method_config(method, LocalizeConfig())
-    queries = loc.query_descriptors(md, stream_dir, n, data["file"], condition, cfg.seed, cfg.query_pyramid)
-    res = loc.replay(baselines.make_localizer(method, cfg, md), queries, desc=method)
-    correct = metrics.correct_frames(
-        md.vertex_node[res["estimate"]],
-        [None if v is None else int(v) for v in data["node_id"]],
-        loc._valid_sets(stream_dir, n),
-    )
+    inp = loc.replay_inputs(LocalizeConfig(), run, stream_dir, condition, method)
+    res = loc.replay(baselines.make_localizer(method, inp.cfg, inp.map), inp.queries, desc=method)
+    correct = metrics.correct_frames(inp.map.vertex_node[res["estimate"]], inp.true_node, inp.valid)
     return float(np.mean([bool(c) for c in correct if c is not None]))
 
 

@@ -29,23 +29,18 @@ from pipeline.artifacts import RunLayout
 from pipeline.config import LocalizeConfig, from_dict
 from pipeline.perturb import CONDITIONS
 from pipeline.replay import metrics
-from pipeline.replay.baselines import make_localizer, method_config
+from pipeline.replay.baselines import make_localizer
 
 
 def oracle_steps(run: RunLayout, stream_dir: Path, condition: str, method: str, cfg: LocalizeConfig) -> list[int]:
     """Per step t >= 1: 0 = correct, 1 = one GT hop off, 2 = farther (steps without truth left out)."""
-    md = loc.load_map(run, stream_dir)
-    data = loc._read_stream(stream_dir)
-    n = len(data["t"])
-    mcfg = method_config(method, cfg)
-    queries = loc.query_descriptors(md, stream_dir, n, data["file"], condition, mcfg.seed, mcfg.query_pyramid)
-    flt = make_localizer(method, mcfg, md)
-    truth = metrics._truth_sets(
-        [None if v is None else int(v) for v in data["node_id"]], loc._valid_sets(stream_dir, n)
-    )
+    inp = loc.replay_inputs(cfg, run, stream_dir, condition, method)
+    md, queries = inp.map, inp.queries
+    flt = make_localizer(method, inp.cfg, md)
+    truth = metrics._truth_sets(inp.true_node, inp.valid)
     out = []
-    for t in range(1, n):
-        prev, now = data["node_id"][t - 1], truth[t]
+    for t in range(1, len(queries)):
+        prev, now = inp.true_node[t - 1], truth[t]
         if prev is None or not now:
             continue
         belief = (md.vertex_node == int(prev)).astype(np.float64)
