@@ -11,8 +11,8 @@ last wrote it). This command turns those records into
   their ratio (how many jobs ran at once on average); with ``--group REGEX`` also the job time per
   first capture group of the regex in the output path (per world, condition, method, ...).
 
-A job with several outputs has one record per output; they share the job's hash and end time and
-count once. Records are those of the *last* time each output was made: for a run resumed after a
+A job with several outputs has one record per output; they share the job's rule and hash, their
+end times differ by milliseconds, and they count once. Records are those of the *last* time each output was made: for a run resumed after a
 stop, the span covers every part and includes the pause, so the report says which window it covers.
 """
 
@@ -34,6 +34,8 @@ from pipeline.errors import UserError
 __all__ = ["RuleTime", "collect", "main", "per_group", "per_rule", "render_markdown"]
 
 log = logging.getLogger(__name__)
+
+SAME_JOB_S = 1.0  # records of one rule and job hash whose end times are this close are one job
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,7 @@ def collect(workdir: str | Path) -> pa.Table:
     meta_dir = Path(workdir) / ".snakemake" / "metadata"
     if not meta_dir.is_dir():
         raise UserError(meta_dir, "no Snakemake job records here (run Snakemake in this folder first)")
-    jobs: dict[tuple[str, float], dict] = {}
+    records: list[dict] = []
     unreadable = 0
     for f in sorted(meta_dir.iterdir()):
         if not f.is_file():
@@ -69,26 +71,35 @@ def collect(workdir: str | Path) -> pa.Table:
         except (OSError, ValueError, KeyError, TypeError):
             unreadable += 1
             continue
-        # the outputs of one job share its hash and end time (their start times differ by microseconds)
-        key = (str(rec.get("job_hash", "")) or _output_name(f), round(end, 3))
         output = _output_name(f)
-        if key in jobs:
-            job = jobs[key]
-            job["output"] = min(job["output"], output)
-            job["start_unix_s"] = min(job["start_unix_s"], start)
-            continue
-        jobs[key] = {
-            "rule": rule,
-            "output": output,
-            "start_unix_s": start,
-            "end_unix_s": end,
-            "incomplete": bool(rec.get("incomplete", False)),
-        }
+        records.append(
+            {
+                "key": (rule, str(rec.get("job_hash", "")) or output),
+                "rule": rule,
+                "output": output,
+                "start_unix_s": start,
+                "end_unix_s": end,
+                "incomplete": bool(rec.get("incomplete", False)),
+            }
+        )
+    # The outputs of one job share its rule and hash; their times differ by milliseconds. The hash
+    # is an object id, which another Snakemake invocation may reuse: records of one key whose end
+    # times lie more than SAME_JOB_S apart are different jobs.
+    jobs: list[dict] = []
+    for r in sorted(records, key=lambda r: (r["key"], r["end_unix_s"])):
+        job = jobs[-1] if jobs else None
+        if job is not None and job["key"] == r["key"] and r["end_unix_s"] - job["end_unix_s"] <= SAME_JOB_S:
+            job["output"] = min(job["output"], r["output"])
+            job["start_unix_s"] = min(job["start_unix_s"], r["start_unix_s"])
+            job["end_unix_s"] = max(job["end_unix_s"], r["end_unix_s"])
+            job["incomplete"] = job["incomplete"] or r["incomplete"]
+        else:
+            jobs.append(dict(r))
     if unreadable:
         log.warning("%s: %d job record(s) could not be read and were left out", meta_dir, unreadable)
     if not jobs:
         raise UserError(meta_dir, "holds no readable Snakemake job records")
-    rows = sorted(jobs.values(), key=lambda r: (r["start_unix_s"], r["output"]))
+    rows = sorted(jobs, key=lambda r: (r["start_unix_s"], r["output"]))
     for r in rows:
         r["seconds"] = max(0.0, r["end_unix_s"] - r["start_unix_s"])
     spec = TABLES["workflow_jobs"]

@@ -3,6 +3,9 @@ records are read in tests/test_workflow.py::test_real_run_matches_build)."""
 
 from __future__ import annotations
 
+import base64
+import json
+
 import pyarrow as pa
 import pytest
 
@@ -53,3 +56,31 @@ def test_per_rule_and_per_group_sums() -> None:
     for bad in ("runs/", "runs/(["):
         with pytest.raises(UserError, match="--group"):
             timings.per_group(jobs, bad)
+
+
+def _record(meta, output: str, **rec) -> None:
+    name = base64.urlsafe_b64encode(output.encode()).decode().rstrip("=")
+    (meta / name).write_text(json.dumps(rec))
+
+
+def test_collect_counts_a_job_once_across_its_outputs(tmp_path) -> None:
+    """Snakemake writes one record per output: one job's records (same rule and hash, end times a few
+    ms apart, as in the real `make paper` run) are one row; the same hash much later (an object id
+    reused by another invocation) is another job; a record without a hash is its own job."""
+    meta = tmp_path / ".snakemake" / "metadata"
+    meta.mkdir(parents=True)
+    for i, out in enumerate(["runs/a/edges.parquet", "runs/a/images.parquet", "runs/a/verified.parquet"]):
+        _record(meta, out, rule="map_build", job_hash=42, starttime=100.0 + i * 1e-4, endtime=110.0 + i * 0.004)
+    _record(meta, "runs/b/edges.parquet", rule="map_build", job_hash=42, starttime=300.0, endtime=330.0)
+    _record(meta, "runs/a/metrics.parquet", rule="evaluate", job_hash=42, starttime=110.0, endtime=111.5)
+    _record(meta, "reports/x/README.md", rule="paper", starttime=331.0, endtime=333.0)
+    (meta / "broken").write_text("{not json")
+    jobs = timings.collect(tmp_path).to_pylist()
+    assert [(j["rule"], j["output"]) for j in jobs] == [
+        ("map_build", "runs/a/edges.parquet"),
+        ("evaluate", "runs/a/metrics.parquet"),
+        ("map_build", "runs/b/edges.parquet"),
+        ("paper", "reports/x/README.md"),
+    ]
+    assert jobs[0]["start_unix_s"] == 100.0 and jobs[0]["seconds"] == pytest.approx(10.008)
+    assert [round(j["seconds"], 3) for j in jobs[1:]] == [1.5, 30.0, 2.0]

@@ -7,26 +7,22 @@
 # perturbations. The committed reports ran on generator sim-2 (docs/worlds.md);
 # reports/paper-sim1 and reports/localization/paper-sim1 keep the complete sim-1 run.
 #
-# Time on this project's 2-core VM: `make paper` has not completed in one piece. A one-piece run from
-# nothing on the idle VM (2026-12-16, commit e536a20, one job per stage) finished 7 of the 20 world x
-# condition sets in 65 min and was stopped: about 8 min per set, ~2 h 45 min for the whole, above the
-# issue's 2.5 h (reports/paper/attempt-timings.md: per rule, feature extraction ~4.6 min per set,
-# cnn-gem ~3 min per world, and 2.3 s of every stage job spent starting the process). Hence
-# `map_jobs: run` below (one job per map, same maps): 0.86x the wall time of one job per stage on a
-# paper-small world (reports/bench/workflow.md), which would put the whole near 2 h 20 min, not yet
-# measured in one piece. The parts behind the committed reports: clean mapping of the ten worlds
-# with 7 methods and KITTI 1 h 05 min, +noise ~4.5 min per world, cnn-gem ~2-3 min per world,
-# ravel-nz + no-msf-nz ~1 min per world. The replays of
-# `make paper-localization`: the node paths' clean replays ~20 min once the maps exist, each query
+# Time on this project's 2-core VM: `make paper` from nothing, in one piece, 1 h 06 min 44 s
+# (2026-12-17, commit 3c68b1c, an Intel Xeon VM; reports/paper/run-timings.md: per world and
+# condition ~98 s of ALIKED feature extraction, cnn-gem's CNN ~1.4 min per world). The AMD EPYC VM
+# of earlier sessions extracts features 2.8x slower: a one-piece attempt there with one job per map
+# stage was stopped after 65 min at 7 of 20 sets (~2 h 45 min projected; with `map_jobs: run`
+# ~2 h 20 min, not measured; reports/paper/attempt-timings.md).
+# `make paper-localization` (AMD VM): the node paths' clean replays ~20 min once the maps exist, each query
 # perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
 # about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
-# or run `make paper-small` (20 min 23 s measured). Sized for ALIKED at ~0.45 s per 320x240 image and MNN +
+# or run `make paper-small` (20 min 23 s on the AMD VM). Sized for ALIKED at ~0.45 s per 320x240 image (AMD) and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# Where the committed reports differ from a full run of this file: reports/paper has everything;
+# Where the committed reports differ from a full run of this file: reports/paper is one (above);
 # reports/localization/paper lacks the perturbations of the continuous streams.
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
