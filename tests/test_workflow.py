@@ -77,6 +77,42 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     assert res.returncode != 0
 
 
+def _localize_jobs(out: str) -> dict[str, tuple[int, list[str]]]:
+    """Dry-run output -> {output name: (threads, names of the replays it waits for)} of the localize jobs."""
+    jobs = {}
+    for block in out.split("rule localize:\n")[1:]:
+        lines = []
+        for line in block.splitlines():
+            if not line.startswith("    "):
+                break
+            lines.append(line.strip().split(": ", 1))
+        fields = dict(kv for kv in lines if len(kv) == 2)
+        waits = [Path(f).name for f in fields["input"].split(", ") if "/localization/" in f]
+        jobs[Path(fields["output"]).name] = (int(fields.get("threads", 1)), waits)
+    return jobs
+
+
+def test_each_query_scale_is_encoded_by_one_two_core_replay(tmp_path):
+    """The first method (config order) that needs a stream's query scale encodes it with both
+    cores; every other replay of the stream + condition waits for the encoders and runs on one."""
+    cfg = tmp_path / "enc.yaml"
+    cfg.write_text(
+        "datadir: data/e\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\nlocalize_conditions: [clean, rotation]\n"
+        "localize_methods: [bpl, vpr-pyr2, seq, bpl-pyr2]\nlocalize_perturbed_methods: [vpr, bpl-pyr2]\n"
+    )
+    res = _snakemake(tmp_path, "-n", "--cores", "2", timeout=300, config=cfg)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out
+    assert _localize_jobs(out) == {
+        "stream00__clean__bpl.parquet": (2, []),
+        "stream00__clean__vpr-pyr2.parquet": (2, ["stream00__clean__bpl.parquet"]),  # encodes scale 2^-1/2
+        "stream00__clean__seq.parquet": (1, ["stream00__clean__bpl.parquet"]),
+        "stream00__clean__bpl-pyr2.parquet": (1, ["stream00__clean__bpl.parquet", "stream00__clean__vpr-pyr2.parquet"]),
+        "stream00__rotation__vpr.parquet": (2, []),
+        "stream00__rotation__bpl-pyr2.parquet": (2, ["stream00__rotation__vpr.parquet"]),
+    }
+
+
 def test_report_rules_pass_the_configured_summary(tmp_path):
     base = "datadir: data/s\nworlds: [home-0]\nreplay_streams: [path]\npaths: {paths: 1, nodes: 5}\n"
     cfg = tmp_path / "summary.yaml"

@@ -1,5 +1,6 @@
 # Shared helpers: config validation, paths, the CLI command. No rules here.
 import json
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -215,6 +216,40 @@ def replay_jobs(scene, qcond):
     if scene not in config.get("localize_perturbed_worlds", config["worlds"]):
         return []
     return config.get("localize_perturbed_methods", methods)
+
+
+def _query_levels(method):
+    """Query-pyramid scales a localization method encodes (its ``-pyrN`` suffix, else the config's)."""
+    m = re.fullmatch(r".+-pyr(\d)", method)
+    return int(m.group(1)) if m else int(config.get("localize", {}).get("query_pyramid", 1))
+
+
+def query_encoders(wildcards):
+    """Pyramid level -> the method whose replay encodes it, for this world + query condition: the
+    first method in config order that needs the level. The query descriptors of a stream +
+    condition are cached in the run per scale; the encoders run with both cores (encoding is
+    torch on two threads: two encoding jobs side by side take 1.8x as long as one after the
+    other) and every other replay of the stream waits for them (then reads the caches)."""
+    first = {}
+    for m in replay_jobs(wildcards.scene, wildcards.qcond):
+        for level in range(_query_levels(m)):
+            first.setdefault(level, m)
+    return first
+
+
+def localize_waits_for(wildcards):
+    first = query_encoders(wildcards)
+    waits = sorted(
+        {first[k] for k in range(_query_levels(wildcards.loc)) if first.get(k, wildcards.loc) != wildcards.loc}
+    )
+    run = run_dir(wildcards.scene, wildcards.condition, wildcards.method)
+    return [f"{run}/localization/{wildcards.stream}__{wildcards.qcond}__{m}.parquet" for m in waits]
+
+
+def localize_threads(wildcards):
+    first = query_encoders(wildcards)
+    levels = range(_query_levels(wildcards.loc))
+    return 2 if any(first.get(k, wildcards.loc) == wildcards.loc for k in levels) else 1
 
 
 def replay_map_keys():

@@ -2,7 +2,9 @@
 # every query condition (config["localize_conditions"]) and method (config["localize_methods"]),
 # and BASS navigation rollouts. Each rule is one `pipeline localize` or `pipeline navigate` call.
 # The query descriptors of a stream + query condition are cached inside the run
-# (RUN/localization/queries/), so every method after the first one only replays the filter.
+# (RUN/localization/queries/, one file per pyramid scale): the first method that needs a scale
+# encodes it with both cores, the other methods wait for it and only replay the filter
+# (common.smk: query_encoders).
 # Streams are the simulator's stream00, stream01, ... (config["sim"]["streams"] of them) and/or
 # the node paths path00, ... (config["paths"]["paths"], rule node_paths; config["replay_streams"]
 # picks the kinds) and always come from the clean world, whatever the mapping condition of the run.
@@ -20,10 +22,12 @@ rule localize:
         edges=f"{REPLAY_RUN}/edges.parquet",
         world=world_json_of,
         frames=path_frames_of,
+        encoded=localize_waits_for,
     output:
         f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet",
     log:
         f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}-{{loc}}.log",
+    threads: localize_threads
     conda:
         CONDA_ENV
     params:
