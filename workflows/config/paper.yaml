@@ -23,7 +23,8 @@
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
 # Where the committed reports differ from a full run of this file: reports/paper is one (above);
-# reports/localization/paper lacks the perturbations of the continuous streams.
+# reports/localization/paper lacks the perturbations of the continuous streams (five worlds' are in
+# reports/localization/streams-perturbed).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
