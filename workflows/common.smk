@@ -221,7 +221,11 @@ def replay_jobs(scene, qcond):
 def _query_levels(method):
     """Query-pyramid scales a localization method encodes (its ``-pyrN`` suffix, else the config's)."""
     m = re.fullmatch(r".+-pyr(\d)", method)
-    return int(m.group(1)) if m else int(config.get("localize", {}).get("query_pyramid", 1))
+    return (
+        int(m.group(1))
+        if m
+        else int(config.get("localize", {}).get("query_pyramid", 1))
+    )
 
 
 def query_encoders(wildcards):
@@ -229,7 +233,8 @@ def query_encoders(wildcards):
     first method in config order that needs the level. The query descriptors of a stream +
     condition are cached in the run per scale; the encoders run with both cores (encoding is
     torch on two threads: two encoding jobs side by side take 1.8x as long as one after the
-    other) and every other replay of the stream waits for them (then reads the caches)."""
+    other) and every other replay of the stream waits for them (then reads the caches).
+    """
     first = {}
     for m in replay_jobs(wildcards.scene, wildcards.qcond):
         for level in range(_query_levels(m)):
@@ -240,10 +245,17 @@ def query_encoders(wildcards):
 def localize_waits_for(wildcards):
     first = query_encoders(wildcards)
     waits = sorted(
-        {first[k] for k in range(_query_levels(wildcards.loc)) if first.get(k, wildcards.loc) != wildcards.loc}
+        {
+            first[k]
+            for k in range(_query_levels(wildcards.loc))
+            if first.get(k, wildcards.loc) != wildcards.loc
+        }
     )
     run = run_dir(wildcards.scene, wildcards.condition, wildcards.method)
-    return [f"{run}/localization/{wildcards.stream}__{wildcards.qcond}__{m}.parquet" for m in waits]
+    return [
+        f"{run}/localization/{wildcards.stream}__{wildcards.qcond}__{m}.parquet"
+        for m in waits
+    ]
 
 
 def localize_threads(wildcards):

@@ -27,9 +27,9 @@ rule localize:
         f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet",
     log:
         f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}-{{loc}}.log",
-    threads: localize_threads
     conda:
         CONDA_ENV
+    threads: localize_threads
     params:
         pipeline=PIPELINE,
         run=run_of,
