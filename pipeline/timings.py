@@ -12,8 +12,9 @@ last wrote it). This command turns those records into
   first capture group of the regex in the output path (per world, condition, method, ...).
 
 A job with several outputs has one record per output; they share the job's rule and hash, their
-end times differ by milliseconds, and they count once. Records are those of the *last* time each output was made: for a run resumed after a
-stop, the span covers every part and includes the pause, so the report says which window it covers.
+end times differ by milliseconds, and they count once. Records are those of the *last* time each
+output was made: for a run resumed after a stop, the span covers every part and includes the
+pause, so the report says which window it covers.
 """
 
 from __future__ import annotations

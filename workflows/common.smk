@@ -1,6 +1,5 @@
 # Shared helpers: config validation, paths, the CLI command. No rules here.
 import json
-import re
 import shlex
 import sys
 from pathlib import Path
@@ -220,11 +219,14 @@ def replay_jobs(scene, qcond):
 
 def _query_levels(method):
     """Query-pyramid scales a localization method encodes (its ``-pyrN`` suffix, else the config's)."""
-    m = re.fullmatch(r".+-pyr(\d)", method)
-    return (
-        int(m.group(1))
-        if m
-        else int(config.get("localize", {}).get("query_pyramid", 1))
+    from pipeline.config import LocalizeConfig
+    from pipeline.replay.baselines import split_pyramid
+
+    base, levels = split_pyramid(method)
+    if base != method:
+        return levels
+    return int(
+        config.get("localize", {}).get("query_pyramid", LocalizeConfig.query_pyramid)
     )
 
 
