@@ -156,16 +156,11 @@ def cmd_localize(args: argparse.Namespace) -> int:
     from pipeline.config import LocalizeConfig
 
     cfg = _section_config(args, "localize", LocalizeConfig)
-    fn = _stage("pipeline.localize", "main", "localize")
-    out = fn(
-        cfg,
-        _existing_run(args.run),
-        Path(args.stream),
-        condition=args.condition,
-        method=args.method,
-        out=Path(args.output) if args.output else None,
-    )
-    print(f"localization written to {out}")
+    fn = _stage("pipeline.localize", "main_methods", "localize")
+    methods = [m.strip() for m in args.method.split(",")]
+    outs = fn(cfg, _existing_run(args.run), Path(args.stream), args.condition, methods, args.output)
+    for out in outs:
+        print(f"localization written to {out}")
     return 0
 
 
@@ -375,8 +370,16 @@ def make_parser() -> argparse.ArgumentParser:
     lo.add_argument("run", metavar="RUN_DIR")
     lo.add_argument("--stream", required=True, metavar="STREAM_DIR", help="DATASET/streams/<name>")
     lo.add_argument("--condition", default="clean", help="clean | rotation | rot+gauss | rot+poisson | rot+crop")
-    lo.add_argument("--method", default="bpl", help="bpl (default) or a baseline/ablation name")
-    lo.add_argument("--output", metavar="FILE", help="output Parquet (default RUN/localization/<stream>...)")
+    lo.add_argument(
+        "--method",
+        default="bpl",
+        help="bpl (default) or a baseline/ablation name; several comma-separated replay in one process",
+    )
+    lo.add_argument(
+        "--output",
+        metavar="FILE",
+        help="output Parquet (default RUN/localization/<stream>...); with several methods it must hold {method}",
+    )
     lo.set_defaults(func=cmd_localize)
 
     n = sub.add_parser("navigate", parents=[common, cfg], help="simulated BASS navigation rollouts")

@@ -1043,6 +1043,41 @@ def replay_inputs(
     return ReplayInputs(md, data, mcfg, queries, true_node, _valid_sets(stream_dir, n_frames))
 
 
+def main_methods(
+    cfg: LocalizeConfig,
+    run: RunLayout,
+    stream_dir: Path,
+    condition: str,
+    methods: list[str],
+    out_pattern: str | None = None,
+) -> list[Path]:
+    """Replay one stream under one condition with several methods, in one process (:func:`main`
+    for each, in order).
+
+    ``out_pattern`` names each output with ``{method}`` in it (for example
+    ``RUN/localization/stream00__clean__{method}.parquet``); without it every method goes to its
+    :func:`output_path`. Every method name is checked before the first replay, so a typo does
+    not stop the list half-way; each finished output stays (and is skipped when fresh on a rerun).
+    The query descriptors of each pyramid scale are encoded once, by the first method that needs
+    them, and read from the run's cache by the others.
+    """
+    from pipeline.replay.baselines import method_config
+
+    if not methods:
+        raise UserError("--method", "no method given")
+    if len(set(methods)) != len(methods):
+        raise UserError("--method", f"a method is listed twice: {','.join(methods)}")
+    if out_pattern is not None and len(methods) > 1 and "{method}" not in out_pattern:
+        raise UserError("--output", "several methods need '{method}' in the output name")
+    for m in methods:
+        method_config(m, cfg)  # raises on an unknown name
+    outs = []
+    for m in methods:
+        out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))
+        outs.append(main(cfg, run, stream_dir, condition, m, out))
+    return outs
+
+
 def main(
     cfg: LocalizeConfig,
     run: RunLayout,

@@ -60,6 +60,29 @@ def test_every_method_beats_chance(synthetic, method: str) -> None:
     assert acc > 3.0 / 30, (method, acc)  # chance is 1/30
 
 
+def test_main_methods_replays_a_list_in_one_call(synthetic, tmp_path) -> None:
+    _world, run, ds = synthetic
+    pattern = str(tmp_path / "walk__clean__{method}.parquet")
+    outs = localize.main_methods(LocalizeConfig(), run, ds.stream("walk"), "clean", ["vpr", "bpl-k1"], pattern)
+    assert [p.name for p in outs] == ["walk__clean__vpr.parquet", "walk__clean__bpl-k1.parquet"]
+    for out, method in zip(outs, ["vpr", "bpl-k1"]):
+        one = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method, out=tmp_path / f"{method}.parquet")
+        assert read_table(out, "localization").to_pydict() == read_table(one, "localization").to_pydict()
+    # default names without a pattern; errors before anything is replayed
+    assert localize.main_methods(LocalizeConfig(), run, ds.stream("walk"), "clean", ["seq"]) == [
+        run.localization_dir / "walk-seq.parquet"
+    ]
+    for methods, out, msg in [
+        (["vpr", "magic"], pattern, "unknown method 'magic'"),
+        (["vpr", "vpr"], pattern, "listed twice"),
+        (["vpr", "seq"], str(tmp_path / "one.parquet"), "need '{method}'"),
+        ([], None, "no method"),
+    ]:
+        with pytest.raises(UserError, match=msg):
+            localize.main_methods(LocalizeConfig(), run, ds.stream("walk"), "clean", methods, out)
+    assert not (tmp_path / "one.parquet").exists()
+
+
 def test_method_configs() -> None:
     cfg = LocalizeConfig()
     assert method_config("bpl-k2", cfg).hops == 2

@@ -113,6 +113,57 @@ def test_each_query_scale_is_encoded_by_one_two_core_replay(tmp_path):
     }
 
 
+def test_localize_jobs_stream_replays_every_method_of_a_stream_in_one_job(tmp_path):
+    """localize_jobs = stream: one two-core job per stream + query condition, its outputs the
+    condition's methods, one `pipeline localize --method a,b,...` with a {method} output name."""
+    cfg = tmp_path / "grouped.yaml"
+    cfg.write_text(
+        "datadir: data/g\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\nlocalize_jobs: stream\n"
+        "replay_streams: [stream, path]\npaths: {paths: 1, nodes: 5}\nlocalize_conditions: [clean, rotation]\n"
+        "localize_methods: [bpl, vpr-pyr2, seq]\nlocalize_perturbed_methods: [vpr, bpl-pyr2]\n"
+    )
+    res = _snakemake(tmp_path, "-n", "-p", "--cores", "2", "localization_report", timeout=300, config=cfg)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out
+    assert "rule localize:" not in out
+    jobs = {}
+    for rule in ("localize_clean", "localize_perturbed"):
+        for block in out.split(f"rule {rule}:\n")[1:]:
+            fields = dict(line.strip().split(": ", 1) for line in block.split("\n\n")[0].splitlines() if ": " in line)
+            jobs[fields["log"].rsplit("/", 1)[1]] = (
+                rule,
+                int(fields["threads"]),
+                sorted(Path(f).name for f in fields["output"].split(", ")),
+            )
+    assert jobs == {
+        "localize-stream00-clean.log": (
+            "localize_clean",
+            2,
+            ["stream00__clean__bpl.parquet", "stream00__clean__seq.parquet", "stream00__clean__vpr-pyr2.parquet"],
+        ),
+        "localize-path00-clean.log": (
+            "localize_clean",
+            2,
+            ["path00__clean__bpl.parquet", "path00__clean__seq.parquet", "path00__clean__vpr-pyr2.parquet"],
+        ),
+        "localize-stream00-rotation.log": (
+            "localize_perturbed",
+            2,
+            ["stream00__rotation__bpl-pyr2.parquet", "stream00__rotation__vpr.parquet"],
+        ),
+        "localize-path00-rotation.log": (
+            "localize_perturbed",
+            2,
+            ["path00__rotation__bpl-pyr2.parquet", "path00__rotation__vpr.parquet"],
+        ),
+    }
+    run = "data/g/runs/home-0/clean/ravel"
+    assert (
+        f"--condition 'rotation' --method vpr,bpl-pyr2 --config {cfg} "
+        f"--output '{run}/localization/stream00__rotation__{{method}}.parquet'"
+    ) in out
+
+
 def test_report_rules_pass_the_configured_summary(tmp_path):
     base = "datadir: data/s\nworlds: [home-0]\nreplay_streams: [path]\npaths: {paths: 1, nodes: 5}\n"
     cfg = tmp_path / "summary.yaml"

@@ -205,16 +205,24 @@ def replay_maps():
     ]
 
 
+def replay_methods(kind):
+    """Localization methods of clean streams (kind "clean": localize_methods) or of perturbed ones
+    (localize_perturbed_methods, default localize_methods)."""
+    methods = config.get("localize_methods", ["bpl"])
+    if kind == "clean":
+        return methods
+    return config.get("localize_perturbed_methods", methods)
+
+
 def replay_jobs(scene, qcond):
     """Localization methods replayed on a world under a query condition: every localize_methods
     entry on clean streams; perturbed streams only on localize_perturbed_worlds (default all)
     with localize_perturbed_methods (default localize_methods)."""
-    methods = config.get("localize_methods", ["bpl"])
     if qcond == "clean":
-        return methods
+        return replay_methods("clean")
     if scene not in config.get("localize_perturbed_worlds", config["worlds"]):
         return []
-    return config.get("localize_perturbed_methods", methods)
+    return replay_methods("perturbed")
 
 
 def _query_levels(method):
@@ -264,6 +272,11 @@ def localize_threads(wildcards):
     first = query_encoders(wildcards)
     levels = range(_query_levels(wildcards.loc))
     return 2 if any(first.get(k, wildcards.loc) == wildcards.loc for k in levels) else 1
+
+
+def localize_output_pattern(wildcards):
+    """localize_jobs = stream: the outputs' names with {method}, for `pipeline localize --output`."""
+    return f"{run_of(wildcards)}/localization/{wildcards.stream}__{wildcards.qcond}__{{method}}.parquet"
 
 
 def replay_map_keys():

@@ -17,27 +17,91 @@ wildcard_constraints:
     loc="[a-z0-9-]+",
 
 
-rule localize:
-    input:
-        edges=f"{REPLAY_RUN}/edges.parquet",
-        world=world_json_of,
-        frames=path_frames_of,
-        encoded=localize_waits_for,
-    output:
-        f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet",
-    log:
-        f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}-{{loc}}.log",
-    conda:
-        CONDA_ENV
-    threads: localize_threads
-    params:
-        pipeline=PIPELINE,
-        run=run_of,
-        stream=stream_dir_of,
-        config=CONFIGFILE,
-    shell:
-        "{params.pipeline} localize {params.run} --stream {params.stream} --condition '{wildcards.qcond}' "
-        "--method {wildcards.loc} --config {params.config} --output {output} > {log} 2>&1"
+LOCALIZE = (
+    "{params.pipeline} localize {params.run} --stream {params.stream} --condition '{wildcards.qcond}' "
+    "--method {params.methods} --config {params.config} --output '{params.output}' > {log} 2>&1"
+)
+LOCALIZE_JOBS = config.get("localize_jobs", "method")
+
+
+if LOCALIZE_JOBS == "method":
+
+    rule localize:
+        input:
+            edges=f"{REPLAY_RUN}/edges.parquet",
+            world=world_json_of,
+            frames=path_frames_of,
+            encoded=localize_waits_for,
+        output:
+            f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet",
+        log:
+            f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}-{{loc}}.log",
+        conda:
+            CONDA_ENV
+        threads: localize_threads
+        params:
+            pipeline=PIPELINE,
+            run=run_of,
+            stream=stream_dir_of,
+            config=CONFIGFILE,
+            methods=lambda wildcards: wildcards.loc,
+            output=lambda wildcards, output: output[0],
+        shell:
+            LOCALIZE
+
+else:
+    # localize_jobs = stream: one job per stream + query condition replays every method of it in
+    # one process (the clean streams' methods and the perturbed streams' methods are two rules,
+    # as their output lists differ); it encodes each query scale once, with both cores.
+    LOCALIZE_OUT = f"{REPLAY_RUN}/localization/{{stream}}__{{qcond}}__{{loc}}.parquet"
+
+    rule localize_clean:
+        input:
+            edges=f"{REPLAY_RUN}/edges.parquet",
+            world=world_json_of,
+            frames=path_frames_of,
+        output:
+            expand(LOCALIZE_OUT, loc=replay_methods("clean"), allow_missing=True),
+        log:
+            f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}.log",
+        wildcard_constraints:
+            qcond="clean",
+        conda:
+            CONDA_ENV
+        threads: 2
+        params:
+            pipeline=PIPELINE,
+            run=run_of,
+            stream=stream_dir_of,
+            config=CONFIGFILE,
+            methods=",".join(replay_methods("clean")),
+            output=localize_output_pattern,
+        shell:
+            LOCALIZE
+
+    rule localize_perturbed:
+        input:
+            edges=f"{REPLAY_RUN}/edges.parquet",
+            world=world_json_of,
+            frames=path_frames_of,
+        output:
+            expand(LOCALIZE_OUT, loc=replay_methods("perturbed"), allow_missing=True),
+        log:
+            f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}.log",
+        wildcard_constraints:
+            qcond="(?!clean)[a-z+]+",
+        conda:
+            CONDA_ENV
+        threads: 2
+        params:
+            pipeline=PIPELINE,
+            run=run_of,
+            stream=stream_dir_of,
+            config=CONFIGFILE,
+            methods=",".join(replay_methods("perturbed")),
+            output=localize_output_pattern,
+        shell:
+            LOCALIZE
 
 
 rule navigate:

@@ -54,6 +54,9 @@ paths:
   paths: 5
   nodes: 20
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
+# one replay job per stream + query condition, every method in one process: 300 jobs instead of
+# 2520 mostly 20-frame replays (docs/localization.md)
+localize_jobs: stream
 # bpl-pyr2 / vpr-pyr2: with the two-scale query pyramid (docs/localization.md, added after the
 # committed sim-2 replays ran: reports/localization/paper has no pyramid rows; the development study
 # is reports/localization/pyramid-dev). The extra scale costs ~half a full-size encoding per frame.
