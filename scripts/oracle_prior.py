@@ -37,7 +37,7 @@ def oracle_steps(run: RunLayout, stream_dir: Path, condition: str, method: str, 
     inp = loc.replay_inputs(cfg, run, stream_dir, condition, method)
     md, queries = inp.map, inp.queries
     flt = make_localizer(method, inp.cfg, md)
-    truth = metrics._truth_sets(inp.true_node, inp.valid)
+    truth = metrics.truth_sets(inp.true_node, inp.valid)
     out = []
     for t in range(1, len(queries)):
         prev, now = inp.true_node[t - 1], truth[t]

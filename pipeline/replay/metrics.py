@@ -42,7 +42,9 @@ __all__ = [
 ]
 
 
-def _truth_sets(true_node: Sequence[int | None], valid: Sequence[set[int]] | None) -> list[set[int] | None]:
+def truth_sets(true_node: Sequence[int | None], valid: Sequence[set[int]] | None) -> list[set[int] | None]:
+    """Per frame, the nodes that count as correct: the stream's ``valid`` sets where it has them,
+    else the frame's one true node (None where the frame has no truth)."""
     if valid is not None:
         return [set(v) for v in valid]
     return [None if t is None else {int(t)} for t in true_node]
@@ -56,7 +58,7 @@ def correct_frames(
     estimate_node: [F] GT node of each MAP vertex (-1 when that vertex has no GT node).
     """
     out: list[bool | None] = []
-    for e, truth in zip(np.asarray(estimate_node).tolist(), _truth_sets(true_node, valid)):
+    for e, truth in zip(np.asarray(estimate_node).tolist(), truth_sets(true_node, valid)):
         out.append(None if not truth else (e >= 0 and e in truth))
     return out
 
@@ -74,7 +76,7 @@ def within_hops(
     gt = nx.Graph(adjacency)
     out: list[bool | None] = []
     cache: dict[int, set[int]] = {}
-    for e, truth in zip(np.asarray(estimate_node).tolist(), _truth_sets(true_node, valid)):
+    for e, truth in zip(np.asarray(estimate_node).tolist(), truth_sets(true_node, valid)):
         if not truth:
             out.append(None)
             continue
