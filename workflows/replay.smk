@@ -1,6 +1,8 @@
 # Localization replay (BPL, ablations, baselines) of every recorded stream of every world, under
 # every query condition (config["localize_conditions"]) and method (config["localize_methods"]),
-# and BASS navigation rollouts. Each rule is one `pipeline localize` or `pipeline navigate` call.
+# and BASS navigation rollouts. Each rule is one `pipeline localize` or `pipeline navigate` call:
+# one replay per job (config["localize_jobs"] = "method", the default) or every method of one
+# stream + query condition per job ("stream").
 # The query descriptors of a stream + query condition are cached inside the run
 # (RUN/localization/queries/, one file per pyramid scale): the first method that needs a scale
 # encodes it with both cores, the other methods wait for it and only replay the filter
