@@ -13,18 +13,18 @@
 # of earlier sessions extracts features 2.8x slower: a one-piece attempt there with one job per map
 # stage was stopped after 65 min at 7 of 20 sets (~2 h 45 min projected; with `map_jobs: run`
 # ~2 h 20 min, not measured; reports/paper/attempt-timings.md).
-# `make paper-localization` (AMD VM): the node paths' clean replays ~20 min once the maps exist, each query
-# perturbation of a node path ~10-30 s of encoding, each 200-frame continuous stream ~2 min; all of it
-# about 2.5 h more. To narrow a run, set the subsets on the command line, e.g.
+# `make paper-localization` (Intel VM, reports/localization/paper): the continuous streams'
+# replays ~9.7 min a world (ten 200-frame encodings: five conditions x two scales), the node paths
+# ~73 min for the ten worlds with `localize_jobs: stream`; 2 h 51 min in all once the maps exist.
+# To narrow a run, set the subsets on the command line, e.g.
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
 # or run `make paper-small` (20 min 23 s on the AMD VM). Sized for ALIKED at ~0.45 s per 320x240 image (AMD) and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# Where the committed reports differ from a full run of this file: reports/paper is one (above);
-# reports/localization/paper lacks the perturbations of the continuous streams (five worlds' are in
-# reports/localization/streams-perturbed).
+# Both committed reports are full runs of this file: reports/paper in one piece (above),
+# reports/localization/paper in three (its summary says which).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
