@@ -8,16 +8,17 @@ Builds one world's map and node paths once (``--config``'s first world, with the
 conditions of workflows/config/paper.yaml), copies that folder twice, and runs the replay target
 (``localization_report``) in each copy, once per layout, on ``--cores 2``: every query encoding
 and every replay runs in both, only the job layout differs. Records each run's wall time, its
-job count and summed job time per rule (``pipeline timings``), and checks that both wrote the
-same localization tables (the content hash of every output). Writes ``OUT/localize-jobs.json``
-and ``OUT/localize-jobs.md``; the speed-up is the ratio of the two wall times measured in the
-same invocation.
+job count and summed job time per rule (``pipeline timings``), checks that both made the same
+decisions (MAP estimate, top 5, correct of every frame) and says whether the tables are
+bit-identical. Writes ``OUT/localize-jobs.json`` and ``OUT/localize-jobs.md``; the speed-up is
+the ratio of the two wall times measured in the same invocation.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import hashlib
 import json
 import os
 import platform
@@ -28,6 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pyarrow.parquet as pq
 import yaml
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,6 +42,9 @@ from pipeline.report import machine_info  # noqa: E402
 
 MODES = ("method", "stream")
 REPLAY_RULES = ("localize", "localize_clean", "localize_perturbed")
+# the columns that hold a replay's decisions (MAP estimate, top 5, correct); the probabilities beside
+# them can differ in their last digits between the layouts (see render)
+DECISIONS = ("estimate", "estimate_node", "top5", "correct")
 REPLAY_KEYS = ("localize_conditions", "localize_methods", "localize_perturbed_methods")
 
 
@@ -78,10 +83,12 @@ def run_mode(mode: str, base: dict[str, Any], prepared: Path, work: Path) -> dic
     jobs = timings.collect(folder)
     # the copy holds the prepared folder's job records too: keep the replays
     replays = [r for r in timings.per_rule(jobs) if r.rule in REPLAY_RULES]
-    outputs = {
-        str(p.relative_to(folder / "data" / "runs")): read_meta(p)["content"]
-        for p in sorted((folder / "data" / "runs").rglob("localization/*.parquet"))
-    }
+    outputs, decisions = {}, {}
+    for p in sorted((folder / "data" / "runs").rglob("localization/*.parquet")):
+        key = str(p.relative_to(folder / "data" / "runs"))
+        outputs[key] = read_meta(p)["content"]
+        cols = pq.read_table(p, columns=list(DECISIONS)).to_pydict()
+        decisions[key] = hashlib.sha256(json.dumps(cols, sort_keys=True).encode()).hexdigest()[:16]
     return {
         "mode": mode,
         "wall_s": round(wall, 1),
@@ -90,6 +97,7 @@ def run_mode(mode: str, base: dict[str, Any], prepared: Path, work: Path) -> dic
         "per_rule": [{"rule": r.rule, "jobs": r.jobs, "seconds": round(r.seconds, 1)} for r in replays],
         "replays": len(outputs),
         "outputs_content": outputs,
+        "outputs_decisions": decisions,
         "load_before": [round(x, 2) for x in load0],
         "load_after": [round(x, 2) for x in os.getloadavg()],
     }
@@ -120,8 +128,13 @@ def render(result: dict[str, Any]) -> str:
         "",
         f"- Wall time, stream / method: **{result['wall_ratio']:.2f}** "
         f"(replay jobs {grouped['replay_jobs']} vs {one['replay_jobs']}).",
-        f"- Same localization tables: {'yes' if result['same_outputs'] else 'NO'} "
-        f"(content hash of all {one['replays']} outputs).",
+        f"- Same decisions: {'yes' if result['same_decisions'] else 'NO'} (estimate, estimate_node, top5 and "
+        f"correct of all {one['replays']} outputs).",
+        f"- Bit-identical tables: {'yes' if result['same_outputs'] else 'no'} (content hash). Snakemake sets each "
+        "job's BLAS threads to its `threads:` (OMP_NUM_THREADS, ...): in the per-method layout every replay but a "
+        "scale's encoder is a 1-thread job, in the grouped one every replay runs in a 2-thread job, and OpenBLAS's "
+        "matrix-vector products (the descriptor distances) sum in a different order, which moves MAP probabilities "
+        "and entropies in their last digits.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -159,12 +172,13 @@ def main(argv: list[str] | None = None) -> int:
         "modes": modes,
         "wall_ratio": round(modes["stream"]["wall_s"] / modes["method"]["wall_s"], 3),
         "same_outputs": modes["stream"]["outputs_content"] == modes["method"]["outputs_content"],
+        "same_decisions": modes["stream"]["outputs_decisions"] == modes["method"]["outputs_decisions"],
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "localize-jobs.json").write_text(json.dumps(result, indent=2) + "\n")
     (args.out / "localize-jobs.md").write_text(render(result))
     print(render(result))
-    return 0 if result["same_outputs"] and modes["stream"]["replays"] > 0 else 1
+    return 0 if result["same_decisions"] and modes["stream"]["replays"] > 0 else 1
 
 
 if __name__ == "__main__":
