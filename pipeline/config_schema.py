@@ -129,6 +129,14 @@ def schema() -> dict[str, Any]:
             "default": ["bpl"],
             "description": "Localization methods (bpl and baselines) replayed on every stream.",
         },
+        "localize_jobs": {
+            "type": "string",
+            "enum": ["method", "stream"],
+            "default": "method",
+            "description": "Snakemake jobs per localization replay: method = one per stream, query condition and "
+            "method (each a `pipeline localize` a user can rerun), stream = one per stream and query condition "
+            "replaying all its methods in one process (for benchmarks with thousands of short replays).",
+        },
         "map_jobs": {
             "type": "string",
             "enum": ["stage", "run"],
