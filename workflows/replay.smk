@@ -81,20 +81,11 @@ else:
         shell:
             LOCALIZE
 
-    rule localize_perturbed:
-        input:
-            edges=f"{REPLAY_RUN}/edges.parquet",
-            world=world_json_of,
-            frames=path_frames_of,
+    use rule localize_clean as localize_perturbed with:
         output:
             expand(LOCALIZE_OUT, loc=replay_methods("perturbed"), allow_missing=True),
-        log:
-            f"{REPLAY_RUN}/logs/localize-{{stream}}-{{qcond}}.log",
         wildcard_constraints:
             qcond="(?!clean)[a-z+]+",
-        conda:
-            CONDA_ENV
-        threads: 2
         params:
             pipeline=PIPELINE,
             run=run_of,
@@ -102,8 +93,6 @@ else:
             config=CONFIGFILE,
             methods=",".join(replay_methods("perturbed")),
             output=localize_output_pattern,
-        shell:
-            LOCALIZE
 
 
 rule navigate:
