@@ -1028,14 +1028,26 @@ class ReplayInputs:
 
 
 def replay_inputs(
-    cfg: LocalizeConfig, run: RunLayout, stream_dir: Path, condition: str = "clean", method: str = "bpl"
+    cfg: LocalizeConfig,
+    run: RunLayout,
+    stream_dir: Path,
+    condition: str = "clean",
+    method: str = "bpl",
+    *,
+    loaded: tuple[MapData, dict[str, Any]] | None = None,
 ) -> ReplayInputs:
-    """Read the map, the stream and its truth, and encode the stream's queries under ``condition``."""
+    """Read the map, the stream and its truth, and encode the stream's queries under ``condition``.
+
+    ``loaded``: the map (:func:`load_map`) and the stream's frames table, already read for this
+    run and stream (:func:`main_methods` reads them once for all its methods).
+    """
     from pipeline.replay.baselines import method_config
 
     stream_dir = Path(stream_dir)
-    data = _read_stream(stream_dir)
-    md = load_map(run, stream_dir)
+    if loaded is None:
+        data = _read_stream(stream_dir)
+        loaded = load_map(run, stream_dir), data
+    md, data = loaded
     mcfg = method_config(method, cfg)  # validates the method name
     n_frames = len(data["t"])
     queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, mcfg.seed, mcfg.query_pyramid)
@@ -1071,10 +1083,13 @@ def main_methods(
         raise UserError("--output", "several methods need '{method}' in the output name")
     for m in methods:
         method_config(m, cfg)  # raises on an unknown name
+    stream_dir = Path(stream_dir)
+    data = _read_stream(stream_dir)
+    loaded = load_map(run, stream_dir), data  # read once, shared by every method
     outs = []
     for m in methods:
         out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))
-        outs.append(main(cfg, run, stream_dir, condition, m, out))
+        outs.append(main(cfg, run, stream_dir, condition, m, out, loaded=loaded))
     return outs
 
 
@@ -1085,20 +1100,22 @@ def main(
     condition: str = "clean",
     method: str = "bpl",
     out: Path | None = None,
+    *,
+    loaded: tuple[MapData, dict[str, Any]] | None = None,
 ) -> Path:
     """Replay ``stream_dir`` against the map of ``run`` and write the localization table.
 
     Writes ``out`` (default :func:`output_path`) with table 'localization' and a JSON summary
     next to it (same name, ``.json``): accuracy, within-1-hop accuracy on the GT graph, accuracy
     on difficult frames, frames to re-converge after kidnaps (``kidnap.json`` in the stream),
-    mean update latency. Skips when the output is fresh.
+    mean update latency. Skips when the output is fresh. ``loaded``: as in :func:`replay_inputs`.
     """
     from pipeline.replay import metrics
     from pipeline.replay.baselines import make_localizer
 
     start = time.perf_counter()
     stream_dir = Path(stream_dir)
-    inp = replay_inputs(cfg, run, stream_dir, condition, method)
+    inp = replay_inputs(cfg, run, stream_dir, condition, method, loaded=loaded)
     md, data, mcfg, queries, true_node = inp.map, inp.stream, inp.cfg, inp.queries, inp.true_node
     out = Path(out) if out is not None else output_path(run, stream_dir, condition, method)
     n_frames = len(data["t"])

@@ -60,10 +60,15 @@ def test_every_method_beats_chance(synthetic, method: str) -> None:
     assert acc > 3.0 / 30, (method, acc)  # chance is 1/30
 
 
-def test_main_methods_replays_a_list_in_one_call(synthetic, tmp_path) -> None:
+def test_main_methods_replays_a_list_in_one_call(synthetic, tmp_path, monkeypatch) -> None:
     _world, run, ds = synthetic
     pattern = str(tmp_path / "walk__clean__{method}.parquet")
+    loads = []
+    real_load = localize.load_map
+    monkeypatch.setattr(localize, "load_map", lambda *a, **k: loads.append(a) or real_load(*a, **k))
     outs = localize.main_methods(LocalizeConfig(), run, ds.stream("walk"), "clean", ["vpr", "bpl-k1"], pattern)
+    assert len(loads) == 1  # the map is read once for the whole list
+    monkeypatch.undo()
     assert [p.name for p in outs] == ["walk__clean__vpr.parquet", "walk__clean__bpl-k1.parquet"]
     for out, method in zip(outs, ["vpr", "bpl-k1"]):
         one = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method, out=tmp_path / f"{method}.parquet")
