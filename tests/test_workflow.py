@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
@@ -219,7 +220,7 @@ def test_real_run_matches_build(tmp_path):
     # but feature extraction and k-means pin their thread count (pipeline.features.extract), so the
     # features, descriptors, calibration and map are identical to a plain `build`'s.
     for name in ("images.parquet", "descriptors.parquet", "candidates.parquet", "verified.parquet", "edges.parquet"):
-        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], name
+        assert read_meta(run / name)["content"] == read_meta(other / name)["content"], (name, _where_differ(run, other))
     for name in ("calibration.json", "graph_stats.json"):
         a, b = read_json(run / name), read_json(other / name)
         for d in (a, b):
@@ -229,6 +230,37 @@ def test_real_run_matches_build(tmp_path):
     assert ea.equals(eb)
     assert (run / "localization" / "stream00__clean__bpl.parquet").is_file()
     _check_timings(tmp_path, run)
+
+
+def _where_differ(run: Path, other: Path) -> str:
+    """Which inputs of two runs' descriptors differ: local features, VLAD vocabulary, descriptor rows.
+
+    For the failure message of test_real_run_matches_build (once seen differing in a fresh clone
+    and not reproduced since): says where the first difference enters.
+    """
+    out = []
+    roots = [(r / "features").resolve() for r in (run, other)]
+    feats = sorted(p.relative_to(roots[0]) for p in roots[0].rglob("*.npz") if "vlad" not in p.parts)
+    differ = []
+    for f in feats:
+        if not (roots[1] / f).is_file():
+            differ.append(f)
+            continue
+        a, b = np.load(roots[0] / f), np.load(roots[1] / f)
+        if any(not np.array_equal(a[k], b[k]) for k in a.files):
+            differ.append(f)
+    out.append(f"features: {len(differ)} of {len(feats)} files differ {[str(f) for f in differ[:3]]}")
+    va, vb = (np.load(r / "vocabulary.npy") for r in (run, other))
+    out.append(f"vocabulary equal: {np.array_equal(va, vb)} (max |diff| {np.abs(va - vb).max():.3g})")
+    da, db = (
+        np.stack(
+            read_table(r / "descriptors.parquet", "descriptors").column("descriptor").to_numpy(zero_copy_only=False)
+        )
+        for r in (run, other)
+    )
+    rows = np.flatnonzero((da != db).any(axis=1))
+    out.append(f"descriptor rows differing: {rows.size} of {len(da)} (max |diff| {np.abs(da - db).max():.3g})")
+    return "; ".join(out)
 
 
 def _check_timings(workdir, run):
