@@ -110,7 +110,7 @@ class FeaturesConfig:
 @dataclass(frozen=True, kw_only=True)
 class DescriptorsConfig:
     encoder: Encoder = Encoder.VLAD  # global descriptor type
-    vocabulary_size: int = 32  # VLAD clusters (faiss k-means), count
+    vocabulary_size: int = 64  # VLAD clusters (faiss k-means), count (docs/localization.md: 64 vs 32)
     kmeans_iterations: int = 20  # faiss k-means iterations
     kmeans_max_points: int = 200_000  # local descriptors sampled to fit the vocabulary, count
     pca_dim: int = 0  # PCA-whitened output dimension (0 = no PCA), dims

@@ -245,8 +245,8 @@ properties:
             description: global descriptor type
           vocabulary_size:
             type: integer
-            default: 32
-            description: VLAD clusters (faiss k-means), count
+            default: 64
+            description: 'VLAD clusters (faiss k-means), count (docs/localization.md: 64 vs 32)'
           kmeans_iterations:
             type: integer
             default: 20
@@ -275,7 +275,7 @@ properties:
             type: integer
             default: 320
             description: input size of CNN/checkpoint encoders, px (long side)
-        description: 'DescriptorsConfig(*, encoder: ''Encoder'' = <Encoder.VLAD: ''vlad''>, vocabulary_size: ''int'' = 32,
+        description: 'DescriptorsConfig(*, encoder: ''Encoder'' = <Encoder.VLAD: ''vlad''>, vocabulary_size: ''int'' = 64,
           kmeans_iterations: ''int'' = 20, kmeans_max_points: ''int'' = 200000, pca_dim: ''int'' = 0, seed: ''int'' = 0, checkpoint:
           ''str'' = '''', cnn_arch: ''str'' = ''resnet18'', image_size: ''int'' = 320)'
       calibration:
