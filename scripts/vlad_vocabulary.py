@@ -1,0 +1,125 @@
+"""Experiment: single-frame VPR accuracy on node paths for VLAD vocabularies of several sizes.
+
+For each map RUN (a VLAD run with its feature store), every vocabulary size K of ``--sizes`` is
+fitted on the map's own local features exactly as the descriptors stage fits it (same sampling,
+seed and k-means), the map's images and the node-path queries are encoded with it, and each query
+is given the GT node of its nearest map descriptor (the ``vpr`` baseline). Queries are perturbed
+per condition with the replay's seeded generator, so the frames are the replay's own; with
+``--pyramid`` the query is also encoded shrunk to 2^-1/2 and a vertex is as far as the nearer
+of the two scales after the scale match of :func:`pipeline.localize.distances_to` (``vpr-pyr2``).
+Prints a Markdown table: accuracy per condition (frames of all paths pooled per world, then the
+mean over the worlds) and the mean of the four perturbations.
+
+    .venv/bin/python scripts/vlad_vocabulary.py RUN [RUN ...] --sizes 32,64,128 [--pyramid] \
+        --cache-dir /tmp/vlad-queries
+
+Query frames' local features are cached in ``CACHE_DIR/<world>-<stream>-<condition>[-x<scale>].npz``
+(the extraction is the slow part; the vocabularies are refitted every time). Not a pipeline
+feature: docs/localization.md records what it measured and the default it led to.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import localize as loc
+from pipeline.artifacts import RunLayout, read_table
+from pipeline.config import LocalizeConfig
+from pipeline.descriptors import QueryEncoder
+from pipeline.descriptors.vlad import fit_vocabulary, l2_normalise, sample_indices, vlad
+from pipeline.features import features_hash
+from pipeline.features.extract import extract
+from pipeline.features.image import resize_long_side
+from pipeline.features.store import FeatureStore
+from pipeline.perturb import CONDITIONS, apply_condition
+from pipeline.replay import metrics
+
+
+def query_features(
+    enc: QueryEncoder, stream_dir: Path, condition: str, seed: int, scale: float, cache: Path
+) -> list[np.ndarray]:
+    """Local descriptors of every frame of a stream under ``condition``, shrunk by ``scale`` (cached)."""
+    suffix = "" if scale == 1.0 else f"-x{scale:.3f}"
+    path = cache / f"{stream_dir.parents[1].name}-{stream_dir.name}-{condition}{suffix}.npz"
+    if path.is_file():
+        z = np.load(path)
+        return [z[k] for k in sorted(z.files, key=int)]
+    frames = read_table(stream_dir / "frames.parquet", "frames").to_pydict()
+    rng = np.random.default_rng(seed)  # one generator per stream and condition, as in the replay
+    out = []
+    for name in frames["file"]:
+        rgb = loc._read_rgb(stream_dir / "images" / name)
+        if condition != "clean":
+            rgb = apply_condition(rgb, condition, rng)
+        image = resize_long_side(loc._shrink(rgb, scale), enc.cfg.features.resize_long_side)
+        out.append(extract(enc.cfg.features, image)[2])
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **{str(i): d for i, d in enumerate(out)})
+    return out
+
+
+def world_accuracy(run: RunLayout, sizes: list[int], conditions: list[str], pyramid: bool, cache: Path) -> dict:
+    """{K: {condition: accuracy}} of single-frame VPR over the run's dataset's node paths."""
+    streams = sorted(run.dataset_root().glob("streams/path*"))
+    md = loc.load_map(run, streams[0])
+    enc = QueryEncoder(run)
+    d = enc.cfg.descriptors
+    store = FeatureStore(run.features_dir, features_hash(enc.cfg.features))
+    images = read_table(run.images, "images").to_pydict()
+    sha = dict(zip(images["image_id"], images["sha256"]))
+    local = [store.read(sha[int(v)]).descriptors for v in md.vertex_ids]
+    seed = LocalizeConfig().seed
+    scales = loc.query_scales(2 if pyramid else 1)
+    queries = {
+        (sd, c): [query_features(enc, sd, c, seed, s, cache) for s in scales] for sd in streams for c in conditions
+    }
+    truth = {}
+    for sd in streams:
+        frames = read_table(sd / "frames.parquet", "frames").to_pydict()
+        truth[sd] = ([None if v is None else int(v) for v in frames["node_id"]], loc._valid_sets(sd, len(frames["t"])))
+    out = {}
+    for k in sizes:
+        picks = sample_indices([len(x) for x in local], d.kmeans_max_points, d.seed)
+        points = np.concatenate([x[rows] for x, rows in zip(local, picks) if len(rows)])
+        centroids = fit_vocabulary(points, k, d.kmeans_iterations, d.seed)
+        mapdesc = l2_normalise(np.stack([vlad(x, centroids) for x in local]))
+        acc = {}
+        for c in conditions:
+            correct = []
+            for sd in streams:
+                per_scale = [l2_normalise(np.stack([vlad(x, centroids) for x in q])) for q in queries[(sd, c)]]
+                q = np.stack(per_scale, axis=1)  # [F x S x D]
+                nearest = [int(np.argmin(loc.distances_to(row if len(scales) > 1 else row[0], mapdesc))) for row in q]
+                correct += metrics.correct_frames(md.vertex_node[nearest], *truth[sd])
+            acc[c] = float(np.mean([bool(x) for x in correct if x is not None]))
+        out[k] = acc
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN")
+    p.add_argument("--sizes", default="32,64,128", help="vocabulary sizes K, comma-separated")
+    p.add_argument("--conditions", default=",".join(CONDITIONS))
+    p.add_argument("--pyramid", action="store_true", help="two-scale query pyramid (vpr-pyr2)")
+    p.add_argument("--cache-dir", type=Path, required=True)
+    args = p.parse_args(argv)
+    logging.disable(logging.WARNING)
+    sizes, conds = [int(k) for k in args.sizes.split(",")], args.conditions.split(",")
+    per_world = [world_accuracy(RunLayout(r), sizes, conds, args.pyramid, args.cache_dir) for r in args.runs]
+    method = "vpr-pyr2" if args.pyramid else "vpr"
+    print(f"| K | method | {' | '.join(conds)} | mean of the perturbed |")
+    print("|---|---|" + "---|" * (len(conds) + 1))
+    for k in sizes:
+        acc = [float(np.mean([w[k][c] for w in per_world])) for c in conds]
+        pert = [a for c, a in zip(conds, acc, strict=True) if c != "clean"]
+        print(f"| {k} | {method} | {' | '.join(f'{a:.3f}' for a in acc)} | {np.mean(pert):.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
