@@ -1,6 +1,7 @@
 # Reduced paper benchmark (`make paper-small`): 2 worlds (one home, one commercial) at 0.6 scale, 320x240, every method, clean and +noise.
 # Choices for 2 CPU cores: ALIKED 1024 keypoints at the render size with faiss MNN (+ratio test) for
-# every method (LightGlue costs ~0.4-1 s per pair here), VLAD-32 descriptors.
+# every method (LightGlue costs ~0.4-1 s per pair here), VLAD-64 descriptors
+# (the default since 2026-12-17; the committed paper-small report ran with 32 words).
 datadir: data/paper-small
 report_name: paper-small
 # one Snakemake job per map instead of one per stage (same maps; 0.86x the wall time on home-1,

@@ -20,7 +20,8 @@
 #   snakemake --configfile workflows/config/paper.yaml --config 'noise_worlds=[home-0,commercial-3]' ...
 # or run `make paper-small` (20 min 23 s on the AMD VM). Sized for ALIKED at ~0.45 s per 320x240 image (AMD) and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
-# (+ratio test 0.9) for every method, VLAD-32 global descriptors. Feature extraction dominates (each
+# (+ratio test 0.9) for every method, VLAD-64 global descriptors (the default since 2026-12-17;
+# reports/paper and reports/localization/paper ran with 32 words). Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
 # Both committed reports are full runs of this file: reports/paper in one piece (above),
