@@ -1027,6 +1027,12 @@ class ReplayInputs:
     valid: list[set[int]] | None  # per frame, every node that counts as correct (valid_nodes.json)
 
 
+def _map_and_stream(run: RunLayout, stream_dir: Path) -> tuple[MapData, dict[str, Any]]:
+    """The map of ``run`` and the frames table of ``stream_dir`` (the stream first: its errors come first)."""
+    data = _read_stream(stream_dir)
+    return load_map(run, stream_dir), data
+
+
 def replay_inputs(
     cfg: LocalizeConfig,
     run: RunLayout,
@@ -1044,10 +1050,7 @@ def replay_inputs(
     from pipeline.replay.baselines import method_config
 
     stream_dir = Path(stream_dir)
-    if loaded is None:
-        data = _read_stream(stream_dir)
-        loaded = load_map(run, stream_dir), data
-    md, data = loaded
+    md, data = loaded if loaded is not None else _map_and_stream(run, stream_dir)
     mcfg = method_config(method, cfg)  # validates the method name
     n_frames = len(data["t"])
     queries = query_descriptors(md, stream_dir, n_frames, data["file"], condition, mcfg.seed, mcfg.query_pyramid)
@@ -1083,9 +1086,7 @@ def main_methods(
         raise UserError("--output", "several methods need '{method}' in the output name")
     for m in methods:
         method_config(m, cfg)  # raises on an unknown name
-    stream_dir = Path(stream_dir)
-    data = _read_stream(stream_dir)
-    loaded = load_map(run, stream_dir), data  # read once, shared by every method
+    loaded = _map_and_stream(run, Path(stream_dir))  # read once, shared by every method
     outs = []
     for m in methods:
         out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))

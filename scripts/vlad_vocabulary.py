@@ -1,8 +1,9 @@
 """Experiment: single-frame VPR accuracy on node paths for VLAD vocabularies of several sizes.
 
 For each map RUN (a VLAD run with its feature store), every vocabulary size K of ``--sizes`` is
-fitted on the map's own local features exactly as the descriptors stage fits it (same sampling,
-seed and k-means), the map's images and the node-path queries are encoded with it, and each query
+fitted on the map's own local features by the descriptors stage's own fit (same sampling, seed,
+k-means and PCA setting), the map's images and the node-path queries are encoded with it as the
+stage encodes them, and each query
 is given the GT node of its nearest map descriptor (the ``vpr`` baseline). Queries are perturbed
 per condition with the replay's seeded generator, so the frames are the replay's own; with
 ``--pyramid`` the query is also encoded shrunk to 2^-1/2 and a vertex is as far as the nearer
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,7 +32,7 @@ from pipeline import localize as loc
 from pipeline.artifacts import RunLayout, read_table
 from pipeline.config import LocalizeConfig
 from pipeline.descriptors import QueryEncoder
-from pipeline.descriptors.vlad import fit_vocabulary, l2_normalise, sample_indices, vlad
+from pipeline.descriptors.encode import _encode_vlad, _fit
 from pipeline.features import features_hash
 from pipeline.features.extract import extract
 from pipeline.features.image import resize_long_side
@@ -67,7 +69,6 @@ def world_accuracy(run: RunLayout, sizes: list[int], conditions: list[str], pyra
     streams = sorted(run.dataset_root().glob("streams/path*"))
     md = loc.load_map(run, streams[0])
     enc = QueryEncoder(run)
-    d = enc.cfg.descriptors
     store = FeatureStore(run.features_dir, features_hash(enc.cfg.features))
     images = read_table(run.images, "images").to_pydict()
     sha = dict(zip(images["image_id"], images["sha256"]))
@@ -83,15 +84,14 @@ def world_accuracy(run: RunLayout, sizes: list[int], conditions: list[str], pyra
         truth[sd] = ([None if v is None else int(v) for v in frames["node_id"]], loc._valid_sets(sd, len(frames["t"])))
     out = {}
     for k in sizes:
-        picks = sample_indices([len(x) for x in local], d.kmeans_max_points, d.seed)
-        points = np.concatenate([x[rows] for x, rows in zip(local, picks) if len(rows)])
-        centroids = fit_vocabulary(points, k, d.kmeans_iterations, d.seed)
-        mapdesc = l2_normalise(np.stack([vlad(x, centroids) for x in local]))
+        cfg = replace(enc.cfg, descriptors=replace(enc.cfg.descriptors, vocabulary_size=k))
+        vocabulary = _fit(cfg, local, [len(x) for x in local], info={"source": "scripts/vlad_vocabulary.py"})
+        mapdesc = _encode_vlad(vocabulary, local)
         acc = {}
         for c in conditions:
             correct = []
             for sd in streams:
-                per_scale = [l2_normalise(np.stack([vlad(x, centroids) for x in q])) for q in queries[(sd, c)]]
+                per_scale = [_encode_vlad(vocabulary, q) for q in queries[(sd, c)]]
                 q = np.stack(per_scale, axis=1)  # [F x S x D]
                 nearest = [int(np.argmin(loc.distances_to(row if len(scales) > 1 else row[0], mapdesc))) for row in q]
                 correct += metrics.correct_frames(md.vertex_node[nearest], *truth[sd])
