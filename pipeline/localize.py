@@ -89,6 +89,7 @@ __all__ = [
     "output_path",
     "piecewise_w_p",
     "query_descriptors",
+    "query_images",
     "query_scales",
     "replay",
     "replay_inputs",
@@ -841,26 +842,34 @@ def _shrink(rgb: np.ndarray, scale: float) -> np.ndarray:
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
 
 
-def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int, scale: float = 1.0) -> np.ndarray:
-    """Encode stream frames [F x D] with the map's encoder, perturbing each frame first and then
-    shrinking it by ``scale``. The perturbation draws do not depend on ``scale``, so every scale
-    of a pyramid sees the same perturbed frames."""
-    from pipeline.descriptors import QueryEncoder
-
-    encoder = QueryEncoder(run)
+def query_images(files: list[Path], condition: str, seed: int, scale: float = 1.0) -> Iterator[np.ndarray]:
+    """The replay's query images, in order: each frame read, perturbed under ``condition`` (one
+    seeded generator for the whole stream) and shrunk by ``scale``. The perturbation draws do not
+    depend on ``scale``, so every scale of a pyramid sees the same perturbed frames."""
     apply = None
     if condition != "clean":
         from pipeline.perturb import apply_condition
 
         apply = apply_condition
     rng = np.random.default_rng(seed)
-    out = []
-    desc = f"encode {condition}" + ("" if scale == 1.0 else f" x{scale:.2f}")
-    for f in progress(files, desc=desc, total=len(files), unit="frame"):
+    for f in files:
         rgb = _read_rgb(f)
         if apply is not None:
             rgb = apply(rgb, condition, rng)
-        out.append(np.asarray(encoder.encode(_shrink(rgb, scale)), dtype=np.float32))
+        yield _shrink(rgb, scale)
+
+
+def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int, scale: float = 1.0) -> np.ndarray:
+    """Encode stream frames [F x D] with the map's encoder (the images of :func:`query_images`)."""
+    from pipeline.descriptors import QueryEncoder
+
+    encoder = QueryEncoder(run)
+    desc = f"encode {condition}" + ("" if scale == 1.0 else f" x{scale:.2f}")
+    images = query_images(files, condition, seed, scale)
+    out = [
+        np.asarray(encoder.encode(im), dtype=np.float32)
+        for im in progress(images, desc=desc, total=len(files), unit="frame")
+    ]
     return np.stack(out)
 
 

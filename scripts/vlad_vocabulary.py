@@ -37,7 +37,7 @@ from pipeline.features import features_hash
 from pipeline.features.extract import extract
 from pipeline.features.image import resize_long_side
 from pipeline.features.store import FeatureStore
-from pipeline.perturb import CONDITIONS, apply_condition
+from pipeline.perturb import CONDITIONS
 from pipeline.replay import metrics
 
 
@@ -51,14 +51,12 @@ def query_features(
         z = np.load(path)
         return [z[k] for k in sorted(z.files, key=int)]
     frames = read_table(stream_dir / "frames.parquet", "frames").to_pydict()
-    rng = np.random.default_rng(seed)  # one generator per stream and condition, as in the replay
-    out = []
-    for name in frames["file"]:
-        rgb = loc._read_rgb(stream_dir / "images" / name)
-        if condition != "clean":
-            rgb = apply_condition(rgb, condition, rng)
-        image = resize_long_side(loc._shrink(rgb, scale), enc.cfg.features.resize_long_side)
-        out.append(extract(enc.cfg.features, image)[2])
+    files = [stream_dir / "images" / name for name in frames["file"]]
+    size = enc.cfg.features.resize_long_side
+    out = [
+        extract(enc.cfg.features, resize_long_side(im, size))[2]
+        for im in loc.query_images(files, condition, seed, scale)
+    ]
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(path, **{str(i): d for i, d in enumerate(out)})
     return out

@@ -193,6 +193,23 @@ def test_query_pyramid_configs_and_scales() -> None:
         method_config("magic-pyr2", cfg)
 
 
+def test_query_images_share_the_perturbation_draws_across_scales(tmp_path) -> None:
+    rng = np.random.default_rng(3)
+    files = []
+    for i in range(3):
+        files.append(tmp_path / f"{i}.png")
+        Image.fromarray(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)).save(files[-1])
+    full = list(localize.query_images(files, "rot+crop", seed=7))
+    small = list(localize.query_images(files, "rot+crop", seed=7, scale=0.5))
+    assert [im.shape for im in full] == [(48, 64, 3)] * 3
+    assert [im.shape for im in small] == [(24, 32, 3)] * 3
+    # the same perturbed frames, only shrunk: the draws do not depend on the scale
+    assert all(np.array_equal(localize._shrink(f, 0.5), s) for f, s in zip(full, small))
+    assert not np.array_equal(full[0], np.asarray(Image.open(files[0])))  # perturbed
+    clean = next(localize.query_images(files, "clean", seed=7))
+    assert np.array_equal(clean, np.asarray(Image.open(files[0])))
+
+
 def test_kidnapped_stream_reports_reconvergence(synthetic, tmp_path) -> None:
     world, run, ds = synthetic
     src = ds.stream("walk")
