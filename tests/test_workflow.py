@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -229,7 +230,44 @@ def test_real_run_matches_build(tmp_path):
     ea, eb = pq.read_table(run / "edges.parquet").to_pandas(), pq.read_table(other / "edges.parquet").to_pandas()
     assert ea.equals(eb)
     assert (run / "localization" / "stream00__clean__bpl.parquet").is_file()
+    _check_duckdb(run)
     _check_timings(tmp_path, run)
+
+
+def _check_duckdb(run: Path) -> None:
+    """The tables of a real run read in DuckDB as a data engineer would (README, docs/schemas.md):
+    the same rows and numbers as pyarrow and the run's JSON, the provenance metadata readable in SQL."""
+    import duckdb
+
+    con = duckdb.connect()
+    edges, images = run / "edges.parquet", run / "images.parquet"
+    loc = run / "localization" / "stream00__clean__bpl.parquet"
+    # the README's query
+    by_kind = dict(con.execute(f"SELECT kind, count(*) FROM '{edges}' GROUP BY kind").fetchall())
+    assert by_kind == pq.read_table(edges).to_pandas()["kind"].value_counts().to_dict()
+    # every edge joins two accepted images on image_id
+    joined = con.execute(
+        f"SELECT count(*) FROM '{edges}' e JOIN '{images}' a ON e.i = a.image_id JOIN '{images}' b "
+        f"ON e.j = b.image_id WHERE a.status = 'ok' AND b.status = 'ok' AND e.i < e.j"
+    ).fetchone()[0]
+    assert joined == sum(by_kind.values()) > 0
+    # the provenance key, as docs/schemas.md spells the query
+    meta = con.execute(
+        f"SELECT decode(value) FROM parquet_kv_metadata('{edges}') WHERE decode(key) = 'ulvn'"
+    ).fetchone()[0]
+    assert json.loads(meta) == read_meta(edges)
+    # metrics and localization accuracy in SQL equal the JSON summaries
+    f1 = con.execute(f"SELECT f1 FROM '{run / 'metrics.parquet'}' WHERE level = 'node'").fetchone()[0]
+    assert f1 == pytest.approx(read_json(run / "evaluation.json")["node"]["f1"])
+    acc = con.execute(f"SELECT avg(correct::INT) FROM '{loc}'").fetchone()[0]
+    assert acc == pytest.approx(read_json(loc.with_suffix(".json"))["accuracy"])
+    # vector columns are fixed-size lists: one row per image, the map's dimension
+    desc = run / "descriptors.parquet"
+    dims = con.execute(f"SELECT DISTINCT len(descriptor) FROM '{desc}'").fetchall()
+    size = pq.read_schema(desc).field("descriptor").type.list_size
+    assert dims == [(size,)] and size > 0
+    rows = con.execute(f"SELECT count(*) FROM '{desc}' d JOIN '{images}' a USING (image_id)").fetchone()[0]
+    assert rows == pq.read_metadata(desc).num_rows > 0
 
 
 def _where_differ(run: Path, other: Path) -> str:
