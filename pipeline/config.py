@@ -219,6 +219,7 @@ class PathsConfig:
     jitter_yaw_deg: float = 5.0  # heading error around the direction of travel: std, clipped at 3 std, deg
     dt_s: float = 1.0  # time between two visited nodes (recorded in frames.t), s
     seed: int = 0  # seed of the routes and the jitter
+    views: bool = True  # also write viewNN: the same routes with each node's own mapping photo as the query (the paper's perturbation protocol)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -151,10 +151,11 @@ def schema() -> dict[str, Any]:
         },
         "replay_streams": {
             "type": "array",
-            "items": {"type": "string", "enum": ["stream", "path"]},
+            "items": {"type": "string", "enum": ["stream", "path", "view"]},
             "default": ["stream"],
             "description": "Query streams replayed: stream = the simulator's continuous trajectories "
-            "(sim.streams of them), path = node-path streams (paths.paths of them, the paper's protocol).",
+            "(sim.streams of them), path = node-path streams (paths.paths of them, the paper's protocol), "
+            "view = their map-view twins (the map's own photo at each node: the paper's perturbation protocol).",
         },
         "noise_methods": {
             "type": "array",

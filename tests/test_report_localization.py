@@ -125,6 +125,13 @@ def test_protocols_get_their_own_tables() -> None:
     # a single protocol keeps the plain titles
     assert locrep.protocol_tables(recs[2:])[0].title == "BPL vs baselines (clean query streams)"
     assert locrep.protocol_of("stream00") == "continuous" and locrep.protocol_of("query") == "continuous"
+    # the map-view twins of the node paths get tables of their own, between the two
+    views = [_rec("a", "rot+crop", "bpl", 0.7, "view00"), _rec("a", "clean", "bpl", 1.0, "view00")]
+    for r in views:
+        r["protocol"] = locrep.protocol_of(r["stream"])
+    titles = [s.title for s in locrep.protocol_tables(recs + views)]
+    order = [next(i for i, t in enumerate(titles) if t.startswith(p)) for p in ("Node", "Map views", "Continuous")]
+    assert order == sorted(order) and locrep.protocol_of("view00") == "map-view"
 
 
 def test_pose_oracle_by_hand(tmp_path) -> None:

@@ -66,9 +66,10 @@ def world(tmp_path_factory):
 
 def test_paths_writes_streams(world):
     cfg = PathsConfig(paths=2, nodes=6)
-    out = paths.main(cfg, world.root)
-    assert [p.name for p in out] == ["path00", "path01"]
-    assert world.stream_names() == ["path00", "path01", "stream00"]
+    everything = paths.main(cfg, world.root)
+    assert [p.name for p in everything] == ["path00", "path01", "view00", "view01"]
+    assert world.stream_names() == ["path00", "path01", "stream00", "view00", "view01"]
+    out, views = everything[:2], everything[2:]
     nodes = read_table(world.nodes, "nodes").to_pydict()
     nxy = np.stack([nodes["x_m"], nodes["y_m"]], axis=1)
     images = read_table(world.images, "dataset_images").to_pydict()
@@ -82,9 +83,23 @@ def test_paths_writes_streams(world):
             own = [y for n, y in zip(images["node_id"], images["yaw_rad"], strict=True) if n == v]
             assert np.abs(np.angle(np.exp(1j * (np.array(own) - yaw)))).min() <= math.radians(15.0) + 1e-6
         assert read_meta(sdir / "frames.parquet")["extra"]["protocol"] == "node-path"
-    before = [(p / "frames.parquet").stat().st_mtime_ns for p in out]
+    gt = read_table(world.gt_edges, "gt_edges").to_pydict()
+    adjacent = {frozenset(e) for e in zip(gt["node_a"], gt["node_b"], strict=True)}
+    for sdir, twin in zip(out, views, strict=True):  # the map-view twin: the map's own photos
+        f = read_table(twin / "frames.parquet", "frames").to_pydict()
+        meta = read_meta(twin / "frames.parquet")["extra"]
+        assert meta["protocol"] == "map-view" and len(meta["image_ids"]) == len(f["file"]) == 6
+        for name, node, yaw, iid in zip(f["file"], f["node_id"], f["yaw_rad"], meta["image_ids"], strict=True):
+            k = images["image_id"].index(iid)
+            assert images["node_id"][k] == node and images["yaw_rad"][k] == yaw
+            assert (twin / "images" / name).read_bytes() == (world.images_dir / images["file"][k]).read_bytes()
+        route = f["node_id"]
+        assert all(frozenset((a, b)) in adjacent for a, b in itertools.pairwise(route))  # shortest-path legs
+        rendered = read_table(sdir / "frames.parquet", "frames").to_pydict()["node_id"]
+        assert np.mean(np.equal(rendered, route)) >= 0.8  # the same route (jitter may cross to a neighbour)
+    before = [(p / "frames.parquet").stat().st_mtime_ns for p in everything]
     paths.main(cfg, world.root)  # fresh: skipped
-    assert [(p / "frames.parquet").stat().st_mtime_ns for p in out] == before
+    assert [(p / "frames.parquet").stat().st_mtime_ns for p in everything] == before
     again = paths.main(PathsConfig(paths=1, nodes=6, seed=1), world.root)  # new seed: rewritten
     assert (again[0] / "frames.parquet").stat().st_mtime_ns != before[0]
 

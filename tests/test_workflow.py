@@ -56,7 +56,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
         "  k-5: {preset: fast, set: {graph.kmeans_k: 5, calibration.cluster_space: linear}}\n"
         "replay_maps: [clean/k-5]\nconditions: [clean, noise]\nnoise_worlds: [home-1]\n"
         "localize_conditions: [clean, rotation]\nlocalize_methods: [bpl, seq]\nlocalize_perturbed_methods: [vpr]\n"
-        "replay_streams: [stream, path]\npaths: {paths: 2, nodes: 7}\n"
+        "replay_streams: [stream, path, view]\npaths: {paths: 2, nodes: 7}\n"
         "posed_collections:\n  cam: {kind: csv, source: poses.csv, images: photos}\n"
     )
     res = _snakemake(tmp_path, "-n", "-p", timeout=300, config=cfg)
@@ -71,6 +71,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     assert f"paths data/v/worlds/home-0 --config {cfg}" in out  # node paths of the world, then replayed
     assert "path01__clean__bpl.parquet" in out and "path01__rotation__vpr.parquet" in out
     assert "path02__" not in out
+    assert "view01__clean__bpl.parquet" in out and "view01__rotation__vpr.parquet" in out  # map-view twins
     assert "posegt csv poses.csv --out data/v/real/cam --images photos" in out
     assert "data/v/real-runs/cam/k-5/evaluation.json" in out
     bad = tmp_path / "bad.yaml"

@@ -165,8 +165,8 @@ N_PATHS = int(config.get("paths", {}).get("paths", 5))
 
 
 def stream_names():
-    """Replayed streams: the simulator's continuous stream00.. and/or the node paths path00..
-    (config["replay_streams"], default [stream])."""
+    """Replayed streams: the simulator's continuous stream00.., the node paths path00.. and/or
+    their map-view twins view00.. (config["replay_streams"], default [stream])."""
     kinds = config.get("replay_streams", ["stream"])
     names = []
     if "stream" in kinds:
@@ -175,12 +175,24 @@ def stream_names():
         ]
     if "path" in kinds:
         names += [f"path{k:02d}" for k in range(N_PATHS)]
+    if "view" in kinds:
+        names += [f"view{k:02d}" for k in range(N_PATHS)]
     return names
 
 
+def node_path_outputs():
+    """What rule node_paths writes: path00.. and, unless paths.views is false, view00.."""
+    kinds = ["path"] + (["view"] if config.get("paths", {}).get("views", True) else [])
+    return [
+        f"{DATADIR}/worlds/{{scene}}/streams/{kind}{k:02d}/frames.parquet"
+        for kind in kinds
+        for k in range(N_PATHS)
+    ]
+
+
 def path_frames_of(wildcards):
-    """A node path's frames.parquet (written by rule node_paths); nothing for simulator streams."""
-    if wildcards.stream.startswith("path"):
+    """A node path's (or map view's) frames.parquet (rule node_paths); nothing for simulator streams."""
+    if wildcards.stream.startswith(("path", "view")):
         return [
             f"{world_dir(wildcards.scene)}/streams/{wildcards.stream}/frames.parquet"
         ]

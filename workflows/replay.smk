@@ -8,13 +8,14 @@
 # encodes it with both cores, the other methods wait for it and only replay the filter
 # (common.smk: query_encoders).
 # Streams are the simulator's stream00, stream01, ... (config["sim"]["streams"] of them) and/or
-# the node paths path00, ... (config["paths"]["paths"], rule node_paths; config["replay_streams"]
-# picks the kinds) and always come from the clean world, whatever the mapping condition of the run.
+# the node paths path00, ... and their map-view twins view00, ... (config["paths"]["paths"], rule
+# node_paths; config["replay_streams"] picks the kinds) and always come from the clean world,
+# whatever the mapping condition of the run.
 REPLAY_RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 
 
 wildcard_constraints:
-    stream="(stream|path)[0-9]+",
+    stream="(stream|path|view)[0-9]+",
     qcond="[a-z+]+",
     loc="[a-z0-9-]+",
 

@@ -34,10 +34,7 @@ rule node_paths:
     input:
         world=f"{DATADIR}/worlds/{{scene}}/world.json",
     output:
-        [
-            f"{DATADIR}/worlds/{{scene}}/streams/path{k:02d}/frames.parquet"
-            for k in range(N_PATHS)
-        ],
+        node_path_outputs(),
     log:
         f"{DATADIR}/logs/paths/{{scene}}.log",
     conda:

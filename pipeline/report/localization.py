@@ -11,8 +11,10 @@ tables show mean ± standard deviation over worlds (the paper's localization tab
 std over datasets). The *Average* row of the conditions table pools the four perturbation
 conditions over all worlds, as the paper's does over its four datasets.
 
-Streams of two protocols are kept apart: *node paths* (``pathNN``, ``pipeline paths``: one query
-at each node a random path visits, the paper's protocol; reported first) and *continuous streams*
+Streams of three protocols are kept apart: *node paths* (``pathNN``, ``pipeline paths``: one query
+at each node a random path visits, rendered afresh, the paper's protocol; reported first), their
+*map views* (``viewNN``: the same routes with the map's own photo of each node as the query, the
+protocol of the paper's perturbation table) and *continuous streams*
 (everything else: the simulator's trajectories between nodes, or real recordings). Each protocol
 gets its own tables and targets.
 
@@ -109,14 +111,19 @@ _WORKFLOW_NAME = re.compile(r"^(?P<stream>[^_]+)__(?P<condition>[a-z+]+)__(?P<me
 
 PROTOCOLS = {  # protocol -> heading prefix, in report order
     "node-path": "Node paths",
+    "map-view": "Map views",
     "continuous": "Continuous streams",
 }
 _PATH_STREAM = re.compile(r"^path[0-9]+$")
+_VIEW_STREAM = re.compile(r"^view[0-9]+$")
 
 
 def protocol_of(stream: str) -> str:
-    """``node-path`` for the node-path streams (``path00`` ..), ``continuous`` for any other."""
-    return "node-path" if _PATH_STREAM.match(stream) else "continuous"
+    """``node-path`` for the node-path streams (``path00`` ..), ``map-view`` for their map-view
+    twins (``view00`` .., the map's own photos as queries), ``continuous`` for any other."""
+    if _PATH_STREAM.match(stream):
+        return "node-path"
+    return "map-view" if _VIEW_STREAM.match(stream) else "continuous"
 
 
 def _note(method: str) -> str:

@@ -11,6 +11,14 @@ skeleton tangent; a heading the map never saw from a node cannot be recognised t
 retrieval). The mapping images stay untouched (a path is rendered afresh with the world's camera,
 so a query is never a copy of a map image).
 
+With ``views`` (default) each path also has a *map-view* twin, ``viewNN``: the same route, but
+the query at each node is the world's own mapping photo of that node with the heading the path
+looks along (a copy of the file; pose and node from ``images.parquet``). That is the protocol of
+the paper's perturbation table (its appendix: "the processed images were treated as robot
+observations, while the original images served as the node images in the topological graph"):
+the replay perturbs the photo the map holds, so the conditions measure robustness to the
+perturbation alone, without the novel pose of a rendered path on top.
+
 Freshness: a path's ``frames.parquet`` carries the hash of the PathsConfig and the world's
 ``world.json`` fingerprint; a re-run with both unchanged skips it.
 """
@@ -29,19 +37,25 @@ from pipeline.config import PathsConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["PATH_PREFIX", "main", "path_name"]
+__all__ = ["PATH_PREFIX", "VIEW_PREFIX", "main", "path_name", "view_name"]
 
 log = logging.getLogger(__name__)
 
 PATH_PREFIX = "path"  # stream names path00, path01, ...
+VIEW_PREFIX = "view"  # their map-view twins view00, view01, ...
 
 
 def path_name(i: int) -> str:
     return f"{PATH_PREFIX}{i:02d}"
 
 
+def view_name(i: int) -> str:
+    return f"{VIEW_PREFIX}{i:02d}"
+
+
 def main(cfg: PathsConfig, world: Path) -> list[Path]:
-    """Write ``cfg.paths`` node-path streams into ``world/streams/``; returns their directories.
+    """Write ``cfg.paths`` node-path streams into ``world/streams/`` (and their map-view twins
+    with ``cfg.views``); returns their directories, the paths first.
 
     Args:
         cfg: number of paths, nodes per path, pose jitter and seed (see PathsConfig).
@@ -68,7 +82,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
     edges = np.stack([np.asarray(gt["node_a"]), np.asarray(gt["node_b"])], axis=1).astype(np.int64)
     if len(edges) == 0:
         raise UserError(layout.gt_edges, "has no edge: no node path to walk")
-    images = read_table(layout.images, "dataset_images", columns=["node_id", "yaw_rad"]).to_pydict()
+    images = read_table(layout.images, "dataset_images").to_pydict()
     view_yaw: list[list[float]] = [[] for _ in range(len(nodes_xy))]
     for node, yaw in zip(images["node_id"], images["yaw_rad"], strict=True):
         view_yaw[int(node)].append(float(yaw))
@@ -78,16 +92,11 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
     k = int(info.get("seed", 0))
     renderer = None
     out: list[Path] = []
-    for i in range(cfg.paths):
-        sdir = layout.stream(path_name(i))
-        frames = sdir / "frames.parquet"
-        out.append(sdir)
-        if is_fresh(frames, chash, fp):
-            log.info("%s: up to date, skipping", sdir)
-            continue
-        if renderer is None:
-            renderer = load_renderer(layout.root)
-        plan = streams.plan_node_path(
+    views: list[Path] = []
+
+    def plan(i: int, jitter_m: float, jitter_yaw_deg: float) -> streams.StreamPlan:
+        # the route is drawn before the jitter, so a path and its map-view twin visit the same nodes
+        return streams.plan_node_path(
             np.random.default_rng([cfg.seed, k, 500 + i]),
             nodes_xy,
             np.asarray(nodes["junction"], bool),
@@ -97,22 +106,73 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
             free=~occupancy,
             origin_m=(float(occ_info["origin_m"][0]), float(occ_info["origin_m"][1])),
             resolution_m=float(occ_info["resolution_m"]),
-            jitter_m=cfg.jitter_m,
-            jitter_yaw_rad=math.radians(cfg.jitter_yaw_deg),
+            jitter_m=jitter_m,
+            jitter_yaw_rad=math.radians(jitter_yaw_deg),
             min_goal_m=cfg.min_goal_m,
             dt_s=cfg.dt_s,
             view_yaw=[np.asarray(v) for v in view_yaw],
         )
+
+    for i in range(cfg.paths):
+        sdir = layout.stream(path_name(i))
+        frames = sdir / "frames.parquet"
+        out.append(sdir)
+        if cfg.views:
+            views.append(_write_view(layout, view_name(i), plan(i, 0.0, 0.0), images, chash, fp))
+        if is_fresh(frames, chash, fp):
+            log.info("%s: up to date, skipping", sdir)
+            continue
+        if renderer is None:
+            renderer = load_renderer(layout.root)
+        p = plan(i, cfg.jitter_m, cfg.jitter_yaw_deg)
         if sdir.exists():
             shutil.rmtree(sdir)
         (sdir / "images").mkdir(parents=True)
         files = []
         for j in progress(range(cfg.nodes), desc=f"{scene} {path_name(i)}", total=cfg.nodes, unit="node"):
-            img = renderer.render(float(plan.xy[j, 0]), float(plan.xy[j, 1]), float(plan.yaw[j]))
+            img = renderer.render(float(p.xy[j, 0]), float(p.xy[j, 1]), float(p.yaw[j]))
             fname = f"{j:06d}.jpg"
             _save_jpg(sdir / "images" / fname, img, int(info.get("config", {}).get("jpeg_quality", 92)))
             files.append(fname)
         # frames.parquet last: it marks the path as complete
-        write_frames(frames, plan, files, chash, fp, {"protocol": "node-path", "dt_s": cfg.dt_s})
-        log.info("%s: %d nodes (%d difficult) -> %s", scene, cfg.nodes, int(plan.difficult.sum()), sdir)
-    return out
+        write_frames(frames, p, files, chash, fp, {"protocol": "node-path", "dt_s": cfg.dt_s})
+        log.info("%s: %d nodes (%d difficult) -> %s", scene, cfg.nodes, int(p.difficult.sum()), sdir)
+    return out + views
+
+
+def _write_view(layout: DatasetLayout, name: str, plan, images: dict, chash: str, fp: str) -> Path:
+    """The map-view twin of a node path: at each route node (``plan`` without jitter) a copy of
+    the node's mapping photo whose heading is the one the path looks along."""
+    from pipeline.sim.dataset import write_frames
+    from pipeline.sim.streams import StreamPlan
+    from pipeline.sim.worlds import wrap_angle
+
+    sdir = layout.stream(name)
+    frames = sdir / "frames.parquet"
+    if is_fresh(frames, chash, fp):
+        log.info("%s: up to date, skipping", sdir)
+        return sdir
+    node = np.asarray(images["node_id"], dtype=np.int64)
+    yaw = np.asarray(images["yaw_rad"], dtype=np.float64)
+    picks = []
+    for v, heading in zip(plan.node_id, plan.yaw, strict=True):
+        own = np.flatnonzero(node == int(v))
+        if own.size == 0:
+            raise UserError(layout.images, f"node {int(v)} has no mapping photo: no map-view stream")
+        picks.append(int(own[np.argmin(np.abs(wrap_angle(yaw[own] - heading)))]))
+    if sdir.exists():
+        shutil.rmtree(sdir)
+    (sdir / "images").mkdir(parents=True)
+    files = []
+    for j, r in enumerate(picks):
+        src = layout.images_dir / images["file"][r]
+        fname = f"{j:06d}{src.suffix}"
+        shutil.copyfile(src, sdir / "images" / fname)
+        files.append(fname)
+    xy = np.stack([np.asarray(images["x_m"], np.float64)[picks], np.asarray(images["y_m"], np.float64)[picks]], axis=1)
+    own_plan = StreamPlan(t=plan.t, xy=xy, yaw=yaw[picks], node_id=node[picks], difficult=plan.difficult)
+    extra = {"protocol": "map-view", "dt_s": float(plan.t[1] - plan.t[0]) if len(plan.t) > 1 else 0.0}
+    extra["image_ids"] = [int(images["image_id"][r]) for r in picks]
+    write_frames(frames, own_plan, files, chash, fp, extra)
+    log.info("%s: %d nodes, the map's own photos -> %s", layout.root.name, len(picks), sdir)
+    return sdir

@@ -104,10 +104,12 @@ properties:
       enum:
       - stream
       - path
+      - view
     default:
     - stream
     description: 'Query streams replayed: stream = the simulator''s continuous trajectories (sim.streams of them), path =
-      node-path streams (paths.paths of them, the paper''s protocol).'
+      node-path streams (paths.paths of them, the paper''s protocol), view = their map-view twins (the map''s own photo at
+      each node: the paper''s perturbation protocol).'
   noise_methods:
     type: array
     items:
@@ -561,6 +563,11 @@ properties:
         type: integer
         default: 0
         description: seed of the routes and the jitter
+      views:
+        type: boolean
+        default: true
+        description: 'also write viewNN: the same routes with each node''s own mapping photo as the query (the paper''s perturbation
+          protocol)'
     description: Node-path query streams (pipeline.config.PathsConfig).
   localize:
     type: object
