@@ -50,7 +50,7 @@ noise_methods: [ravel, ravel-factor, top2, top5, topk-ann, no-msf, no-msf-avp]
 replay_maps: [clean/ravel]
 # Two query protocols: the paper's (node paths: five random paths of 20 nodes per world, one query
 # at each visited node, `pipeline paths`) and our harder continuous trajectories (stream00).
-replay_streams: [stream, path]
+replay_streams: [stream, path, view]
 paths:
   paths: 5
   nodes: 20
