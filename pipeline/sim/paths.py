@@ -29,6 +29,7 @@ import logging
 import math
 import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -36,6 +37,9 @@ from pipeline.artifacts import DatasetLayout, file_fingerprint, is_fresh, read_j
 from pipeline.config import PathsConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
+
+if TYPE_CHECKING:
+    from pipeline.sim.streams import StreamPlan
 
 __all__ = ["PATH_PREFIX", "VIEW_PREFIX", "main", "path_name", "view_name"]
 
@@ -94,7 +98,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
     out: list[Path] = []
     views: list[Path] = []
 
-    def plan(i: int, jitter_m: float, jitter_yaw_deg: float) -> streams.StreamPlan:
+    def plan(i: int, jitter_m: float, jitter_yaw_deg: float) -> StreamPlan:
         # the route is drawn before the jitter, so a path and its map-view twin visit the same nodes
         return streams.plan_node_path(
             np.random.default_rng([cfg.seed, k, 500 + i]),
@@ -140,7 +144,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
     return out + views
 
 
-def _write_view(layout: DatasetLayout, name: str, plan, images: dict, chash: str, fp: str) -> Path:
+def _write_view(layout: DatasetLayout, name: str, plan: StreamPlan, images: dict, chash: str, fp: str) -> Path:
     """The map-view twin of a node path: at each route node (``plan`` without jitter) a copy of
     the node's mapping photo whose heading is the one the path looks along."""
     from pipeline.sim.dataset import write_frames
