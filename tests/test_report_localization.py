@@ -132,6 +132,9 @@ def test_protocols_get_their_own_tables() -> None:
     titles = [s.title for s in locrep.protocol_tables(recs + views)]
     order = [next(i for i, t in enumerate(titles) if t.startswith(p)) for p in ("Node", "Map views", "Continuous")]
     assert order == sorted(order) and locrep.protocol_of("view00") == "map-view"
+    targets = next(s for s in locrep.protocol_tables(views) if s.title.startswith("Targets"))
+    assert "not a target" in targets.text[0] and not any("0.955" in t for t in targets.text)
+    assert any("0.93" in t for t in targets.text)  # the perturbation target is scored
 
 
 def test_pose_oracle_by_hand(tmp_path) -> None:

@@ -303,8 +303,9 @@ def _mean(cells: dict, cond: str, method: str) -> float | None:
     return None if c is None else c["mean"]
 
 
-def tables(records: list[dict[str, Any]]) -> list[Section]:
-    """The report's sections (without provenance and figures)."""
+def tables(records: list[dict[str, Any]], protocol: str | None = None) -> list[Section]:
+    """The report's sections (without provenance and figures); ``protocol`` 'map-view' scores
+    only the perturbation target (a clean map view is the vertex's own photo)."""
     acc = aggregate(records, "accuracy")
     hop = aggregate(records, "within_1_hop")
     hard = aggregate(records, "accuracy_difficult")
@@ -409,7 +410,7 @@ def tables(records: list[dict[str, Any]]) -> list[Section]:
             )
         )
 
-    sections.append(_targets(acc))
+    sections.append(_targets(acc, clean_targets=protocol != "map-view"))
 
     world_methods = [m for m in ("bpl", *BASELINES) if ("clean", m) in acc]
     frames = defaultdict(int)
@@ -505,20 +506,27 @@ def protocol_tables(records: list[dict[str, Any]]) -> list[Section]:
     """:func:`tables` once per stream protocol present (node paths first), titles prefixed by it."""
     present = [p for p in PROTOCOLS if any(r.get("protocol", "continuous") == p for r in records)]
     if len(present) <= 1:
-        return tables(records)
+        return tables(records, protocol=present[0] if present else None)
     out: list[Section] = []
     for p in present:
-        for sec in tables([r for r in records if r.get("protocol", "continuous") == p]):
+        for sec in tables([r for r in records if r.get("protocol", "continuous") == p], protocol=p):
             sec.title = f"{PROTOCOLS[p]}: {sec.title}"
             out.append(sec)
     return out
 
 
-def _targets(acc: dict) -> Section:
-    """The issue's targets, each with the measured value and whether it is met."""
+def _targets(acc: dict, clean_targets: bool = True) -> Section:
+    """The issue's targets, each with the measured value and whether it is met (without
+    ``clean_targets`` only the perturbation target: map views, whose clean frames are the map's
+    own photos)."""
     text = []
     bpl = _mean(acc, "clean", "bpl")
-    if bpl is not None:
+    if bpl is not None and not clean_targets:
+        text.append(
+            f"- Clean map views are the map's own photos (BPL {fmt(bpl, 3)}): a check of the replay, not a "
+            "target; the clean targets are scored on the node paths."
+        )
+    elif bpl is not None:
         text.append(
             f"- BPL accuracy ≥ 0.955 averaged over the worlds: {fmt(bpl, 3)} ({'met' if bpl >= 0.955 else 'NOT met'})."
         )
