@@ -181,7 +181,7 @@ def stream_names():
 
 
 def node_path_outputs():
-    """What rule node_paths writes: path00.. and, unless paths.views is false, view00.."""
+    """The outputs of the node_paths rule (path00.. and, unless paths.views is false, view00..)."""
     kinds = ["path"] + (["view"] if config.get("paths", {}).get("views", True) else [])
     return [
         f"{DATADIR}/worlds/{{scene}}/streams/{kind}{k:02d}/frames.parquet"
