@@ -22,6 +22,14 @@ warning logged): calibration disabled, fewer than 2 * min_cluster_size samples, 
 min_cluster_size, centroids closer than min_cluster_gap inliers, or an S_h made only of copies of the
 anchors (d_VPR = 0). The anchor-vs-itself pair is never a sample.
 
+Retries (our addition; ``attempts = 1`` is the paper's one shot): when the pooled counts are
+degenerate, another anchor pair is drawn (q0 from seed ``seed + k`` at attempt k, qf its farthest
+descriptor), matched the same way and its samples are added to the pool, up to ``attempts`` pairs;
+only then the fallback values. Measured reason: on a +noise world whose first anchors verified
+nothing (all 486 anchor pairs with 0 inliers: blurred anchors keep too few matches) the one-shot
+calibration fell back to d_VPR = 1.7, which admits nearly every pair (docs/mapping.md). A fixed
+``anchor`` is never replaced.
+
 Outputs: ``calibration.json`` (tau, d_vpr, distance_metric, anchors, fallback_used, fallback_reason,
 cluster_sizes, centroids, num_samples), ``calibration_samples.parquet`` and ``calibration.png``.
 """
@@ -30,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -168,6 +177,33 @@ def _plot(path: Path, samples: pd.DataFrame, th: Thresholds) -> None:
     plt.close(fig)
 
 
+def _anchor_samples(
+    cfg: BuildConfig, run: RunLayout, ids: np.ndarray, x: np.ndarray, anchors: list[int]
+) -> pd.DataFrame:
+    """Each anchor matched against every other image: anchor, image_id, distance, num_matches, inliers."""
+    from pipeline.verify import verify_pairs
+
+    row = {int(v): k for k, v in enumerate(ids)}
+    parts = []
+    for q in anchors:
+        others = ids[ids != q]
+        dist = np.linalg.norm(x[[row[int(o)] for o in others]] - x[row[q]], axis=1).astype(np.float32)
+        parts.append(pd.DataFrame({"anchor": q, "image_id": others, "distance": dist}))
+    samples = pd.concat(parts, ignore_index=True)
+    log.info("calibration: anchors %s; matching %d anchor pairs", anchors, len(samples))
+    pairs = pd.DataFrame(
+        {
+            "i": np.minimum(samples["anchor"], samples["image_id"]),
+            "j": np.maximum(samples["anchor"], samples["image_id"]),
+            "distance": samples["distance"],
+        }
+    )
+    res, _ = verify_pairs(cfg, run, pairs, tag="cal-")
+    samples["num_matches"] = res["num_matches"].to_numpy()
+    samples["inliers"] = res["inliers"].to_numpy()
+    return samples
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Calibrate tau and d_VPR; writes run.calibration, run.calibration_samples and run.calibration_png."""
     from pipeline.retrieval import load_descriptors
@@ -197,33 +233,29 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     anchors: list[int] = []
     unused = not cfg.verify.enabled and cfg.retrieval.mode == RetrievalMode.TOPK
+    tries = 0
     if cc.enabled and not unused and len(ids) >= 2:
-        from pipeline.verify import verify_pairs
-
-        q0, qf = choose_anchors(ids, x, cc)
-        anchors = [q0, qf]
-        row = {int(v): k for k, v in enumerate(ids)}
-        parts = []
-        for q in anchors:
-            others = ids[ids != q]
-            dist = np.linalg.norm(x[[row[int(o)] for o in others]] - x[row[q]], axis=1).astype(np.float32)
-            parts.append(pd.DataFrame({"anchor": q, "image_id": others, "distance": dist}))
-        samples = pd.concat(parts, ignore_index=True)
-        log.info("calibration: anchors q0=%d, qf=%d; matching %d anchor pairs", q0, qf, len(samples))
-        pairs = pd.DataFrame(
-            {
-                "i": np.minimum(samples["anchor"], samples["image_id"]),
-                "j": np.maximum(samples["anchor"], samples["image_id"]),
-                "distance": samples["distance"],
-            }
-        )
-        res, _ = verify_pairs(cfg, run, pairs, tag="cal-")
-        samples["num_matches"] = res["num_matches"].to_numpy()
-        samples["inliers"] = res["inliers"].to_numpy()
+        if cc.attempts < 1:
+            raise UserError("calibration.attempts", f"must be >= 1, got {cc.attempts}")
+        pool = []
+        while True:
+            q0, qf = choose_anchors(ids, x, replace(cc, seed=cc.seed + tries))
+            tries += 1
+            fresh = [q for q in (q0, qf) if q not in anchors]
+            anchors += fresh
+            if fresh:  # a pair drawn again adds nothing
+                pool.append(_anchor_samples(cfg, run, ids, x, fresh))
+            samples = pd.concat(pool, ignore_index=True)
+            th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
+            if not th["fallback_used"] or tries >= cc.attempts or cc.anchor >= 0:
+                break
+            log.warning(
+                "calibration: anchors %s gave no clustering (%s); trying another pair", anchors, th["fallback_reason"]
+            )
     else:
         samples["num_matches"] = pd.Series(dtype=np.int32)
         samples["inliers"] = pd.Series(dtype=np.int32)
-    th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
+        th = derive_thresholds(samples["inliers"].to_numpy(), samples["distance"].to_numpy(), cc)
     if unused and cc.enabled:
         th["fallback_reason"] = "not needed: top-k retrieval without verification uses neither tau nor d_VPR"
     samples["cluster"] = np.where(th["labels"] == 1, "high", np.where(th["labels"] == 0, "low", "none"))
@@ -258,6 +290,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         "cluster_sizes": th["cluster_sizes"],
         "centroids": th["centroids"],
         "num_samples": len(samples),
+        "attempts": tries,
         "matcher": str(cfg.verify.matcher),
         "ransac": str(cfg.verify.ransac),
         "seconds": round(seconds, 3),

@@ -131,6 +131,7 @@ class CalibrationConfig:
     min_cluster_gap: float = 2.0  # centroids closer than this many inliers count as degenerate
     cluster_space: str = "log"  # 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
     cluster_zeros: bool = True  # False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
+    attempts: int = 3  # anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's one shot), count
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -10,6 +10,7 @@ import pytest
 
 from pipeline.calibrate import choose_anchors, derive_thresholds, two_means
 from pipeline.config import CalibrationConfig, build_config
+from pipeline.errors import UserError
 
 
 def test_two_well_separated_groups_give_midpoint_tau_and_max_distance() -> None:
@@ -140,3 +141,37 @@ def test_too_few_nonzero_pairs_fall_back() -> None:
     th = derive_thresholds(inliers, np.linspace(0.2, 1.4, 33), CalibrationConfig(cluster_zeros=False))
     assert th["fallback_used"] and "samples with >= 1 inlier" in th["fallback_reason"]
     assert th["tau"] == 15.0
+
+
+def test_degenerate_anchors_are_retried_with_another_pair(tmp_path: Path, monkeypatch) -> None:
+    from dataclasses import replace
+
+    from pipeline import calibrate
+    from tests.test_verify import mnn_cfg, table, warped_images, write_run
+
+    imgs = warped_images(per_group=3)
+    cfg = mnn_cfg()
+    run = write_run(tmp_path, cfg, imgs, empty=(0, 1))  # images 0 and 1 have no keypoints
+    real = calibrate.choose_anchors
+    seeds = []
+
+    def first_blank(ids, x, cc):  # the first pair drawn: the two blank images, which verify nothing
+        seeds.append(cc.seed)
+        return (0, 1) if len(seeds) == 1 else real(ids, x, cc)
+
+    monkeypatch.setattr(calibrate, "choose_anchors", first_blank)
+    one = replace(cfg, calibration=replace(cfg.calibration, attempts=1))
+    calibrate.main(one, run)
+    c = json.loads(run.calibration.read_text())
+    assert c["fallback_used"] and c["attempts"] == 1 and c["anchors"] == [0, 1]  # the paper's one shot
+    assert "same inlier count" in c["fallback_reason"]
+    seeds.clear()
+    calibrate.main(cfg, run)  # default: retried
+    c = json.loads(run.calibration.read_text())
+    assert not c["fallback_used"] and c["attempts"] == 2 and seeds == [0, 1]
+    assert c["anchors"][:2] == [0, 1] and len(c["anchors"]) == 4
+    s = table(run.calibration_samples, "calibration_samples")
+    assert len(s) == c["num_samples"] == 4 * (len(imgs) - 1)  # both pairs' samples, pooled
+    assert (s.loc[s["anchor"].isin([0, 1]), "inliers"] == 0).all()
+    with pytest.raises(UserError, match="attempts"):
+        calibrate.main(replace(cfg, calibration=replace(cfg.calibration, attempts=0, seed=5)), run)

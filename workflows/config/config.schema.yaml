@@ -320,9 +320,14 @@ properties:
             type: boolean
             default: true
             description: False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
+          attempts:
+            type: integer
+            default: 3
+            description: anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's
+              one shot), count
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
           ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
-          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True)'
+          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3)'
       retrieval:
         type: object
         additionalProperties: false
