@@ -63,6 +63,7 @@ def test_method_variants_and_posed_collections_are_planned(tmp_path):
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
     assert '--set build.calibration.cluster_space="linear" --set build.graph.kmeans_k=5' in out
+    assert "--out data/v/runs/home-0/clean/k-5 --force" in out  # the workflow owns its run directories
     assert "data/v/runs/home-0/clean/k-5/localization/stream00__clean__bpl.parquet" in out
     assert "data/v/runs/home-0/clean/ravel/localization" not in out  # replay_maps picks the maps
     assert "stream00__clean__seq.parquet" in out and "stream00__rotation__vpr.parquet" in out

@@ -7,9 +7,12 @@
 RUN = f"{DATADIR}/runs/{{scene}}/{{condition}}/{{method}}"
 MAP_JOBS = config.get("map_jobs", "stage")
 # The command of every map rule: `build` of one run up to params.until (the stage rules, map_build
-# and map_export differ only in that and in their outputs).
+# and map_export differ only in that and in their outputs). --force: the workflow owns its run
+# directories, so when a method's config changed (an edited config, a new default after an
+# upgrade) and Snakemake reruns the job, `build` brings the run up to date instead of refusing a
+# directory built with another config; each stage still redoes only what its own hash says.
 MAP_BUILD = (
-    "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+    "{params.pipeline} build {params.world} --out {params.run} --force --preset {params.preset} "
     "--feature-cache {params.cache}/features --verify-cache {params.cache}/verify --config {params.config} "
     "--set build.verify.workers={threads} {params.overrides} --until {params.until} > {log} 2>&1"
 )
@@ -33,7 +36,7 @@ rule shared_features:
         cache=feature_cache_of,
         config=CONFIGFILE,
     shell:
-        "{params.pipeline} build {params.world} --out {params.run} --preset {params.preset} "
+        "{params.pipeline} build {params.world} --out {params.run} --force --preset {params.preset} "
         "--feature-cache {params.cache}/features --config {params.config} --until features > {log} 2>&1"
 
 
