@@ -5,8 +5,10 @@ ingest -> features -> descriptors -> calibrate -> retrieval -> verify -> graph -
 Each stage is a module with ``main(cfg: BuildConfig, run: RunLayout) -> Path`` that skips its
 work when its output is fresh (same config hash and input fingerprint), so a re-run, or a run on a
 folder that grew overnight, only does new work. ``run.json`` records the source, the effective
-config and its hash, and per-stage wall times. A run directory built with another config is
-refused unless ``force``; two builds on one directory at once are refused by a lock.
+config and its hash, the request (preset + overrides) and per-stage wall times. A run directory
+built with another request is refused unless ``force``; one built with the same request under
+other defaults (an upgrade) is brought up to date. Two builds on one directory at once are
+refused by a lock.
 """
 
 from __future__ import annotations
@@ -47,14 +49,37 @@ STAGES: list[tuple[str, str, str]] = [
 STAGE_NAMES = [s[0] for s in STAGES]
 
 
-def build_hash(cfg: BuildConfig) -> str:
-    """Hash of everything that changes the map (not worker counts or scheduler addresses)."""
+def _map_settings(cfg: BuildConfig) -> dict[str, Any]:
+    """The config values that change the map (not the preset name, worker counts, scheduler
+    addresses or the device), as a nested JSON-able dict."""
     d = to_dict(cfg)
     d.pop("preset", None)
     for key in ("workers", "scheduler", "chunk_size"):
         d["verify"].pop(key, None)
     d["features"].pop("device", None)
-    return config_hash(d)
+    return d
+
+
+def build_hash(cfg: BuildConfig) -> str:
+    """Hash of everything that changes the map (not worker counts or scheduler addresses)."""
+    return config_hash(_map_settings(cfg))
+
+
+def requested_settings(cfg: BuildConfig) -> dict[str, Any]:
+    """What a build asked for: its preset chain and every map setting that differs from that
+    preset's value in this version of the code (``section.field`` -> value). A default that changes
+    with an upgrade changes the preset's config and the run's alike, so it is not a new request."""
+    from pipeline.config import build_config
+
+    def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    base, mine = flat(_map_settings(build_config(cfg.preset))), flat(_map_settings(cfg))
+    overrides = {k: v for k, v in mine.items() if base.get(k) != v}
+    return json.loads(json.dumps({"preset": cfg.preset, "overrides": overrides}))
 
 
 def resolve_source(source: Path) -> tuple[Path, Path | None]:
@@ -92,10 +117,27 @@ def run_lock(run: RunLayout) -> Iterator[None]:
 
 
 def _check_run_json(run: RunLayout, cfg: BuildConfig, images_root: Path, force: bool) -> dict[str, Any]:
+    """A run directory is reused when it was built with the same request (preset + overrides,
+    :func:`requested_settings`): after an upgrade that changes a default, each stage then redoes
+    what its own hash says. Another request is refused unless ``force``. A run.json written before
+    requests were recorded is compared on the full config hash."""
     bh = build_hash(cfg)
     if run.run_json.is_file():
         info = read_json(run.run_json)
-        if info.get("build_hash") != bh and not force:
+        req = requested_settings(cfg)
+        old = info.get("requested")
+        if old is not None and old != req and not force:
+            keys = sorted(
+                k for k in {*old["overrides"], *req["overrides"]} if old["overrides"].get(k) != req["overrides"].get(k)
+            )
+            what = ([f"preset {old['preset']} -> {req['preset']}"] if old["preset"] != req["preset"] else []) + [
+                f"{k}: {old['overrides'].get(k, 'default')} -> {req['overrides'].get(k, 'default')}" for k in keys
+            ]
+            raise UserError(
+                run.root,
+                f"was built with other settings ({'; '.join(what)}): use --force to rebuild it, or another --out",
+            )
+        if old is None and info.get("build_hash") != bh and not force:
             raise UserError(
                 run.root,
                 f"was built with another config (preset {info.get('preset')}, hash {info.get('build_hash')}; "
@@ -150,6 +192,7 @@ def main(
             "dataset_root": str(dataset_root) if dataset_root else None,
             "preset": cfg.preset,
             "build_hash": build_hash(cfg),
+            "requested": requested_settings(cfg),
             "config": to_dict(cfg),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
             "stages": previous.get("stages", {}),

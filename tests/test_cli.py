@@ -73,9 +73,31 @@ def test_run_dir_from_another_config_is_refused(image_folder, tmp_path):
 
     run = tmp_path / "run"
     build.main(build_config("fast"), image_folder, run, until="ingest")
-    with pytest.raises(UserError, match="another config"):
+    with pytest.raises(UserError, match=r"other settings.*preset fast -> sift"):
         build.main(build_config("sift"), image_folder, run, until="ingest")
     build.main(build_config("sift"), image_folder, run, until="ingest", force=True)
+    with pytest.raises(UserError, match=r"graph.kmeans_k: default -> 7"):  # an explicit override is a new request
+        build.main(build_config("sift", {"graph": {"kmeans_k": 7}}), image_folder, run, until="ingest")
+
+
+def test_same_request_under_new_defaults_is_brought_up_to_date(image_folder, tmp_path, monkeypatch):
+    """After an upgrade that changes a preset's default, the same request reuses the run folder."""
+    from pipeline import config
+    from pipeline.errors import UserError
+
+    run = tmp_path / "run"
+    build.main(build_config("fast"), image_folder, run, until="ingest")
+    before = json.loads((run / "run.json").read_text())
+    assert before["requested"] == {"preset": "fast", "overrides": {}}
+    upgraded = {**config.PRESETS["fast"], "graph": {"loop_rule": "kmeans", "kmeans_k": 7}}
+    monkeypatch.setitem(config.PRESETS, "fast", upgraded)  # the new version's preset
+    build.main(build_config("fast"), image_folder, run, until="ingest")  # not refused
+    after = json.loads((run / "run.json").read_text())
+    assert after["build_hash"] != before["build_hash"] and after["config"]["graph"]["kmeans_k"] == 7
+    old = {k: v for k, v in before.items() if k != "requested"}  # a run.json from before requests were recorded
+    (run / "run.json").write_text(json.dumps(old))
+    with pytest.raises(UserError, match="another config"):
+        build.main(build_config("fast"), image_folder, run, until="ingest")
 
 
 def test_second_build_is_locked_out(image_folder, tmp_path):
