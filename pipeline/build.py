@@ -49,36 +49,27 @@ STAGES: list[tuple[str, str, str]] = [
 STAGE_NAMES = [s[0] for s in STAGES]
 
 
-def _map_settings(cfg: BuildConfig) -> dict[str, Any]:
-    """The config values that change the map (not the preset name, worker counts, scheduler
-    addresses or the device), as a nested JSON-able dict."""
-    d = to_dict(cfg)
-    d.pop("preset", None)
-    for key in ("workers", "scheduler", "chunk_size"):
-        d["verify"].pop(key, None)
-    d["features"].pop("device", None)
-    return d
+# Config fields that do not change the map: not in build_hash, not a different request.
+_NOT_MAP = ("verify.workers", "verify.scheduler", "verify.chunk_size", "features.device")
 
 
 def build_hash(cfg: BuildConfig) -> str:
     """Hash of everything that changes the map (not worker counts or scheduler addresses)."""
-    return config_hash(_map_settings(cfg))
+    d = to_dict(cfg)
+    d.pop("preset", None)
+    for key in _NOT_MAP:
+        section, field = key.split(".")
+        d[section].pop(field, None)
+    return config_hash(d)
 
 
 def requested_settings(cfg: BuildConfig) -> dict[str, Any]:
     """What a build asked for: its preset chain and every map setting that differs from that
     preset's value in this version of the code (``section.field`` -> value). A default that changes
     with an upgrade changes the preset's config and the run's alike, so it is not a new request."""
-    from pipeline.config import build_config
+    from pipeline.config import preset_overrides
 
-    def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-        return out
-
-    base, mine = flat(_map_settings(build_config(cfg.preset))), flat(_map_settings(cfg))
-    overrides = {k: v for k, v in mine.items() if base.get(k) != v}
+    overrides = preset_overrides(to_dict(cfg), cfg.preset, _NOT_MAP)
     return json.loads(json.dumps({"preset": cfg.preset, "overrides": overrides}))
 
 

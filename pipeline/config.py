@@ -52,6 +52,7 @@ __all__ = [
     "config_hash",
     "from_dict",
     "load_yaml",
+    "preset_overrides",
     "to_dict",
 ]
 
@@ -452,6 +453,25 @@ def apply_overrides(data: dict[str, Any], sets: list[str]) -> dict[str, Any]:
                 raise UserError("--set", f"'{key}' does not name a config field")
         node[parts[-1]] = yaml.safe_load(raw)
     return out
+
+
+def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as ``{"section.field": value}``."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def preset_overrides(config: dict[str, Any], preset: str, ignore: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Fields of a build ``config`` (a :func:`to_dict` dict) that differ from what ``preset`` gives
+    in this version of the code, as ``{"section.field": value}``; fields the preset's config lacks
+    and those starting with an ``ignore`` prefix are left out. UserError for an unknown preset."""
+    base = _flatten(to_dict(build_config(preset)))
+    return {k: v for k, v in _flatten(config).items() if k in base and base[k] != v and not k.startswith(ignore)}
 
 
 def build_config(preset: str | None = None, section: dict[str, Any] | None = None) -> BuildConfig:

@@ -97,32 +97,21 @@ def _evaluation(run: RunLayout, gt: DatasetLayout | None, explicit: bool) -> dic
 _NOT_RESULT = ("export.", "verify.workers", "verify.scheduler", "verify.chunk_size", "features.device")
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def config_variant(info: dict[str, Any]) -> dict[str, Any]:
     """Fields of a run's recorded config that differ from its preset's (``--set`` overrides).
 
     Fields that cannot change the map (``_NOT_RESULT``) are ignored. Empty when the run is its
     preset exactly, or when run.json lacks the preset or config.
     """
-    from pipeline.config import build_config, to_dict
+    from pipeline.config import preset_overrides
 
     preset, cfg = info.get("preset"), info.get("config")
     if not preset or not isinstance(cfg, dict):
         return {}
     try:
-        base = _flatten(to_dict(build_config(preset)))
+        return preset_overrides(cfg, preset, _NOT_RESULT)
     except UserError:
         return {}
-    return {k: v for k, v in _flatten(cfg).items() if k in base and base[k] != v and not k.startswith(_NOT_RESULT)}
 
 
 def _variant_text(variant: dict[str, Any]) -> str:
