@@ -122,7 +122,12 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
         frames = sdir / "frames.parquet"
         out.append(sdir)
         if cfg.views:
-            views.append(_write_view(layout, view_name(i), plan(i, 0.0, 0.0), images, chash, fp))
+            vdir = layout.stream(view_name(i))
+            views.append(vdir)
+            if is_fresh(vdir / "frames.parquet", chash, fp):
+                log.info("%s: up to date, skipping", vdir)
+            else:
+                _write_view(vdir, layout, plan(i, 0.0, 0.0), images, chash, fp, cfg.dt_s)
         if is_fresh(frames, chash, fp):
             log.info("%s: up to date, skipping", sdir)
             continue
@@ -144,18 +149,15 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
     return out + views
 
 
-def _write_view(layout: DatasetLayout, name: str, plan: StreamPlan, images: dict, chash: str, fp: str) -> Path:
-    """The map-view twin of a node path: at each route node (``plan`` without jitter) a copy of
-    the node's mapping photo whose heading is the one the path looks along."""
+def _write_view(
+    sdir: Path, layout: DatasetLayout, plan: StreamPlan, images: dict, chash: str, fp: str, dt_s: float
+) -> None:
+    """Write ``sdir``, the map-view twin of a node path: at each route node (``plan`` without
+    jitter) a copy of the node's mapping photo whose heading is the one the path looks along."""
     from pipeline.sim.dataset import write_frames
     from pipeline.sim.streams import StreamPlan
     from pipeline.sim.worlds import wrap_angle
 
-    sdir = layout.stream(name)
-    frames = sdir / "frames.parquet"
-    if is_fresh(frames, chash, fp):
-        log.info("%s: up to date, skipping", sdir)
-        return sdir
     node = np.asarray(images["node_id"], dtype=np.int64)
     yaw = np.asarray(images["yaw_rad"], dtype=np.float64)
     picks = []
@@ -175,8 +177,7 @@ def _write_view(layout: DatasetLayout, name: str, plan: StreamPlan, images: dict
         files.append(fname)
     xy = np.stack([np.asarray(images["x_m"], np.float64)[picks], np.asarray(images["y_m"], np.float64)[picks]], axis=1)
     own_plan = StreamPlan(t=plan.t, xy=xy, yaw=yaw[picks], node_id=node[picks], difficult=plan.difficult)
-    extra = {"protocol": "map-view", "dt_s": float(plan.t[1] - plan.t[0]) if len(plan.t) > 1 else 0.0}
-    extra["image_ids"] = [int(images["image_id"][r]) for r in picks]
-    write_frames(frames, own_plan, files, chash, fp, extra)
+    extra = {"protocol": "map-view", "dt_s": dt_s, "image_ids": [int(images["image_id"][r]) for r in picks]}
+    # frames.parquet last: it marks the view stream as complete
+    write_frames(sdir / "frames.parquet", own_plan, files, chash, fp, extra)
     log.info("%s: %d nodes, the map's own photos -> %s", layout.root.name, len(picks), sdir)
-    return sdir
