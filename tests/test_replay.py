@@ -280,6 +280,24 @@ def test_kitti_adapter(tmp_path) -> None:
     ge = read_table(ds.gt_edges, "gt_edges").to_pydict()
     assert list(zip(ge["node_a"], ge["node_b"])) == [(0, 1), (1, 2)]
     assert (ds.images_dir / "000003.png").is_file()
+    _check_view_stream(ds, imgs, t=[0.0, 0.3, 0.6])  # the map frames in drive order, 10 Hz
+
+
+def _check_view_stream(ds, imgs: dict, t: list[float]) -> None:
+    """The map-view stream: the map photos themselves (same bytes), in order, frame k = node k."""
+    from pipeline.artifacts import read_meta
+    from pipeline.report.localization import protocol_of
+
+    table = read_table(ds.stream("view") / "frames.parquet", "frames")
+    fr = table.to_pydict()
+    assert fr["file"] == imgs["file"] and fr["node_id"] == imgs["node_id"] == list(range(len(imgs["file"])))
+    assert fr["t"] == pytest.approx(t)
+    assert fr["x_m"] == pytest.approx(imgs["x_m"]) and fr["y_m"] == pytest.approx(imgs["y_m"])
+    for name in fr["file"]:
+        assert (ds.stream("view") / "images" / name).read_bytes() == (ds.images_dir / name).read_bytes()
+    meta = read_meta(ds.stream("view") / "frames.parquet")
+    assert meta["extra"]["protocol"] == "map-view" and meta["extra"]["image_ids"] == fr["node_id"]
+    assert protocol_of("view") == "map-view" and protocol_of("query") == "continuous"
 
 
 def test_corridor_adapter(tmp_path) -> None:
@@ -297,6 +315,9 @@ def test_corridor_adapter(tmp_path) -> None:
     assert fr["node_id"] == [0, 1, 2, 3, 4, 5]
     valid = json.loads((ds.stream("query") / "valid_nodes.json").read_text())["valid"]
     assert valid[0] == [0, 1] and valid[3] == [2, 3, 4]
+    imgs = read_table(ds.images, "dataset_images").to_pydict()
+    _check_view_stream(ds, imgs, t=[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+    assert not (ds.stream("view") / "valid_nodes.json").exists()  # a map view is scored on its own node
 
 
 def test_folder_csv_adapter_and_errors(tmp_path) -> None:
@@ -314,6 +335,9 @@ def test_folder_csv_adapter_and_errors(tmp_path) -> None:
     assert fr["node_id"] == [1, 4] and fr["t"] == [0.0, 1.0]
     ge = read_table(ds.gt_edges, "gt_edges").to_pydict()
     assert sorted(zip(ge["node_a"], ge["node_b"])) == [(0, 1), (1, 2), (2, 3), (3, 4)]
+    assert not ds.stream("view").exists()  # an unordered map CSV has no map-view stream ...
+    ds = folder_csv.convert(src, tmp_path / "map.csv", tmp_path / "out-v", query_csv=tmp_path / "q.csv", map_views=True)
+    _check_view_stream(ds, read_table(ds.images, "dataset_images").to_pydict(), t=[0.0, 1.0, 2.0, 3.0, 4.0])
     (tmp_path / "bad.csv").write_text("name,x\nm0.png,1\n")
     with pytest.raises(UserError, match="missing column"):
         folder_csv.convert(src, tmp_path / "bad.csv", tmp_path / "o2", query_csv=tmp_path / "q.csv")

@@ -115,12 +115,13 @@ PROTOCOLS = {  # protocol -> heading prefix, in report order
     "continuous": "Continuous streams",
 }
 _PATH_STREAM = re.compile(r"^path[0-9]+$")
-_VIEW_STREAM = re.compile(r"^view[0-9]+$")
+_VIEW_STREAM = re.compile(r"^view([0-9]+)?$")
 
 
 def protocol_of(stream: str) -> str:
     """``node-path`` for the node-path streams (``path00`` ..), ``map-view`` for their map-view
-    twins (``view00`` .., the map's own photos as queries), ``continuous`` for any other."""
+    twins (``view00`` .., the map's own photos as queries; ``view`` of the real-data adapters),
+    ``continuous`` for any other."""
     if _PATH_STREAM.match(stream):
         return "node-path"
     return "map-view" if _VIEW_STREAM.match(stream) else "continuous"

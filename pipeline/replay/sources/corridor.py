@@ -11,7 +11,9 @@ frame along the corridor, an ordering, not a measurement), GT edges join consecu
 reference frames, and ``valid_nodes.json`` keeps each query's full set of valid references: a
 frame counts as correct when its estimate is any of them. ``node_id`` of query ``q`` is reference
 ``q`` when that one is valid (the two traversals are aligned frame by frame and each valid set
-is a window around it), else the middle of its valid set.
+is a window around it), else the middle of its valid set. The reference traversal itself, in
+file order, is the map-view stream ``view`` (frame k = reference k, scored against k exactly;
+:func:`~.folder_csv.write_view_stream`).
 
     python -m pipeline.replay.sources.corridor SRC OUT
 """
@@ -86,6 +88,7 @@ def convert(src: Path, out: Path, link: bool = True) -> DatasetLayout:
         valid=valid,
         link=link,
         source=f"corridor {src}",
+        view_t=np.arange(n, dtype=np.float64).tolist(),
     )
 
 

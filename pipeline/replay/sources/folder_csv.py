@@ -9,6 +9,8 @@ Every map photo becomes its own ground-truth node at its position; GT edges join
 closer than ``--edge-radius-m`` (a sparse KD-tree pair query, geodesic = straight-line distance,
 the best a CSV of positions can give); each query frame's ``node_id`` is the nearest map photo.
 Query rows keep the CSV order (it is the stream's time order); ``t`` defaults to the row index.
+With ``--map-views`` the map CSV is in recording order too, and the map photos also become the
+map-view stream ``view`` (:func:`write_view_stream`).
 
     python -m pipeline.replay.sources.folder_csv MAP_DIR MAP_CSV OUT --query-dir Q --query-csv Q.csv
 
@@ -113,13 +115,16 @@ def write_dataset(
     stream: str = "query",
     link: bool = True,
     source: str = "",
+    view_t: Sequence[float] | None = None,
 ) -> DatasetLayout:
     """Write a dataset directory where map photo k is GT node k.
 
     map_xy: [N x 2] m (rows may be NaN when unknown); node_edges: [E x 2] node pairs (a < b);
     query_xy: [F x 2] or None; query_node: [F] true node per frame; valid: optional per-frame
-    lists of nodes that count as correct (written to ``valid_nodes.json``). Images are
-    hard-linked when possible, else copied.
+    lists of nodes that count as correct (written to ``valid_nodes.json``); view_t: [N]
+    recording times of the map photos, when they were recorded in this order: then the map-view
+    stream ``streams/view`` is written too (:func:`write_view_stream`). Images are hard-linked
+    when possible, else copied.
     """
     ds = DatasetLayout(Path(out))
     n, f = len(map_files), len(query_files)
@@ -183,7 +188,56 @@ def write_dataset(
     )
     if valid is not None:
         write_json(sdir / "valid_nodes.json", {"valid": [sorted(int(v) for v in row) for row in valid]})
+    if view_t is not None:
+        write_view_stream(ds, map_sources, map_files, mx, map_yaw, view_t, link=link, source=source)
     return ds
+
+
+def write_view_stream(
+    ds: DatasetLayout,
+    map_sources: Sequence[Path],
+    map_files: Sequence[str],
+    map_xy: np.ndarray,
+    map_yaw: Sequence[float | None],
+    t: Sequence[float],
+    name: str = "view",
+    link: bool = True,
+    source: str = "",
+) -> Path:
+    """The map-view stream ``streams/<name>``: the map photos themselves, in recording order, as
+    the queries (frame k = map photo k = GT node k).
+
+    That is the protocol of the paper's perturbation table (its appendix: the original frames of
+    a recorded clip are the graph's nodes and their perturbed copies the observations), so
+    ``pipeline localize --condition ...`` on it measures what a perturbation alone costs, with no
+    change of viewpoint. Clean, every frame's nearest map photo is itself: a check of the replay.
+    ``frames.parquet`` carries ``extra.protocol = "map-view"`` and ``extra.image_ids``.
+    """
+    n = len(map_files)
+    times = np.asarray(t, dtype=np.float64)
+    if times.shape != (n,):
+        raise UserError(ds.root, f"view stream: {times.size} times for {n} map photos")
+    if n > 1 and not (np.diff(times) > 0).all():
+        raise UserError(ds.root, "view stream: the map photos' times must increase (recording order)")
+    sdir = ds.stream(name)
+    for src, fname in zip(map_sources, map_files):
+        _place(Path(src), sdir / "images" / fname, link)
+    mx = np.asarray(map_xy, dtype=np.float64).reshape(n, 2)
+    write_table(
+        sdir / "frames.parquet",
+        "frames",
+        {
+            "t": times,
+            "file": list(map_files),
+            "x_m": [float(x) if np.isfinite(x) else None for x in mx[:, 0]],
+            "y_m": [float(y) if np.isfinite(y) else None for y in mx[:, 1]],
+            "yaw_rad": list(map_yaw),
+            "node_id": np.arange(n, dtype=np.int32),
+            "difficult": [False] * n,
+        },
+        extra={"source": source, "protocol": "map-view", "image_ids": list(range(n))},
+    )
+    return sdir
 
 
 def convert(
@@ -195,8 +249,11 @@ def convert(
     edge_radius_m: float = 3.0,
     stream: str = "query",
     link: bool = True,
+    map_views: bool = False,
 ) -> DatasetLayout:
-    """The generic adapter (see the module docstring); query frames default to MAP_DIR."""
+    """The generic adapter (see the module docstring); query frames default to MAP_DIR.
+    ``map_views``: the map CSV's rows are in recording order (``t`` column or row index), so the
+    map photos also become the map-view stream ``view``."""
     m = read_positions_csv(map_csv, map_dir)
     mxy = np.stack([m["x_m"], m["y_m"]], 1)
     edges = radius_edges(mxy, edge_radius_m)
@@ -223,6 +280,7 @@ def convert(
         stream=stream,
         link=link,
         source=f"folder_csv {map_csv}",
+        view_t=m["t"] if map_views else None,
     )
 
 
@@ -238,6 +296,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--edge-radius-m", type=float, default=3.0, help="GT edge between map photos closer than this, m")
     p.add_argument("--stream", default="query", help="stream name")
     p.add_argument("--copy", action="store_true", help="copy images instead of hard-linking")
+    p.add_argument(
+        "--map-views",
+        action="store_true",
+        help="the map CSV is in recording order: also write the map photos as the map-view stream 'view'",
+    )
     args = p.parse_args(argv)
     return run_cli(
         lambda: print(
@@ -250,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.edge_radius_m,
                 args.stream,
                 not args.copy,
+                args.map_views,
             ).root
         )
     )

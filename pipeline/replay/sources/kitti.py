@@ -12,7 +12,9 @@ column of the rotation) is counter-clockwise from +x, as the project convention 
 
 Map frames are frames ``0, k, 2k, ...`` (``--map-every k``, default 2), each its own GT node,
 with GT edges between consecutive map frames along the drive (geodesic = distance between their
-positions). Every other frame is a query; its ``node_id`` is the nearest map frame by position.
+positions). Every other frame is a query (stream ``query``); its ``node_id`` is the nearest map
+frame by position. The map frames themselves, in drive order, are the map-view stream ``view``
+(the protocol of the paper's perturbation table, :func:`~.folder_csv.write_view_stream`).
 Frames without a pose line are skipped.
 
     python -m pipeline.replay.sources.kitti SRC OUT [--map-every 2]
@@ -99,6 +101,7 @@ def convert(src: Path, out: Path, map_every: int = 2, link: bool = True) -> Data
         (qi / FRAME_RATE_HZ).tolist(),
         link=link,
         source=f"kitti {src}",
+        view_t=(mi / FRAME_RATE_HZ).tolist(),
     )
 
 
