@@ -3,11 +3,12 @@
 The filter keeps a belief ``b_t`` over the map's vertices (the accepted images of a run) and
 runs one prediction-correction cycle per query frame:
 
-1. prediction ``bbar_t = (1 - eps) b_{t-1} T + eps / N`` with ``T`` the row-normalised K-hop
-   reachability ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never
-   dense) and ``eps = cfg.jump`` (our addition, see below);
-2. likelihood ``L_i = exp(-lambda d_i)`` of the query descriptor ``z_t`` against every vertex
+1. likelihood ``L_i = exp(-lambda d_i)`` of the query descriptor ``z_t`` against every vertex
    descriptor ``z_i`` (or a FAISS shortlist of them on large maps);
+2. prediction ``bbar_t = (1 - eps) b_{t-1} T + eps L / sum(L)`` with ``T`` the row-normalised
+   K-hop reachability ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never
+   dense) and ``eps = cfg.jump`` (our addition, see below; ``eps / N`` instead of
+   ``eps L / sum(L)`` with ``jump_spread = uniform``);
 3. fusion weights ``w_p`` / ``w_o = 1 - w_p`` from the normalised entropy of a belief;
 4. posterior ``b_t ∝ bbar_t^w_p L^w_o``, computed in log space, and the MAP vertex.
 
@@ -31,10 +32,15 @@ value away. ``fusion = fixed`` is the ablation "without adaptive fusion".
 ``bpl-nojump``) is not in the paper. Without it a vertex farther than K map edges from every
 vertex the belief holds has prediction 0, hence log-posterior -inf whatever its likelihood: a
 step the map lacks an edge for (or a kidnap) leaves the filter on the wrong place until the
-diffusion creeps back. Spreading ``eps`` of the predicted mass uniformly (the classic
-kidnapped-robot prior) bounds that cost: a frame whose likelihood clearly prefers an
-unconnected vertex moves the belief there within a step or two. The value was chosen on the
-``paper-small`` worlds' node paths (docs/localization.md), not on the benchmark worlds.
+diffusion creeps back. ``eps`` of the predicted mass is therefore re-drawn from the current
+frame: spread in proportion to its likelihood (``jump_spread = likelihood``, default; "sensor
+resetting" in Monte Carlo localization, Lenser & Veloso 2000), or uniformly over the vertices
+(``uniform``, the classic kidnapped-robot prior; method ``bpl-jump-uniform``). A uniform share
+gives the vertex the frame points at only ``eps / N``, so after a missing map edge the prior
+outvotes a clear observation for a frame or two; the likelihood-spread share puts most of
+``eps`` where the frame points, and nearly nothing on the rest of the map. The value 0.05 was
+chosen with the uniform spread on the ``paper-small`` worlds' node paths, and the spread on the
+same development worlds (docs/localization.md), not on the benchmark worlds.
 
 Poses are not used here; where they appear (ground truth), they follow the project convention:
 ``x_m``, ``y_m`` on the floor plane, ``yaw_rad`` counter-clockwise from +x, camera poses named by
@@ -422,6 +428,8 @@ class BPLFilter:
             raise UserError("localize.fixed_w_p", "must lie in [0, 1]")
         if not 0.0 <= cfg.jump < 1.0:
             raise UserError("localize.jump", f"must lie in [0, 1), got {cfg.jump}")
+        if cfg.jump_spread not in ("likelihood", "uniform"):
+            raise UserError("localize.jump_spread", f"'{cfg.jump_spread}' is not one of: likelihood, uniform")
         self.transition = transition
         self.cfg = cfg
         self.descriptors = z
@@ -568,24 +576,35 @@ class BPLFilter:
             return piecewise_w_p(eta_pred), eta_pred
         return float(self.cfg.fixed_w_p), eta_pred
 
-    def _jumped(self, pred: Any) -> Any:
-        """``(1 - eps) pred + eps / N``: a prediction (array or one background value) with the
-        uniform jump share, so every vertex stays reachable; unchanged when ``cfg.jump = 0``."""
+    def _jumped(self, pred: Any, share: Any = None) -> Any:
+        """``(1 - eps) pred + eps share``: a prediction (array, or one background value) with the
+        jump share, so every vertex stays reachable; ``share`` is the frame's normalised
+        likelihood at the same vertices (``jump_spread = likelihood``; None = uniform ``1 / N``).
+        Unchanged when ``cfg.jump = 0``."""
         eps = self.cfg.jump
-        return pred if eps <= 0.0 else (1.0 - eps) * pred + eps / self.n
+        if eps <= 0.0:
+            return pred
+        return (1.0 - eps) * pred + eps * (1.0 / self.n if share is None else share)
+
+    def _spread_by_likelihood(self) -> bool:
+        return self.cfg.jump > 0.0 and self.cfg.jump_spread == "likelihood"
 
     def update(self, descriptor: np.ndarray) -> StepResult:
         """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
         if self.sparse:
             return self._update_sparse(descriptor)
-        pred = self._jumped(self.transition.predict(self._b))
+        log_l, _ = self.log_likelihood(descriptor, out=self._log_l)
+        share = None
+        if self._spread_by_likelihood():
+            share = np.exp(log_l - log_l.max())
+            share /= share.sum()
+        pred = self._jumped(self.transition.predict(self._b), share)
         log_pred = self._log_pred
         with np.errstate(divide="ignore"):
             np.log(pred, out=log_pred)  # -inf where unreachable
         eta_pred = normalized_entropy(pred, log_pred) if self.cfg.fusion != "entropy" else 0.0
         w_p, eta = self._w_p(self._entropy, eta_pred)
         w_o = 1.0 - w_p
-        log_l, _ = self.log_likelihood(descriptor, out=self._log_l)
         # b ∝ bbar^w_p L^w_o in log space; a zero weight drops its term (0 * -inf would be nan)
         post = log_l  # reuse the likelihood buffer for the log posterior
         if w_p <= 0.0:
@@ -640,10 +659,20 @@ class BPLFilter:
         g = np.union1d(ball, cand)
         pred = np.full(g.size, bg)
         pred[np.searchsorted(g, ball)] += excess
-        pred, bg = self._jumped(pred), self._jumped(bg)  # the explicit vertices and the background
+        n_bg = n - g.size
+        ll = np.full(g.size, fill)
+        ll[np.searchsorted(g, cand)] = ll_cand
+        share = share_bg = None
+        if self._spread_by_likelihood():  # the normalised likelihood: explicit vertices + background
+            top_l = max(float(ll.max()), fill if n_bg else -math.inf)
+            share = np.exp(ll - top_l)
+            share_bg = math.exp(fill - top_l) if n_bg else 0.0
+            z_l = float(share.sum()) + n_bg * share_bg
+            share /= z_l
+            share_bg /= z_l
+        pred, bg = self._jumped(pred, share), self._jumped(bg, share_bg)  # explicit vertices, background
         np.maximum(pred, 1e-300, out=pred)
         log_pred = np.log(pred)
-        n_bg = n - g.size
         log_bg = math.log(bg) if bg > 0 else -math.inf
         bg_plogp = n_bg * bg * log_bg if bg > 0 else 0.0
         eta_pred = 0.0
@@ -651,8 +680,6 @@ class BPLFilter:
             eta_pred = min(max(-(float(np.dot(pred, log_pred)) + bg_plogp) / math.log(n), 0.0), 1.0)
         w_p, eta = self._w_p(self._entropy, eta_pred)
         w_o = 1.0 - w_p
-        ll = np.full(g.size, fill)
-        ll[np.searchsorted(g, cand)] = ll_cand
         post = w_o * ll + (w_p * log_pred if w_p > 0 else 0.0)
         post_bg = w_o * fill + (w_p * log_bg if w_p > 0 else 0.0)
         top = max(float(post.max()), post_bg if n_bg else -math.inf)

@@ -175,14 +175,20 @@ def test_fusion_schedules_against_hand_computation(fusion: str) -> None:
     assert r.top5[0] == r.estimate
 
 
-def test_jump_share_against_hand_computation() -> None:
-    # the prediction is (1 - eps) b T + eps / N; with K = 0, b T = b
+@pytest.mark.parametrize("spread", ["likelihood", "uniform"])
+def test_jump_share_against_hand_computation(spread: str) -> None:
+    # the prediction is (1 - eps) b T + eps s, s = L / sum(L) (likelihood) or 1 / N (uniform);
+    # with K = 0, b T = b
     f, prior, d = _three_vertex_filter("fixed", jump=0.3)
-    pred = 0.7 * prior + 0.3 / 3
+    f.cfg = dataclasses.replace(f.cfg, jump_spread=spread)
+    lik = np.exp(-2.0 * d)
+    pred = 0.7 * prior + 0.3 * (lik / lik.sum() if spread == "likelihood" else 1 / 3)
     r = f.update(np.array([0.8, 0.6, 0.0], np.float32))
     np.testing.assert_allclose(r.belief, _fuse(pred, -2.0 * d, 0.25), rtol=1e-6)
     with pytest.raises(UserError, match=r"localize\.jump"):
         _three_vertex_filter("fixed", jump=1.0)
+    with pytest.raises(UserError, match=r"localize\.jump_spread"):
+        BPLFilter(f.transition, np.eye(3, dtype=np.float32), LocalizeConfig(jump_spread="even"))
 
 
 def test_jump_share_reaches_an_unconnected_vertex() -> None:
@@ -201,14 +207,34 @@ def test_jump_share_reaches_an_unconnected_vertex() -> None:
     assert estimates[0.05][1:] == [4, 4]
 
 
+def test_likelihood_spread_jump_follows_a_weak_observation_sooner() -> None:
+    # the same two components, but the frames prefer vertex 4 only mildly (squared distance 0.2 to
+    # every other vertex): the uniform share gives vertex 4 eps / N, the likelihood-spread share
+    # most of eps, so only the latter moves the estimate there at the first frame
+    tm = TransitionModel.from_edges(5, np.array([0, 1, 3]), np.array([1, 2, 4]), hops=1)
+    z = np.eye(5, dtype=np.float32) * math.sqrt(0.1)
+    start = np.array([0.96, 0.02, 0.02, 0.0, 0.0])
+    first, mass = {}, {}
+    for spread in ("uniform", "likelihood"):
+        f = BPLFilter(tm, z, LocalizeConfig(hops=1, jump=0.05, jump_spread=spread))
+        f.reset(start)
+        steps = [f.update(z[4]) for _ in range(3)]
+        first[spread] = [r.estimate for r in steps]
+        mass[spread] = [float(r.belief[4]) for r in steps]
+    assert first["uniform"][0] != 4 and first["uniform"][1:] == [4, 4]
+    assert first["likelihood"] == [4, 4, 4]
+    assert all(b > a for a, b in zip(mass["uniform"], mass["likelihood"]))
+
+
 def test_entropy_fusion_uses_prior_and_piecewise_uses_prediction() -> None:
     # on a chain with K = 1 the prediction is flatter than the prior: the two schedules differ
     tm = TransitionModel.from_edges(4, np.array([0, 1, 2]), np.array([1, 2, 3]), hops=1)
     z = np.eye(4, dtype=np.float32)
     prior = np.array([0.85, 0.05, 0.05, 0.05])
     jump = LocalizeConfig().jump
-    pred = (1 - jump) * tm.predict(prior) + jump / 4
     q = z[0]
+    lik = np.exp(-LocalizeConfig().lambda_fixed * ((z - q) ** 2).sum(1))  # the default spread: by likelihood
+    pred = (1 - jump) * tm.predict(prior) + jump * lik / lik.sum()
     for fusion, expected_eta in (("entropy", normalized_entropy(prior)), ("piecewise", normalized_entropy(pred))):
         f = BPLFilter(tm, z, LocalizeConfig(hops=1, fusion=fusion, lambda_mode="fixed"))
         f.reset(prior)

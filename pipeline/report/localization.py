@@ -91,16 +91,18 @@ ABLATION_ORDER = (
     "bpl-lambda-adaptive",
     "bpl-main",
     "bpl-nojump",
+    "bpl-jump-uniform",
 )
 METHOD_NOTES = {
-    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, uniform jump share",
+    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, likelihood-spread jump share",
     "bpl-k0": "K = 0 (no diffusion)",
     "bpl-fixed": "K = 3, fixed fusion weight (no adaptive fusion)",
     "bpl-entropy": "main-text fusion w_p = 1 - H",
     "bpl-lambda-fixed": "fixed lambda",
     "bpl-lambda-adaptive": "appendix adaptive lambda",
     "bpl-main": "main-text filter: squared L2, lambda = 5, w_p = 1 - H",
-    "bpl-nojump": "no uniform jump share (jump = 0): the paper's filter as written",
+    "bpl-nojump": "no jump share (jump = 0): the paper's filter as written",
+    "bpl-jump-uniform": "the jump share spread uniformly over the vertices instead of by the frame's likelihood",
     "vpr": "single-frame VPR (MegaLoc row)",
     "seq": "sequence matching over a window (JIST row)",
     "seq-avg": "window-averaged descriptor",
@@ -133,16 +135,18 @@ def _note(method: str) -> str:
 
 
 def _jump_note(records: list[dict[str, Any]]) -> str:
-    """Which uniform jump share (localize.jump) the default BPL rows ran with."""
-    jumps = sorted({float(r.get("jump", 0.0)) for r in records if r["method"] == "bpl"})
+    """Which jump share (localize.jump, localize.jump_spread) the default BPL rows ran with."""
+    jumps = sorted(
+        {(float(r.get("jump", 0.0)), r.get("jump_spread", "uniform")) for r in records if r["method"] == "bpl"}
+    )
     if not jumps:
         return ""
-    if jumps == [0.0]:
-        return "BPL ran without the uniform jump share (jump = 0, the paper's filter)."
-    said = " and ".join(f"{j:g}" for j in jumps)
-    return (
-        f"BPL ran with the uniform jump share jump = {said} (docs/localization.md; 0 = the paper's filter, bpl-nojump)."
+    if all(j == 0.0 for j, _ in jumps):
+        return "BPL ran without the jump share (jump = 0, the paper's filter)."
+    said = " and ".join(
+        f"jump = {j:g} spread {'by the likelihood' if k == 'likelihood' else k}" for j, k in jumps if j > 0
     )
+    return f"BPL ran with the jump share {said} (docs/localization.md; 0 = the paper's filter, bpl-nojump)."
 
 
 def _dataset_of(run: RunLayout) -> Path | None:
@@ -195,6 +199,8 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     "difficult_frames": s.get("difficult_frames"),
                     "mean_update_ms": s.get("mean_update_ms"),
                     "jump": float((s.get("config") or {}).get("jump", 0.0)),  # replays before the field: none
+                    # replays before jump_spread existed spread the share uniformly
+                    "jump_spread": str((s.get("config") or {}).get("jump_spread", "uniform")),
                     "wall_s": s.get("wall_s"),
                     "table": str(path.with_suffix(".parquet")),
                 }

@@ -585,8 +585,11 @@ properties:
       jump:
         type: number
         default: 0.05
-        description: share of the prediction spread uniformly over all vertices (a step the map lacks, a kidnap; 0 = the paper's
-          filter)
+        description: prediction share re-drawn from the frame (a missing map edge, a kidnap; 0 = the paper)
+      jump_spread:
+        type: string
+        default: likelihood
+        description: 'likelihood (by the frame''s likelihood: sensor resetting) | uniform (eps / N)'
       lambda_mode:
         type: string
         default: fixed
