@@ -228,7 +228,7 @@ class PathsConfig:
 class LocalizeConfig:
     hops: int = 3  # K of the multi-hop transition sum_{m=0..K} A^m
     jump: float = 0.05  # prediction share re-drawn from the frame (a missing map edge, a kidnap; 0 = the paper)
-    jump_spread: str = "likelihood"  # likelihood (by the frame's likelihood: sensor resetting) | uniform (eps / N)
+    jump_spread: str = "uniform"  # uniform (eps / N) | likelihood (by the frame's likelihood: sensor resetting)
     lambda_mode: str = "fixed"  # fixed (impl. details: lambda_fixed) | adaptive (appendix, ln(delta)/IQR95)
     lambda_fixed: float = 10.0  # lambda when fixed (impl. details: 10; main text: 5)
     delta: float = 5.0  # delta of the adaptive lambda

@@ -5,10 +5,10 @@ runs one prediction-correction cycle per query frame:
 
 1. likelihood ``L_i = exp(-lambda d_i)`` of the query descriptor ``z_t`` against every vertex
    descriptor ``z_i`` (or a FAISS shortlist of them on large maps);
-2. prediction ``bbar_t = (1 - eps) b_{t-1} T + eps L / sum(L)`` with ``T`` the row-normalised
-   K-hop reachability ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never
-   dense) and ``eps = cfg.jump`` (our addition, see below; ``eps / N`` instead of
-   ``eps L / sum(L)`` with ``jump_spread = uniform``);
+2. prediction ``bbar_t = (1 - eps) b_{t-1} T + eps / N`` with ``T`` the row-normalised K-hop
+   reachability ``C = sum_{m=0..K} A^m`` of the binary map adjacency ``A`` (sparse, never
+   dense) and ``eps = cfg.jump`` (our addition, see below; ``eps L / sum(L)`` instead of
+   ``eps / N`` with ``jump_spread = likelihood``);
 3. fusion weights ``w_p`` / ``w_o = 1 - w_p`` from the normalised entropy of a belief;
 4. posterior ``b_t ∝ bbar_t^w_p L^w_o``, computed in log space, and the MAP vertex.
 
@@ -32,15 +32,16 @@ value away. ``fusion = fixed`` is the ablation "without adaptive fusion".
 ``bpl-nojump``) is not in the paper. Without it a vertex farther than K map edges from every
 vertex the belief holds has prediction 0, hence log-posterior -inf whatever its likelihood: a
 step the map lacks an edge for (or a kidnap) leaves the filter on the wrong place until the
-diffusion creeps back. ``eps`` of the predicted mass is therefore re-drawn from the current
-frame: spread in proportion to its likelihood (``jump_spread = likelihood``, default; "sensor
-resetting" in Monte Carlo localization, Lenser & Veloso 2000), or uniformly over the vertices
-(``uniform``, the classic kidnapped-robot prior; method ``bpl-jump-uniform``). A uniform share
-gives the vertex the frame points at only ``eps / N``, so after a missing map edge the prior
-outvotes a clear observation for a frame or two; the likelihood-spread share puts most of
-``eps`` where the frame points, and nearly nothing on the rest of the map. The value 0.05 was
-chosen with the uniform spread on the ``paper-small`` worlds' node paths, and the spread on the
-same development worlds (docs/localization.md), not on the benchmark worlds.
+diffusion creeps back. ``eps`` of the predicted mass is therefore spread over the vertices:
+uniformly (``jump_spread = uniform``, default; the classic kidnapped-robot prior), or in
+proportion to the current frame's likelihood (``likelihood``, method ``bpl-jump-lik``; "sensor
+resetting" in Monte Carlo localization, Lenser & Veloso 2000). The uniform share gives the
+vertex the frame points at only ``eps / N``, so after a missing map edge the prior outvotes a
+clear observation for a frame or two; the likelihood-spread share puts most of ``eps`` there,
+but just as much on a far place that looks the same. The value 0.05 was chosen with the uniform
+spread on the ``paper-small`` worlds' node paths; the comparison of the two spreads is in
+docs/localization.md (the likelihood spread gains 0.01 there and loses 0.04 on the aliased
+synthetic worlds, so the default stays uniform).
 
 Poses are not used here; where they appear (ground truth), they follow the project convention:
 ``x_m``, ``y_m`` on the floor plane, ``yaw_rad`` counter-clockwise from +x, camera poses named by

@@ -233,8 +233,7 @@ def test_entropy_fusion_uses_prior_and_piecewise_uses_prediction() -> None:
     prior = np.array([0.85, 0.05, 0.05, 0.05])
     jump = LocalizeConfig().jump
     q = z[0]
-    lik = np.exp(-LocalizeConfig().lambda_fixed * ((z - q) ** 2).sum(1))  # the default spread: by likelihood
-    pred = (1 - jump) * tm.predict(prior) + jump * lik / lik.sum()
+    pred = (1 - jump) * tm.predict(prior) + jump / 4  # the default spread: uniform
     for fusion, expected_eta in (("entropy", normalized_entropy(prior)), ("piecewise", normalized_entropy(pred))):
         f = BPLFilter(tm, z, LocalizeConfig(hops=1, fusion=fusion, lambda_mode="fixed"))
         f.reset(prior)

@@ -95,6 +95,7 @@ def test_method_configs() -> None:
     assert method_config("bpl-lambda-fixed", cfg).lambda_mode == "fixed"
     assert method_config("bpl-lambda-adaptive", cfg).lambda_mode == "adaptive"
     assert cfg.jump > 0 and method_config("bpl-nojump", cfg).jump == 0.0
+    assert cfg.jump_spread == "uniform" and method_config("bpl-jump-lik", cfg).jump_spread == "likelihood"
     main = method_config("bpl-main", cfg)
     assert (main.fusion, main.lambda_mode, main.lambda_fixed) == ("entropy", "fixed", 5.0)
     assert method_config("seq-w3", cfg) == cfg

@@ -13,8 +13,8 @@ name                what
 ``bpl-lambda-adaptive`` BPL with the appendix's adaptive lambda ``ln(delta) / (q97.5 - q2.5)``
 ``bpl-main``        the main text's variant: entropy fusion, fixed lambda = 5, squared L2
 ``bpl-nojump``      BPL without the jump share (``jump = 0``: the paper's filter as written)
-``bpl-jump-uniform`` BPL with the jump share spread uniformly (``jump_spread = uniform``), not by
-                    the frame's likelihood
+``bpl-jump-lik``    BPL with the jump share spread by the frame's likelihood (``jump_spread =
+                    likelihood``, sensor resetting) instead of uniformly
 ``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
 ``seq-avg[-wN]``    JIST-style: the mean of the last N query descriptors (default 3) vs the map
@@ -90,7 +90,7 @@ METHODS = (
     "bpl-lambda-adaptive",
     "bpl-main",
     "bpl-nojump",
-    "bpl-jump-uniform",
+    "bpl-jump-lik",
     "vpr",
     "seq",
     "seq-avg",
@@ -130,8 +130,8 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, lambda_mode="adaptive")
     if method == "bpl-nojump":
         return rep(cfg, jump=0.0)
-    if method == "bpl-jump-uniform":
-        return rep(cfg, jump_spread="uniform")
+    if method == "bpl-jump-lik":
+        return rep(cfg, jump_spread="likelihood")
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
     raise UserError(

@@ -91,10 +91,10 @@ ABLATION_ORDER = (
     "bpl-lambda-adaptive",
     "bpl-main",
     "bpl-nojump",
-    "bpl-jump-uniform",
+    "bpl-jump-lik",
 )
 METHOD_NOTES = {
-    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, likelihood-spread jump share",
+    "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, uniform jump share",
     "bpl-k0": "K = 0 (no diffusion)",
     "bpl-fixed": "K = 3, fixed fusion weight (no adaptive fusion)",
     "bpl-entropy": "main-text fusion w_p = 1 - H",
@@ -102,7 +102,7 @@ METHOD_NOTES = {
     "bpl-lambda-adaptive": "appendix adaptive lambda",
     "bpl-main": "main-text filter: squared L2, lambda = 5, w_p = 1 - H",
     "bpl-nojump": "no jump share (jump = 0): the paper's filter as written",
-    "bpl-jump-uniform": "the jump share spread uniformly over the vertices instead of by the frame's likelihood",
+    "bpl-jump-lik": "the jump share spread by the frame's likelihood (sensor resetting) instead of uniformly",
     "vpr": "single-frame VPR (MegaLoc row)",
     "seq": "sequence matching over a window (JIST row)",
     "seq-avg": "window-averaged descriptor",

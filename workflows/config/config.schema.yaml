@@ -588,8 +588,8 @@ properties:
         description: prediction share re-drawn from the frame (a missing map edge, a kidnap; 0 = the paper)
       jump_spread:
         type: string
-        default: likelihood
-        description: 'likelihood (by the frame''s likelihood: sensor resetting) | uniform (eps / N)'
+        default: uniform
+        description: 'uniform (eps / N) | likelihood (by the frame''s likelihood: sensor resetting)'
       lambda_mode:
         type: string
         default: fixed

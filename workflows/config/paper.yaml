@@ -61,8 +61,8 @@ localize_jobs: stream
 # bpl-pyr2 / vpr-pyr2: with the two-scale query pyramid (docs/localization.md, added after the
 # committed sim-2 replays ran: reports/localization/paper has no pyramid rows; the development study
 # is reports/localization/pyramid-dev). The extra scale costs ~half a full-size encoding per frame.
-localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, bpl-nojump, bpl-jump-uniform, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
-localize_perturbed_methods: [bpl, bpl-nojump, bpl-jump-uniform, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
+localize_methods: [bpl, bpl-k0, bpl-k1, bpl-k2, bpl-k4, bpl-fixed, bpl-lambda-adaptive, bpl-main, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
+localize_perturbed_methods: [bpl, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
 # Real data with pose ground truth (KITTI drive, 51 frames): mapped by every method above and
 # evaluated against overlaps derived from the poses (3 m / 60 degrees, docs/evaluation.md).
 posed_collections:
