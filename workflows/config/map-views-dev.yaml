@@ -20,8 +20,8 @@ paths:
   nodes: 20
 localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 localize_jobs: stream
-localize_methods: [bpl, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
-localize_perturbed_methods: [bpl, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2]
+localize_methods: [bpl, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2, bpl-jump-lik-pyr2]
+localize_perturbed_methods: [bpl, bpl-nojump, bpl-jump-lik, vpr, seq, placenav, bpl-pyr2, vpr-pyr2, bpl-jump-lik-pyr2]
 sim:
   width: 320
   height: 240
