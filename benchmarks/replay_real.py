@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -50,16 +49,11 @@ def _run(cmd: list[str], env: dict[str, str]) -> None:
 
 
 def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{os.cpu_count()} cores ({cpu}), {mem:.1f} GiB RAM"
+    """One line of the report's machine facts (pipeline.report.machine_info)."""
+    from pipeline.report import machine_info
+
+    m = machine_info()
+    return f"{m['nproc']} cores ({m['cpu'] or m['platform']}), {m['ram_gib']} GiB RAM"
 
 
 def _summary_lines(rows: list[dict], datasets: list[str], streams: list[str]) -> list[str]:
