@@ -27,20 +27,14 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline.perturb import CONDITIONS  # noqa: E402
 from pipeline.replay.baselines import DISTINCT_METHODS  # noqa: E402
+from pipeline.report.localization import PAPER_LOCALIZATION  # noqa: E402
 
 METHODS = [*DISTINCT_METHODS, "bpl-pyr2", "vpr-pyr2"]  # every method that differs from plain BPL
 SOURCES = {"kitti": "kitti_seq1", "corr": "corridor"}
 ADAPTER = {"kitti": "kitti", "corr": "corridor"}
 STREAMS = {"query": "held-out frames", "view": "map views (the paper's perturbation protocol)"}
-PERTURBED = [c for c in CONDITIONS if c != "clean"]
-# The paper's perturbation table (four real datasets, mean +- std over them), for the summary.
-PAPER = {
-    "bpl": {"rotation": 0.966, "rot+gauss": 0.914, "rot+poisson": 0.896, "rot+crop": 0.945, "mean": 0.930},
-    "vpr": {"rotation": 0.913, "rot+gauss": 0.743, "rot+poisson": 0.717, "rot+crop": 0.855, "mean": 0.807},
-    "seq": {"rotation": 0.722, "rot+gauss": 0.452, "rot+poisson": 0.445, "rot+crop": 0.525, "mean": 0.536},
-    "placenav": {"rotation": 0.895, "rot+gauss": 0.885, "rot+poisson": 0.888, "rot+crop": 0.640, "mean": 0.827},
-}
-PAPER_NAME = {"bpl": "BPL", "vpr": "MegaLoc", "seq": "JIST", "placenav": "ViNT"}
+PAPER_MEAN = PAPER_LOCALIZATION["conditions"]["average"]  # method -> (mean, std) over its four datasets
+PAPER_NAME = {m: row[0] for m, row in PAPER_LOCALIZATION["main"].items()}
 
 
 def _run(cmd: list[str], env: dict[str, str]) -> None:
@@ -83,7 +77,7 @@ def _summary_lines(rows: list[dict], datasets: list[str], streams: list[str]) ->
                     pv = [acc.get((name, stream, c, m)) for c in pert]
                     ok = [v for v in pv if v is not None]
                     cells.append(f"{sum(ok) / len(ok):.3f}" if len(ok) == len(pv) else "n/a")
-                    cells.append(f"{PAPER_NAME[m]} {PAPER[m]['mean']:.3f}" if m in PAPER else "")
+                    cells.append(f"{PAPER_NAME[m]} {PAPER_MEAN[m][0]:.3f}" if m in PAPER_MEAN else "")
                 lines.append(f"| {m} | " + " | ".join(cells) + " |")
     return lines
 
