@@ -25,6 +25,7 @@ import os
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -97,6 +98,24 @@ def _place(src: Path, dst: Path, link: bool) -> None:
     shutil.copy2(src, dst)
 
 
+def _write_stream(
+    ds: DatasetLayout,
+    name: str,
+    sources: Sequence[Path],
+    files: Sequence[str],
+    columns: dict[str, Any],
+    link: bool,
+    extra: dict[str, Any],
+) -> Path:
+    """``streams/<name>``: its frames placed under ``images/`` (hard-linked or copied) and
+    ``frames.parquet`` (table ``frames``: ``file`` plus ``columns``) written last."""
+    sdir = ds.stream(name)
+    for src, fname in zip(sources, files):
+        _place(Path(src), sdir / "images" / fname, link)
+    write_table(sdir / "frames.parquet", "frames", {"file": list(files), **columns}, extra=extra)
+    return sdir
+
+
 def write_dataset(
     out: Path,
     map_sources: Sequence[Path],
@@ -130,9 +149,6 @@ def write_dataset(
     n, f = len(map_files), len(query_files)
     for src, name in zip(map_sources, map_files):
         _place(Path(src), ds.images_dir / name, link)
-    sdir = ds.stream(stream)
-    for src, name in zip(query_sources, query_files):
-        _place(Path(src), sdir / "images" / name, link)
     mx = np.asarray(map_xy, dtype=np.float64).reshape(n, 2)
     known = np.isfinite(mx).all(axis=1)
     write_table(
@@ -172,20 +188,15 @@ def write_dataset(
         extra={"source": source},
     )
     qx = None if query_xy is None else np.asarray(query_xy, dtype=np.float64).reshape(f, 2)
-    write_table(
-        sdir / "frames.parquet",
-        "frames",
-        {
-            "t": np.asarray(query_t, dtype=np.float64),
-            "file": list(query_files),
-            "x_m": [None] * f if qx is None else qx[:, 0],
-            "y_m": [None] * f if qx is None else qx[:, 1],
-            "yaw_rad": list(query_yaw),
-            "node_id": np.asarray(query_node, dtype=np.int32),
-            "difficult": list(difficult) if difficult is not None else [False] * f,
-        },
-        extra={"source": source},
-    )
+    columns = {
+        "t": np.asarray(query_t, dtype=np.float64),
+        "x_m": [None] * f if qx is None else qx[:, 0],
+        "y_m": [None] * f if qx is None else qx[:, 1],
+        "yaw_rad": list(query_yaw),
+        "node_id": np.asarray(query_node, dtype=np.int32),
+        "difficult": list(difficult) if difficult is not None else [False] * f,
+    }
+    sdir = _write_stream(ds, stream, query_sources, query_files, columns, link, {"source": source})
     if valid is not None:
         write_json(sdir / "valid_nodes.json", {"valid": [sorted(int(v) for v in row) for row in valid]})
     if view_t is not None:
@@ -219,25 +230,17 @@ def write_view_stream(
         raise UserError(ds.root, f"view stream: {times.size} times for {n} map photos")
     if n > 1 and not (np.diff(times) > 0).all():
         raise UserError(ds.root, "view stream: the map photos' times must increase (recording order)")
-    sdir = ds.stream(name)
-    for src, fname in zip(map_sources, map_files):
-        _place(Path(src), sdir / "images" / fname, link)
     mx = np.asarray(map_xy, dtype=np.float64).reshape(n, 2)
-    write_table(
-        sdir / "frames.parquet",
-        "frames",
-        {
-            "t": times,
-            "file": list(map_files),
-            "x_m": [float(x) if np.isfinite(x) else None for x in mx[:, 0]],
-            "y_m": [float(y) if np.isfinite(y) else None for y in mx[:, 1]],
-            "yaw_rad": list(map_yaw),
-            "node_id": np.arange(n, dtype=np.int32),
-            "difficult": [False] * n,
-        },
-        extra={"source": source, "protocol": "map-view", "image_ids": list(range(n))},
-    )
-    return sdir
+    columns = {
+        "t": times,
+        "x_m": [float(x) if np.isfinite(x) else None for x in mx[:, 0]],
+        "y_m": [float(y) if np.isfinite(y) else None for y in mx[:, 1]],
+        "yaw_rad": list(map_yaw),
+        "node_id": np.arange(n, dtype=np.int32),
+        "difficult": [False] * n,
+    }
+    extra = {"source": source, "protocol": "map-view", "image_ids": list(range(n))}
+    return _write_stream(ds, name, map_sources, map_files, columns, link, extra)
 
 
 def convert(
