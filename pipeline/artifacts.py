@@ -240,6 +240,19 @@ TABLES: dict[str, Table] = {
             C("correct", pa.bool_(), "estimate_node == true_node (null without GT).", nullable=True),
         ),
         _t(
+            "verified_queries",
+            1,
+            "Cache of the verified likelihood (RUN/localization/queries/<stream>-<condition>-verify<M>.parquet):"
+            " each frame's M nearest map vertices and their inlier counts.",
+            C("frame", pa.int32(), "Frame index in the stream."),
+            C(
+                "candidates",
+                pa.list_(pa.int32()),
+                "The M map vertices nearest to the frame's descriptor (image_id), nearest first.",
+            ),
+            C("inliers", pa.list_(pa.int32()), "Verified inliers of each candidate: the best over the query scales."),
+        ),
+        _t(
             "episodes",
             1,
             "BASS navigation rollouts, one row per episode.",

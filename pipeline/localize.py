@@ -369,11 +369,16 @@ class StepResult:
 
 
 class Localizer(Protocol):
-    """What :func:`replay` drives: BPL and every baseline."""
+    """What :func:`replay` drives: BPL and every baseline. Those that take a verified likelihood
+    (``verify_top > 0``: BPL and single-frame VPR) accept ``update(descriptor, bonus)``."""
 
     def reset(self, belief: np.ndarray | None = None) -> None: ...
 
     def update(self, descriptor: np.ndarray) -> StepResult: ...
+
+
+# A frame's verified-likelihood bonus: (vertex indices [M], unique; log-likelihood bonus [M]).
+Bonus = tuple[np.ndarray, np.ndarray]
 
 
 def _top(values: np.ndarray, k: int = 5) -> np.ndarray:
@@ -528,9 +533,12 @@ class BPLFilter:
             raise ValueError(f"query descriptor has shape {q.shape}, the map's descriptors {self.dim} dims")
         return np.ascontiguousarray(q.reshape(-1, self.dim))
 
-    def log_likelihood(self, descriptor: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    def log_likelihood(
+        self, descriptor: np.ndarray, out: np.ndarray | None = None, bonus: Bonus | None = None
+    ) -> tuple[np.ndarray, float]:
         """Log-likelihood [N] ``-lambda d_i`` of a query descriptor [D] (or [S x D], see
-        :func:`distances_to`), and the lambda used."""
+        :func:`distances_to`), plus ``bonus`` (vertices [M], log-likelihood bonus [M]: the
+        verified likelihood, :mod:`pipeline.replay.verified`) at its vertices; and the lambda used."""
         q = self._query(descriptor)
         if out is None:
             out = np.empty(self.n)
@@ -538,10 +546,13 @@ class BPLFilter:
             d = distances_to(q, self.descriptors, self.sq_norms, self.cfg.distance)
             lam = self._lambda(d)
             np.multiply(d, -lam, out=out)
-            return out, lam
-        cand, ll_cand, fill, lam = self._shortlist_terms(q, self._support())
-        out.fill(fill)
-        out[cand] = ll_cand
+        else:
+            support = self._support() if bonus is None else np.concatenate([self._support(), bonus[0]])
+            cand, ll_cand, fill, lam = self._shortlist_terms(q, support)
+            out.fill(fill)
+            out[cand] = ll_cand
+        if bonus is not None:
+            out[bonus[0]] += bonus[1]
         return out, lam
 
     def _shortlist_terms(self, q: np.ndarray, support: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -590,11 +601,12 @@ class BPLFilter:
     def _spread_by_likelihood(self) -> bool:
         return self.cfg.jump > 0.0 and self.cfg.jump_spread == "likelihood"
 
-    def update(self, descriptor: np.ndarray) -> StepResult:
-        """One prediction-correction cycle for a query descriptor [D]; returns the new state."""
+    def update(self, descriptor: np.ndarray, bonus: Bonus | None = None) -> StepResult:
+        """One prediction-correction cycle for a query descriptor [D] (and the frame's verified
+        likelihood bonus, see :meth:`log_likelihood`); returns the new state."""
         if self.sparse:
-            return self._update_sparse(descriptor)
-        log_l, _ = self.log_likelihood(descriptor, out=self._log_l)
+            return self._update_sparse(descriptor, bonus)
+        log_l, _ = self.log_likelihood(descriptor, out=self._log_l, bonus=bonus)
         share = None
         if self._spread_by_likelihood():
             share = np.exp(log_l - log_l.max())
@@ -642,7 +654,7 @@ class BPLFilter:
         support, inv = np.unique(cols, return_inverse=True)
         return support, np.bincount(inv, weights=vals, minlength=support.size)
 
-    def _update_sparse(self, descriptor: np.ndarray) -> StepResult:
+    def _update_sparse(self, descriptor: np.ndarray, bonus: Bonus | None = None) -> StepResult:
         """Update with the belief kept as S explicit vertices plus one uniform background value.
 
         The prediction of the background is approximated as staying uniform (exact when T is
@@ -656,13 +668,16 @@ class BPLFilter:
             ball, excess = self._ball(rows, vals - bg)
         else:
             ball, excess = rows, vals
-        cand, ll_cand, fill, _ = self._shortlist_terms(q, self._support())
+        support = self._support() if bonus is None else np.concatenate([self._support(), bonus[0]])
+        cand, ll_cand, fill, _ = self._shortlist_terms(q, support)
         g = np.union1d(ball, cand)
         pred = np.full(g.size, bg)
         pred[np.searchsorted(g, ball)] += excess
         n_bg = n - g.size
         ll = np.full(g.size, fill)
         ll[np.searchsorted(g, cand)] = ll_cand
+        if bonus is not None:
+            ll[np.searchsorted(g, bonus[0])] += bonus[1]
         share = share_bg = None
         if self._spread_by_likelihood():  # the normalised likelihood: explicit vertices + background
             top_l = max(float(ll.max()), fill if n_bg else -math.inf)
@@ -998,8 +1013,14 @@ def _query_descriptors_at(
 # --------------------------------------------------------------------------------------------
 
 
-def replay(localizer: Localizer, queries: np.ndarray, desc: str = "localize") -> dict[str, np.ndarray]:
-    """Run a localizer over query descriptors [F x D] from a fresh reset.
+def replay(
+    localizer: Localizer,
+    queries: np.ndarray,
+    desc: str = "localize",
+    bonus: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """Run a localizer over query descriptors [F x D] from a fresh reset; ``bonus``: the verified
+    likelihood of every frame (candidates [F x M], log-likelihood bonus [F x M]) or None.
 
     Returns arrays: estimate [F] (vertex index), map_prob [F], entropy [F], w_p [F],
     top5 [F x 5] (vertex indices, -1 padded), latency_ms [F] (per update).
@@ -1014,7 +1035,7 @@ def replay(localizer: Localizer, queries: np.ndarray, desc: str = "localize") ->
     lat = np.empty(f)
     for t in progress(range(f), desc=desc, total=f, unit="frame"):
         t0 = time.perf_counter()
-        r = localizer.update(queries[t])
+        r = localizer.update(queries[t]) if bonus is None else localizer.update(queries[t], (bonus[0][t], bonus[1][t]))  # type: ignore[call-arg]
         lat[t] = (time.perf_counter() - t0) * 1e3
         est[t], prob[t], ent[t], wp[t] = r.estimate, r.map_prob, r.entropy, r.w_p
         top5[t, : r.top5.size] = r.top5[:5]
@@ -1165,7 +1186,13 @@ def main(
         return out
 
     localizer = make_localizer(method, mcfg, md)
-    res = replay(localizer, queries, desc=f"{method} {stream_dir.name}")
+    bonus, verify_s = None, None
+    if mcfg.verify_top > 0:
+        from pipeline.replay.verified import verify_bonus
+
+        cand, gain, verify_s = verify_bonus(md, stream_dir, data["file"], condition, mcfg, queries)
+        bonus = (cand, gain)
+    res = replay(localizer, queries, desc=f"{method} {stream_dir.name}", bonus=bonus)
     est_node = md.vertex_node[res["estimate"]]
     has_gt = (md.vertex_node >= 0).any() and any(v is not None for v in true_node)
     correct = metrics.correct_frames(est_node, true_node, inp.valid) if has_gt else [None] * n_frames
@@ -1202,6 +1229,7 @@ def main(
         "edges": int(md.edge_i.size),
         "mean_update_ms": float(res["latency_ms"].mean()),
         "p95_update_ms": float(np.percentile(res["latency_ms"], 95)),
+        "verify_s_per_frame": verify_s,  # the verified likelihood's matching (once per stream + condition), s
         "config": to_dict(mcfg),
     }
     if has_gt:

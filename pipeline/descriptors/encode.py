@@ -122,6 +122,14 @@ def _net_encoder(cfg: BuildConfig) -> Any:
     return NetEncoder(model, image_size=cfg.descriptors.image_size, device=cfg.features.device)
 
 
+def run_build_config(run: RunLayout) -> BuildConfig:
+    """The build config a run was made with (``run.json``, key ``config``)."""
+    info = run.run_info()
+    if "config" not in info:
+        raise UserError(run.run_json, "has no 'config' entry: not written by 'build'")
+    return from_dict(BuildConfig, info["config"], "run.json config")
+
+
 class QueryEncoder:
     """Global descriptors for new images (stream frames), consistent with a built map.
 
@@ -134,10 +142,7 @@ class QueryEncoder:
         from pipeline.artifacts import RunLayout
 
         self.run = run if isinstance(run, RunLayout) else RunLayout(Path(run))
-        info = self.run.run_info()
-        if "config" not in info:
-            raise UserError(self.run.run_json, "has no 'config' entry: not written by 'build'")
-        self.cfg: BuildConfig = from_dict(BuildConfig, info["config"], "run.json config")
+        self.cfg: BuildConfig = run_build_config(self.run)
         if self.cfg.descriptors.encoder == Encoder.VLAD:
             vocabulary = Vocabulary.load(self.run.vocabulary, vocabulary_key(self.cfg))
             if vocabulary is None:

@@ -51,6 +51,7 @@ __all__ = [
     "MIN_PATCH_STD",
     "extract",
     "extract_image",
+    "features_of",
     "pin_faiss_threads",
     "run_stage",
     "threads_from_env",
@@ -240,14 +241,25 @@ def extract_image(cfg: FeaturesConfig, path: str | Path) -> LocalFeatures:
     The keypoints of the returned :class:`LocalFeatures` are in ORIGINAL image px (COLMAP convention).
     """
     rgb, (orig_w, orig_h) = load_image(path, cfg.resize_long_side)
-    kpts, scores, desc = extract(cfg, rgb)
+    return features_of(cfg, rgb, (orig_w, orig_h))
+
+
+def features_of(cfg: FeaturesConfig, rgb: np.ndarray, original_size: tuple[int, int] | None = None) -> LocalFeatures:
+    """Local features of an in-memory image ``rgb`` [H x W x 3] uint8, already at feature resolution.
+
+    ``original_size`` ``(w, h)``: the frame the keypoints are reported in (default: ``rgb``'s own);
+    a shrunk copy of a larger image passes the larger size, so its keypoints land in the
+    larger image's pixels and its :attr:`LocalFeatures.scale` is the shrink factor.
+    """
     feat_h, feat_w = rgb.shape[:2]
+    orig_w, orig_h = original_size if original_size is not None else (feat_w, feat_h)
+    kpts, scores, desc = extract(cfg, rgb)
     scale = np.array([orig_w / feat_w, orig_h / feat_h], dtype=np.float32)
     return LocalFeatures(
         keypoints=kpts * scale[None, :],
         scores=scores,
         descriptors=desc,
-        image_size=(orig_w, orig_h),
+        image_size=(int(orig_w), int(orig_h)),
         feature_size=(feat_w, feat_h),
         extractor=Extractor(cfg.extractor).value,
     )

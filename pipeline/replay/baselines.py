@@ -15,7 +15,11 @@ name                what
 ``bpl-nojump``      BPL without the jump share (``jump = 0``: the paper's filter as written)
 ``bpl-jump-lik``    BPL with the jump share spread by the frame's likelihood (``jump_spread =
                     likelihood``, sensor resetting) instead of uniformly
+``bpl-verify``      BPL with the verified likelihood (our addition): the frame's 10 nearest map
+                    vertices re-scored by geometric verification of local features at three
+                    query scales (``verify_top``, :mod:`pipeline.replay.verified`)
 ``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
+``vpr-verify``      single-frame VPR re-ranked by the same verification (hloc-style two stages)
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
 ``seq-avg[-wN]``    JIST-style: the mean of the last N query descriptors (default 3) vs the map
 ``placenav``        PlaceNav-style discrete Bayes filter with a 1-hop transition
@@ -52,6 +56,7 @@ import scipy.sparse as sp
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
 from pipeline.localize import (
+    Bonus,
     BPLFilter,
     Localizer,
     StepResult,
@@ -91,7 +96,9 @@ METHODS = (
     "bpl-main",
     "bpl-nojump",
     "bpl-jump-lik",
+    "bpl-verify",
     "vpr",
+    "vpr-verify",
     "seq",
     "seq-avg",
     "placenav",
@@ -99,6 +106,7 @@ METHODS = (
 # METHODS without the names that only restate the defaults (bpl-k3 = bpl-lambda-fixed = bpl).
 DISTINCT_METHODS = tuple(m for m in METHODS if m not in ("bpl-k3", "bpl-lambda-fixed"))
 DEFAULT_WINDOW = 5
+VERIFY_TOP = 10  # candidates re-scored by the -verify methods when the config sets no verify_top
 _PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
 
 
@@ -132,6 +140,8 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, jump=0.0)
     if method == "bpl-jump-lik":
         return rep(cfg, jump_spread="likelihood")
+    if method in ("bpl-verify", "vpr-verify"):
+        return rep(cfg, verify_top=cfg.verify_top or VERIFY_TOP)
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
     raise UserError(
@@ -142,9 +152,11 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
 def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
     """A ready localizer for ``method`` on map ``md`` (``cfg`` from :func:`method_config`)."""
     method, _ = split_pyramid(method)  # the pyramid is in cfg.query_pyramid
+    if cfg.verify_top > 0 and not (method.startswith("bpl") or method.startswith("vpr")):
+        raise UserError("localize.verify_top", f"the verified likelihood applies to BPL and VPR only, not '{method}'")
     if method.startswith("bpl"):
         return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
-    if method == "vpr":
+    if method in ("vpr", "vpr-verify"):
         return VPRLocalizer(md.descriptors, cfg)
     m = re.fullmatch(r"seq-avg(?:-w(\d+))?", method)
     if m:
@@ -178,8 +190,13 @@ class VPRLocalizer:
     def reset(self, belief: np.ndarray | None = None) -> None:
         return None
 
-    def update(self, descriptor: np.ndarray) -> StepResult:
+    def update(self, descriptor: np.ndarray, bonus: Bonus | None = None) -> StepResult:
+        """The nearest map descriptor; with a verified-likelihood ``bonus`` (vertices [M], log bonus
+        [M]) the best of ``-lambda_fixed d + bonus`` (a re-ranking of the M nearest)."""
         d = distances_to(descriptor, self.z, self.sq, self.cfg.distance)
+        if bonus is not None:
+            d = d.astype(np.float64, copy=True)
+            d[bonus[0]] -= bonus[1] / self.cfg.lambda_fixed
         return _pseudo_result(d, self.cfg.lambda_fixed)
 
 

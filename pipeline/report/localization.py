@@ -92,6 +92,7 @@ ABLATION_ORDER = (
     "bpl-main",
     "bpl-nojump",
     "bpl-jump-lik",
+    "bpl-verify",
 )
 METHOD_NOTES = {
     "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, uniform jump share",
@@ -103,7 +104,9 @@ METHOD_NOTES = {
     "bpl-main": "main-text filter: squared L2, lambda = 5, w_p = 1 - H",
     "bpl-nojump": "no jump share (jump = 0): the paper's filter as written",
     "bpl-jump-lik": "the jump share spread by the frame's likelihood (sensor resetting) instead of uniformly",
+    "bpl-verify": "the verified likelihood: the frame's 10 nearest vertices re-scored by local-feature verification at 3 query scales",
     "vpr": "single-frame VPR (MegaLoc row)",
+    "vpr-verify": "single-frame VPR re-ranked by the same verification",
     "seq": "sequence matching over a window (JIST row)",
     "seq-avg": "window-averaged descriptor",
     "placenav": "PlaceNav-style 1-D temporal filter (ViNT row)",
@@ -468,10 +471,14 @@ def tables(records: list[dict[str, Any]], protocol: str | None = None) -> list[S
             ],
         )
     )
-    pyramid = _pyramid_section(acc, methods, conditions)
-    if pyramid is not None:
-        sections.append(pyramid)
-    other = [m for m in methods if m not in ABLATION_ORDER and m not in BASELINES and split_pyramid(m)[1] == 1]
+    for variants in (_pyramid_section(acc, methods, conditions), _verify_section(acc, methods, conditions)):
+        if variants is not None:
+            sections.append(variants)
+    other = [
+        m
+        for m in methods
+        if m not in ABLATION_ORDER and m not in BASELINES and split_pyramid(m)[1] == 1 and not _VERIFIED.search(m)
+    ]
     if other:
         sections.append(
             Section(
@@ -484,9 +491,11 @@ def tables(records: list[dict[str, Any]], protocol: str | None = None) -> list[S
     return sections
 
 
-def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
-    """Each method beside its query-pyramid variants (``<name>-pyrS``), per condition."""
-    base_of = {m: b for m, (b, levels) in ((m, split_pyramid(m)) for m in methods) if levels > 1 and b in methods}
+def _variant_section(
+    acc: dict, methods: list[str], conditions: list[str], base_of: dict[str, str], title: str, note: str
+) -> Section | None:
+    """Each method beside its variants (``base_of``: variant -> base method, both replayed), per
+    condition, with the average over the four perturbations."""
     if not base_of:
         return None
     cols = [m for b in methods if b in base_of.values() for m in (b, *[v for v in base_of if base_of[v] == b])]
@@ -497,16 +506,33 @@ def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Se
             mean, std = _mean_std(_pooled(acc, m))
             avg.append(fmt_pm(mean, std, 3))
         rows.append(avg)
-    return Section(
-        "Query pyramid",
-        [
-            "`<name>-pyrS`: the method with each query frame also encoded shrunk to 2^-1/2, 1/2, ... of its size "
-            "(S scales), a vertex's distance the minimum over the scales after matching each scale's distance "
-            "quantiles to the full-size ones (docs/localization.md; not in the paper). Cells: mean ± std over worlds."
-        ],
-        ["condition", *cols],
-        rows,
+    return Section(title, [note], ["condition", *cols], rows)
+
+
+def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
+    """Each method beside its query-pyramid variants (``<name>-pyrS``), per condition."""
+    base_of = {m: b for m, (b, levels) in ((m, split_pyramid(m)) for m in methods) if levels > 1 and b in methods}
+    note = (
+        "`<name>-pyrS`: the method with each query frame also encoded shrunk to 2^-1/2, 1/2, ... of its size "
+        "(S scales), a vertex's distance the minimum over the scales after matching each scale's distance "
+        "quantiles to the full-size ones (docs/localization.md; not in the paper). Cells: mean ± std over worlds."
     )
+    return _variant_section(acc, methods, conditions, base_of, "Query pyramid", note)
+
+
+_VERIFIED = re.compile(r"-verify(?=-|$)")
+
+
+def _verify_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
+    """Each method beside its verified-likelihood variant (``<name>-verify``), per condition."""
+    base_of = {m: _VERIFIED.sub("", m) for m in methods if _VERIFIED.search(m) and _VERIFIED.sub("", m) in methods}
+    note = (
+        "`<name>-verify`: the method with the verified likelihood: each frame's 10 nearest map vertices re-scored "
+        "by matching its local features, at 1, 2^-1/2 and 1/2 of its size, to theirs with the map's matcher and "
+        "robust model, the best-verified one gaining a log-likelihood of 10 (docs/localization.md; not in the "
+        "paper). Cells: mean ± std over worlds."
+    )
+    return _variant_section(acc, methods, conditions, base_of, "Verified likelihood", note)
 
 
 def protocol_tables(records: list[dict[str, Any]]) -> list[Section]:

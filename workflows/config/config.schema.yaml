@@ -643,6 +643,19 @@ properties:
         default: 1
         description: 'query scales 2^(-k/2), k < this: each frame is also encoded shrunk (a nearer view); distance = min over
           scales (1 = off), count'
+      verify_top:
+        type: integer
+        default: 0
+        description: 'verified likelihood: the frame''s M nearest map vertices re-scored by geometric verification of local
+          features (0 = off), count'
+      verify_weight:
+        type: number
+        default: 10.0
+        description: log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers)
+      verify_min_inliers:
+        type: integer
+        default: 15
+        description: 'inlier count that earns a full bonus at least (fewer: a proportional share), count'
       seed:
         type: integer
         default: 0

@@ -1,0 +1,193 @@
+"""Verified likelihood: the frame's nearest map vertices re-scored by geometric verification.
+
+Our addition to the paper's BPL (off by default; methods ``bpl-verify`` and ``vpr-verify``,
+``LocalizeConfig.verify_top = M > 0``). The global descriptor alone cannot tell a node's photo
+from the one taken a step further along when the query is a magnified crop
+(docs/localization.md, "Verified likelihood"). The map already holds what can: the local
+features RAVEL verified its edges with. For every query frame:
+
+1. the M map vertices nearest to the frame's global descriptor (scale 1) are the candidates;
+2. the frame's local features are extracted at the scales :data:`VERIFY_SCALES` (1, 2^-1/2, 1/2
+   of its size: a magnified crop shrunk back to the map photo's scale matches it best) and
+   matched to each candidate's stored features with the map's own matcher and robust model
+   (:func:`pipeline.matching.match_pair`); a candidate's count is its best over the scales;
+3. candidate i gets the log-likelihood bonus ``verify_weight * n_i / max(n_max, verify_min_inliers)``
+   (n_max: the frame's best count), every other vertex none (:func:`log_bonus`).
+
+The counts depend on the map, the stream, the condition and the seed only, not on the filter's
+state, so they are computed once per stream and condition and cached in
+``RUN/localization/queries/<stream>-<condition>-verify<M>.parquet`` (table 'verified_queries':
+frame, candidates [M] vertex image ids, inliers [M]) for every method that uses them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from pipeline.artifacts import file_fingerprint, fingerprint, is_fresh, read_meta, read_table, write_table
+from pipeline.config import config_hash
+from pipeline.errors import UserError
+from pipeline.log import progress
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from pipeline.config import BuildConfig, LocalizeConfig
+    from pipeline.features.store import LocalFeatures
+    from pipeline.localize import MapData
+
+__all__ = ["VERIFY_SCALES", "log_bonus", "nearest_candidates", "verified_inliers", "verify_bonus"]
+
+log = logging.getLogger(__name__)
+
+VERIFY_SCALES: tuple[float, ...] = (1.0, 2.0**-0.5, 0.5)  # query scales matched against each candidate
+
+
+def log_bonus(inliers: np.ndarray, weight: float, min_inliers: int) -> np.ndarray:
+    """Log-likelihood bonus [.. x M] of candidates with verified ``inliers`` [.. x M] (one row per
+    frame): ``weight * n_i / max(n_max, min_inliers)``, so the frame's best-verified candidate
+    gains ``weight`` when it has at least ``min_inliers`` inliers, and a frame whose candidates
+    all verify poorly moves the likelihood little."""
+    n = np.asarray(inliers, dtype=np.float64)
+    if weight < 0:
+        raise UserError("localize.verify_weight", f"must be >= 0, got {weight}")
+    if min_inliers < 1:
+        raise UserError("localize.verify_min_inliers", f"must be >= 1, got {min_inliers}")
+    ref = np.maximum(n.max(axis=-1, keepdims=True) if n.size else n, float(min_inliers))
+    return weight * n / ref
+
+
+def nearest_candidates(queries: np.ndarray, md: MapData, top: int, distance: str) -> np.ndarray:
+    """[F x M] vertex indices: the ``top`` map vertices nearest to each frame's scale-1 descriptor
+    (``queries`` [F x D], or [F x S x D] for a query pyramid, whose first scale is 1), nearest first."""
+    from pipeline.localize import distances_to
+
+    q = np.asarray(queries, dtype=np.float32)
+    q = q[:, 0] if q.ndim == 3 else q
+    m = min(int(top), md.n)
+    z = md.descriptors
+    sq = np.einsum("ij,ij->i", z, z)
+    out = np.empty((q.shape[0], m), np.int64)
+    for t in range(q.shape[0]):
+        d = distances_to(q[t], z, sq, distance)
+        part = np.argpartition(d, m - 1)[:m] if m < md.n else np.arange(md.n)
+        out[t] = part[np.lexsort((part, d[part]))]
+    return out
+
+
+def _map_features(md: MapData) -> tuple[BuildConfig, Callable[[int], LocalFeatures]]:
+    """Reader of the stored local features of a map vertex (the run's feature store)."""
+    from pipeline.descriptors.encode import run_build_config
+    from pipeline.matching import feature_store
+    from pipeline.verify import load_image_table
+
+    cfg = run_build_config(md.run)
+    store = feature_store(cfg, md.run.features_dir)
+    table = load_image_table(md.run).set_index("image_id")
+    cache: dict[int, LocalFeatures] = {}
+
+    def read(v: int) -> LocalFeatures:
+        if v not in cache:
+            image_id = int(md.vertex_ids[v])
+            sha = str(table.loc[image_id, "sha256"])
+            if not store.has(sha):
+                raise UserError(store.path(sha), f"local features of map image {image_id} are missing: rebuild the map")
+            cache[v] = store.read(sha)
+        return cache[v]
+
+    return cfg, read
+
+
+def _frame_inliers(
+    cfg: BuildConfig, read: Callable[[int], LocalFeatures], rgb: np.ndarray, cand: np.ndarray
+) -> np.ndarray:
+    """Best inlier count over :data:`VERIFY_SCALES` of one perturbed frame against each candidate."""
+    from pipeline.features.extract import features_of
+    from pipeline.features.image import resize_long_side
+    from pipeline.localize import _shrink
+    from pipeline.matching import match_pair
+
+    h, w = rgb.shape[:2]
+    best = np.zeros(cand.size, np.int32)
+    for s in VERIFY_SCALES:
+        small = resize_long_side(np.ascontiguousarray(_shrink(rgb, s)), cfg.features.resize_long_side)
+        feats = features_of(cfg.features, small, (w, h))
+        for k, v in enumerate(cand.tolist()):
+            best[k] = max(best[k], match_pair(cfg, feats, read(v)).inliers)
+    return best
+
+
+def verified_inliers(
+    md: MapData, stream_dir: Path, files: list[str], condition: str, seed: int, candidates: np.ndarray
+) -> tuple[np.ndarray, float | None]:
+    """Inliers [F x M] of every frame against its ``candidates`` [F x M] (vertex indices), cached
+    in the run (module docstring), and the seconds per frame the verification took when it ran
+    (read back from the cache otherwise; None if it does not say); the frames are perturbed as the replay's queries are
+    (:func:`pipeline.localize.query_images`, same seed)."""
+    from pipeline.localize import _exclusive, query_images
+
+    stream_dir = Path(stream_dir)
+    f, m = candidates.shape
+    cand_ids = md.vertex_ids[candidates].astype(np.int64)
+    cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}-verify{m}.parquet"
+    chash = config_hash("query-verify", condition, seed, m, list(VERIFY_SCALES))
+    fp = fingerprint(
+        file_fingerprint(stream_dir / "frames.parquet"),
+        md.descriptors_fp,
+        file_fingerprint(md.run.images),
+        file_fingerprint(md.run.run_json),
+        hashlib.sha256(np.ascontiguousarray(cand_ids).tobytes()).hexdigest(),
+    )
+    with _exclusive(cache.with_suffix(".lock")):
+        if is_fresh(cache, chash, fp):
+            t = read_table(cache, "verified_queries")
+            flat = t.column("inliers").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+            seconds = read_meta(cache).get("extra", {}).get("seconds_per_frame")
+            return np.asarray(flat, np.int32).reshape(f, m), seconds
+        paths = [stream_dir / "images" / name for name in files]
+        for p in paths:
+            if not p.is_file():
+                raise UserError(p, "frame image listed in frames.parquet is missing")
+        cfg, read = _map_features(md)
+        out = np.zeros((f, m), np.int32)
+        start = time.perf_counter()
+        images = query_images(paths, condition, seed)
+        for t, rgb in enumerate(progress(images, desc=f"verify {condition}", total=f, unit="frame")):
+            out[t] = _frame_inliers(cfg, read, rgb, candidates[t])
+        seconds = (time.perf_counter() - start) / max(f, 1)
+        write_table(
+            cache,
+            "verified_queries",
+            {
+                "frame": np.arange(f, dtype=np.int32),
+                "candidates": list(cand_ids.astype(np.int32)),
+                "inliers": list(out),
+            },
+            config_hash=chash,
+            input_fingerprint=fp,
+            extra={
+                "stream": str(stream_dir),
+                "condition": condition,
+                "scales": list(VERIFY_SCALES),
+                "seconds_per_frame": seconds,
+            },
+        )
+        log.info("verified %d frames x %d candidates (%s, %s): %.2f s/frame", f, m, stream_dir.name, condition, seconds)
+    return out, seconds
+
+
+def verify_bonus(
+    md: MapData, stream_dir: Path, files: list[str], condition: str, cfg: LocalizeConfig, queries: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """Per frame, the candidates [F x M] (vertex indices) and their log-likelihood bonus [F x M]
+    for a method with ``cfg.verify_top > 0`` (module docstring), and the verification's seconds
+    per frame (:func:`verified_inliers`)."""
+    cand = nearest_candidates(queries, md, cfg.verify_top, cfg.distance)
+    inl, seconds = verified_inliers(md, stream_dir, files, condition, cfg.seed, cand)
+    return cand, log_bonus(inl, cfg.verify_weight, cfg.verify_min_inliers), seconds
