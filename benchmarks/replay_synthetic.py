@@ -20,7 +20,7 @@ from pathlib import Path
 from pipeline.replay.baselines import DISTINCT_METHODS
 
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = list(DISTINCT_METHODS)  # every method that differs from plain BPL
+METHODS = [m for m in DISTINCT_METHODS if not m.endswith("-verify")]  # differ from plain BPL; no photos to verify
 
 
 def main(argv: list[str] | None = None) -> int:
