@@ -519,12 +519,14 @@ class BPLFilter:
             return float(self.cfg.lambda_fixed)
         return adaptive_lambda(d_for_quantiles, self.cfg.delta, self.cfg.lambda_fixed)
 
-    def _support(self) -> np.ndarray:
-        """Vertices within K hops of the previous posterior's five most probable ones."""
-        if self._top5.size == 0:
-            return self._top5
+    def _support(self, bonus: Bonus | None = None) -> np.ndarray:
+        """Vertices within K hops of the previous posterior's five most probable ones, plus the
+        vertices of a verified-likelihood ``bonus`` (so the shortlist evaluates them exactly)."""
         t = self.transition.matrix
-        return np.concatenate([t.indices[t.indptr[v] : t.indptr[v + 1]] for v in self._top5.tolist()])
+        parts = [t.indices[t.indptr[v] : t.indptr[v + 1]] for v in self._top5.tolist()]
+        if bonus is not None:
+            parts.append(np.asarray(bonus[0], dtype=self._top5.dtype))
+        return np.concatenate(parts) if parts else self._top5
 
     def _query(self, descriptor: np.ndarray) -> np.ndarray:
         """A query as rows [S x D]: one descriptor [D], or one per scale of a query pyramid."""
@@ -547,8 +549,7 @@ class BPLFilter:
             lam = self._lambda(d)
             np.multiply(d, -lam, out=out)
         else:
-            support = self._support() if bonus is None else np.concatenate([self._support(), bonus[0]])
-            cand, ll_cand, fill, lam = self._shortlist_terms(q, support)
+            cand, ll_cand, fill, lam = self._shortlist_terms(q, self._support(bonus))
             out.fill(fill)
             out[cand] = ll_cand
         if bonus is not None:
@@ -668,8 +669,7 @@ class BPLFilter:
             ball, excess = self._ball(rows, vals - bg)
         else:
             ball, excess = rows, vals
-        support = self._support() if bonus is None else np.concatenate([self._support(), bonus[0]])
-        cand, ll_cand, fill, _ = self._shortlist_terms(q, support)
+        cand, ll_cand, fill, _ = self._shortlist_terms(q, self._support(bonus))
         g = np.union1d(ball, cand)
         pred = np.full(g.size, bg)
         pred[np.searchsorted(g, ball)] += excess
@@ -902,6 +902,15 @@ def query_images(files: list[Path], condition: str, seed: int, scale: float = 1.
         yield _shrink(rgb, scale)
 
 
+def frame_paths(stream_dir: Path, files: list[str]) -> list[Path]:
+    """The image path of each frame of a stream (``images/<file>``); a missing one is a UserError."""
+    paths = [Path(stream_dir) / "images" / f for f in files]
+    for p in paths:
+        if not p.is_file():
+            raise UserError(p, "frame image listed in frames.parquet is missing")
+    return paths
+
+
 def _encode_frames(run: RunLayout, files: list[Path], condition: str, seed: int, scale: float = 1.0) -> np.ndarray:
     """Encode stream frames [F x D] with the map's encoder (the images of :func:`query_images`)."""
     from pipeline.descriptors import QueryEncoder
@@ -986,10 +995,7 @@ def _query_descriptors_at(
             if is_fresh(cache, chash, fp):
                 _, q = _read_descriptor_table(cache)
             else:
-                paths = [stream_dir / "images" / f for f in files]
-                for p in paths:
-                    if not p.is_file():
-                        raise UserError(p, "frame image listed in frames.parquet is missing")
+                paths = frame_paths(stream_dir, files)
                 q = _encode_frames(md.run, paths, condition, seed, scale)
                 write_table(
                     cache,

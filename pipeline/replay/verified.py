@@ -130,7 +130,7 @@ def verified_inliers(
     in the run (module docstring), and the seconds per frame the verification took when it ran
     (read back from the cache otherwise; None if it does not say); the frames are perturbed as the replay's queries are
     (:func:`pipeline.localize.query_images`, same seed)."""
-    from pipeline.localize import _exclusive, query_images
+    from pipeline.localize import _exclusive, frame_paths, query_images
 
     stream_dir = Path(stream_dir)
     f, m = candidates.shape
@@ -150,10 +150,7 @@ def verified_inliers(
             flat = t.column("inliers").combine_chunks().flatten().to_numpy(zero_copy_only=False)
             seconds = read_meta(cache).get("extra", {}).get("seconds_per_frame")
             return np.asarray(flat, np.int32).reshape(f, m), seconds
-        paths = [stream_dir / "images" / name for name in files]
-        for p in paths:
-            if not p.is_file():
-                raise UserError(p, "frame image listed in frames.parquet is missing")
+        paths = frame_paths(stream_dir, files)
         cfg, read = _map_features(md)
         out = np.zeros((f, m), np.int32)
         start = time.perf_counter()
