@@ -191,6 +191,21 @@ def test_report_without_ground_truth(tmp_path: Path) -> None:
     assert "| plain | — | 2 |" in md  # structure row from graph_stats.json
 
 
+def test_report_records_the_commit_before_it_writes_its_files(tmp_path: Path, monkeypatch) -> None:
+    """A report rewrites its own tracked files, which makes the tree dirty: the commit it states is
+    the tree's state when it started, read once."""
+    import pipeline.report as report
+
+    states = iter(["abc123", "abc123-dirty"])
+    monkeypatch.setattr(report, "git_commit", lambda: next(states))
+    run = RunLayout(tmp_path / "plain")
+    write_json(run.run_json, {"images_root": str(tmp_path), "dataset_root": None, "preset": "paper"})
+    write_json(run.graph_stats, {"components": 1, "largest_component": 2, "mean_degree": 1.0, "diameter": 1})
+    out = main("commit", [run.root], out_root=tmp_path / "rep", meta={"command": "c"})
+    assert "Git commit: `abc123`" in (out / "README.md").read_text()
+    assert read_json(out / "report.json")["meta"]["git_commit"] == "abc123"
+
+
 def _rec(method: str, world: str, f1: float, noise: bool = False) -> dict:
     return {
         "method": method,

@@ -567,6 +567,8 @@ def main(
     if not name or "/" in name or name in (".", ".."):
         raise UserError(None, f"report name '{name}' must be a plain folder name")
     meta = dict(meta or {})
+    # the tree as it was before this report rewrote its own (tracked) files, not after
+    meta.setdefault("git_commit", git_commit())
     gts: list[Path | None]
     if gt is None:
         gts = [None] * len(runs)

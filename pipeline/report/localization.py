@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import DatasetLayout, RunLayout, read_json, write_json
+from pipeline.artifacts import DatasetLayout, RunLayout, git_commit, read_json, write_json
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
 from pipeline.replay.baselines import split_pyramid
@@ -641,6 +641,7 @@ def main(
     if not name or "/" in name or name in (".", ".."):
         raise UserError(None, f"report name '{name}' must be a plain folder name")
     meta = dict(meta or {})
+    meta.setdefault("git_commit", git_commit())  # before this report rewrites its own files
     records = collect(runs)
     out = Path(out_root) / name
     out.mkdir(parents=True, exist_ok=True)
