@@ -8,11 +8,12 @@
 # reports/paper-sim1 and reports/localization/paper-sim1 keep the complete sim-1 run.
 #
 # Time on this project's 2-core VM: `make paper` from nothing, in one piece, 1 h 06 min 44 s
-# (2026-12-17, commit 3c68b1c, an Intel Xeon VM; reports/paper/run-timings.md: per world and
-# condition ~98 s of ALIKED feature extraction, cnn-gem's CNN ~1.4 min per world). The AMD EPYC VM
-# of earlier sessions extracts features 2.8x slower: a one-piece attempt there with one job per map
-# stage was stopped after 65 min at 7 of 20 sets (~2 h 45 min projected; with `map_jobs: run`
-# ~2 h 20 min, not measured; reports/paper/attempt-timings.md).
+# (2026-12-17, commit 3c68b1c, an Intel Xeon VM, VLAD-32: per world and condition ~98 s of ALIKED
+# feature extraction). The committed reports/paper (current defaults, AMD EPYC VM) ran in two
+# pieces; its second, on the idle VM, did 354 of the 402 jobs in 1 h 03 min 43 s with 119 s of
+# feature extraction per set (reports/paper/run-timings.md): about 1 h 20 min from nothing. AMD VMs
+# of other sessions were slower (a stopped one-piece attempt on 2026-12-16 took ~275 s a set and
+# projected ~2 h 45 min; reports/paper/attempt-timings.md).
 # `make paper-localization` (Intel VM, reports/localization/paper): the continuous streams'
 # replays ~9.7 min a world (ten 200-frame encodings: five conditions x two scales), the node paths
 # ~73 min for the ten worlds with `localize_jobs: stream`; 2 h 51 min in all once the maps exist.
@@ -21,11 +22,11 @@
 # or run `make paper-small` (20 min 23 s on the AMD VM). Sized for ALIKED at ~0.45 s per 320x240 image (AMD) and MNN +
 # MAGSAC verification at ~60 ms per pair: 320x240 renders, ALIKED 1024 keypoints with faiss MNN
 # (+ratio test 0.9) for every method, VLAD-64 global descriptors (the default since 2026-12-17;
-# reports/paper and reports/localization/paper ran with 32 words). Feature extraction dominates (each
+# reports/localization/paper ran on 32-word maps, reports/paper is at 64). Feature extraction dominates (each
 # mapped image and each replayed query frame is one extraction); the hloc-style top-20 baseline (every
 # pair verified, ~2.3x RAVEL's verification) runs in `make paper-small` and benchmarks/bench_mapping.py.
-# Both committed reports are full runs of this file: reports/paper in one piece (above),
-# reports/localization/paper in three (its summary says which).
+# Both committed reports are full runs of this file, each in pieces that its summary lists
+# (reports/paper two, reports/localization/paper three, on the maps of the previous mapping run).
 # report_summary / localization_summary (unset here): the committed reports' hand-written summaries
 # describe the committed run; name them only when regenerating the reports from that run.
 datadir: data/paper
