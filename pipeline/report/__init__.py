@@ -214,7 +214,7 @@ def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: di
         )
     text = [
         f"Command: `{command}`",
-        f"Git commit: `{meta.get('git_commit') or git_commit() or 'unknown'}`",
+        f"Git commit: `{meta.get('git_commit') or 'unknown'}`",  # read by main() before it wrote anything
         f"Machine: {machine['nproc']} CPU(s), {fmt(machine['ram_gib'], 1)} GiB RAM, {machine['cpu'] or 'unknown CPU'}, "
         f"{machine['platform']}",
         f"Wall time: {fmt(wall, 1)} s ({source})",
