@@ -243,7 +243,7 @@ class LocalizeConfig:
     belief_support: int = 0  # shortlist mode: S explicit belief entries + a uniform rest (0 = dense belief), count
     query_pyramid: int = 1  # query scales 2^(-k/2), k < this: each frame is also encoded shrunk (a nearer view); distance = min over scales (1 = off), count
     verify_top: int = 0  # verified likelihood: the frame's M nearest map vertices re-scored by geometric verification of local features (0 = off), count
-    verify_weight: float = 10.0  # log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers)
+    verify_weight: float = 100.0  # log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers) (10 x lambda: the inliers, not the descriptor, rank the candidates; docs/localization.md)
     verify_min_inliers: int = 15  # inlier count that earns a full bonus at least (fewer: a proportional share), count
     seed: int = 0  # seed of the query perturbations and of the lambda sample
 

@@ -650,8 +650,9 @@ properties:
           features (0 = off), count'
       verify_weight:
         type: number
-        default: 10.0
-        description: log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers)
+        default: 100.0
+        description: 'log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers)
+          (10 x lambda: the inliers, not the descriptor, rank the candidates; docs/localization.md)'
       verify_min_inliers:
         type: integer
         default: 15
