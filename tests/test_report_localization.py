@@ -182,3 +182,18 @@ def test_query_pyramid_variants_stand_beside_their_method() -> None:
     assert crop[1].startswith("0.600 ±") and crop[2].startswith("0.800 ±")
     assert sec.rows[-1][0] == "average of the 4 perturbations" and sec.rows[-1][2].startswith("0.800")
     assert all(s.title != "Other methods (clean query streams)" for s in locrep.tables(recs))
+
+
+def test_verified_variants_state_the_weight_they_ran_with() -> None:
+    recs = []
+    for w, base in (("a", 0.5), ("b", 0.7)):
+        for c in ("clean", *locrep.PERTURBED):
+            recs += [
+                _rec(w, c, "bpl", base),
+                {**_rec(w, c, "bpl-verify", base + 0.3), "verify_top": 10, "verify_weight": 100.0},
+            ]
+    sec = next(s for s in locrep.tables(recs) if s.title == "Verified likelihood")
+    assert sec.headers == ["condition", "bpl", "bpl-verify"]
+    assert "10 nearest map vertices" in sec.text[0] and "log-likelihood of 100 " in sec.text[0]
+    crop = next(r for r in sec.rows if r[0] == "rot+crop")
+    assert crop[1].startswith("0.600 ±") and crop[2].startswith("0.900 ±")

@@ -204,6 +204,9 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     "jump": float((s.get("config") or {}).get("jump", 0.0)),  # replays before the field: none
                     # replays before jump_spread existed spread the share uniformly
                     "jump_spread": str((s.get("config") or {}).get("jump_spread", "uniform")),
+                    # the verified likelihood's candidates and weight (0 / None: not verified)
+                    "verify_top": int((s.get("config") or {}).get("verify_top", 0) or 0),
+                    "verify_weight": (s.get("config") or {}).get("verify_weight"),
                     "wall_s": s.get("wall_s"),
                     "table": str(path.with_suffix(".parquet")),
                 }
@@ -471,7 +474,7 @@ def tables(records: list[dict[str, Any]], protocol: str | None = None) -> list[S
             ],
         )
     )
-    for variants in (_pyramid_section(acc, methods, conditions), _verify_section(acc, methods, conditions)):
+    for variants in (_pyramid_section(acc, methods, conditions), _verify_section(acc, methods, conditions, records)):
         if variants is not None:
             sections.append(variants)
     other = [
@@ -523,14 +526,21 @@ def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Se
 _VERIFIED = re.compile(r"-verify(?=-|$)")
 
 
-def _verify_section(acc: dict, methods: list[str], conditions: list[str]) -> Section | None:
-    """Each method beside its verified-likelihood variant (``<name>-verify``), per condition."""
+def _verify_section(
+    acc: dict, methods: list[str], conditions: list[str], records: list[dict[str, Any]]
+) -> Section | None:
+    """Each method beside its verified-likelihood variant (``<name>-verify``), per condition; the note
+    states the candidate counts and weights the replays ran with (their summaries' configs)."""
     base_of = {m: _VERIFIED.sub("", m) for m in methods if _VERIFIED.search(m) and _VERIFIED.sub("", m) in methods}
+    verified = [r for r in records if _VERIFIED.search(r["method"])]
+    tops = sorted({r.get("verify_top") or 0 for r in verified}) or [0]
+    weights = sorted({float(r["verify_weight"]) for r in verified if r.get("verify_weight") is not None})
     note = (
-        "`<name>-verify`: the method with the verified likelihood: each frame's 10 nearest map vertices re-scored "
-        "by matching its local features, at 1, 2^-1/2 and 1/2 of its size, to theirs with the map's matcher and "
-        "robust model, the best-verified one gaining a log-likelihood of 10 (docs/localization.md; not in the "
-        "paper). Cells: mean ± std over worlds."
+        f"`<name>-verify`: the method with the verified likelihood: each frame's {' / '.join(map(str, tops))} "
+        "nearest map vertices re-scored by matching its local features, at 1, 2^-1/2 and 1/2 of its size, to "
+        "theirs with the map's matcher and robust model, the best-verified one gaining a log-likelihood of "
+        f"{' / '.join(f'{w:g}' for w in weights) or 'unknown'} (localize.verify_weight; docs/localization.md; "
+        "not in the paper). Cells: mean ± std over worlds."
     )
     return _variant_section(acc, methods, conditions, base_of, "Verified likelihood", note)
 
