@@ -179,6 +179,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                 continue  # not a replay summary
             found += 1
             stream = s.get("stream") or path.stem
+            cfg = s.get("config") or {}  # the replay's LocalizeConfig (older replays lack newer fields)
             if root is not None and stream not in oracle:
                 oracle[stream] = pose_oracle(root, str(stream))
                 graph = graph or map_graph(run)
@@ -201,12 +202,12 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     "accuracy_difficult": s.get("accuracy_difficult"),
                     "difficult_frames": s.get("difficult_frames"),
                     "mean_update_ms": s.get("mean_update_ms"),
-                    "jump": float((s.get("config") or {}).get("jump", 0.0)),  # replays before the field: none
+                    "jump": float(cfg.get("jump", 0.0)),  # replays before the field: none
                     # replays before jump_spread existed spread the share uniformly
-                    "jump_spread": str((s.get("config") or {}).get("jump_spread", "uniform")),
-                    # the verified likelihood's candidates and weight (0 / None: not verified)
-                    "verify_top": int((s.get("config") or {}).get("verify_top", 0) or 0),
-                    "verify_weight": (s.get("config") or {}).get("verify_weight"),
+                    "jump_spread": str(cfg.get("jump_spread", "uniform")),
+                    # the verified likelihood's candidate count and weight (None: the replay does not say)
+                    "verify_top": cfg.get("verify_top"),
+                    "verify_weight": cfg.get("verify_weight"),
                     "wall_s": s.get("wall_s"),
                     "table": str(path.with_suffix(".parquet")),
                 }
@@ -533,14 +534,17 @@ def _verify_section(
     states the candidate counts and weights the replays ran with (their summaries' configs)."""
     base_of = {m: _VERIFIED.sub("", m) for m in methods if _VERIFIED.search(m) and _VERIFIED.sub("", m) in methods}
     verified = [r for r in records if _VERIFIED.search(r["method"])]
-    tops = sorted({r.get("verify_top") or 0 for r in verified}) or [0]
-    weights = sorted({float(r["verify_weight"]) for r in verified if r.get("verify_weight") is not None})
+
+    def ran_with(key: str) -> str:  # the values of a config field over the verified replays
+        values = sorted({float(r[key]) for r in verified if r.get(key) is not None})
+        return " / ".join(f"{v:g}" for v in values) or "unknown"
+
     note = (
-        f"`<name>-verify`: the method with the verified likelihood: each frame's {' / '.join(map(str, tops))} "
+        f"`<name>-verify`: the method with the verified likelihood: each frame's {ran_with('verify_top')} "
         "nearest map vertices re-scored by matching its local features, at 1, 2^-1/2 and 1/2 of its size, to "
         "theirs with the map's matcher and robust model, the best-verified one gaining a log-likelihood of "
-        f"{' / '.join(f'{w:g}' for w in weights) or 'unknown'} (localize.verify_weight; docs/localization.md; "
-        "not in the paper). Cells: mean ± std over worlds."
+        f"{ran_with('verify_weight')} (localize.verify_weight; docs/localization.md; not in the paper). "
+        "Cells: mean ± std over worlds."
     )
     return _variant_section(acc, methods, conditions, base_of, "Verified likelihood", note)
 
