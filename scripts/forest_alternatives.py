@@ -1,0 +1,115 @@
+"""Could another pruning rule lift RAVEL's node F1? An analysis on built maps, not a test.
+
+For each clean RAVEL run it recomputes, from the run's own verified pairs and calibrated tau
+(nothing is re-matched), the node-level F1 of:
+
+* ``ravel``: the run's rule (spanning forest + k-means loop reinsertion), as a check;
+* ``ceiling R``: the node-level recall of *every* verified pair above tau (no pruning): the
+  recall no rule on these pairs can exceed;
+* ``loop L>=a, n>=b``: the spanning forest plus every non-forest pair with at least ``b`` inliers
+  whose two images are at least ``a`` forest edges apart (a rule meant to keep long loop
+  closures and drop the short near-miss triangles);
+* ``w = ...``: the spanning forest under another edge weight (inliers x descriptor similarity,
+  inliers^2 / matches, similarity alone);
+* ``oracle ...``: the forest with the *true* relative heading of the two cameras (from the
+  dataset, which a real collection does not have): weight inliers x cos(heading change), or
+  pairs turning more than 45 degrees left out. An upper bound for a rotation-aware weight that
+  an essential-matrix decomposition could estimate.
+
+    .venv/bin/python scripts/forest_alternatives.py data/paper [home-0 home-1 ...]
+
+prints one column per world and their mean, rows as above.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+import pandas as pd
+
+from pipeline.artifacts import read_json, read_table
+from pipeline.config import GraphConfig, LoopRule
+from pipeline.evaluate import metrics as em
+from pipeline.graph import maximum_spanning_forest, prune
+
+LOOP_RULES = ((2, 60), (4, 30), (6, 20), (8, 10))  # (forest hops apart >=, inliers >=)
+
+
+def node_f1(universe: em.Universe, gt: pd.DataFrame, i: np.ndarray, j: np.ndarray) -> dict:
+    m, _, _ = em.node_level(universe, gt["node_a"].to_numpy(), gt["node_b"].to_numpy(), np.asarray(i), np.asarray(j))
+    return m
+
+
+def world_rows(root: Path, world: str) -> dict[str, float]:
+    run, ds = root / "runs" / world / "clean" / "ravel", root / "worlds" / world
+    ver = read_table(run / "verified.parquet", "verified").to_pandas()
+    tau = float(read_json(run / "calibration.json")["tau"])
+    uni = em.join_images(
+        read_table(run / "images.parquet", "images"), read_table(ds / "images.parquet", "dataset_images")
+    )
+    gt = read_table(ds / "gt_edges.parquet", "gt_edges", columns=["node_a", "node_b"]).to_pandas()
+    i, j = ver["i"].to_numpy(np.int64), ver["j"].to_numpy(np.int64)
+    n, d = ver["inliers"].to_numpy(np.float64), ver["distance"].to_numpy(np.float64)
+    matches = np.maximum(ver["num_matches"].to_numpy(np.float64), 1.0)
+    keep = n > tau
+    i, j, n, d, matches = i[keep], j[keep], n[keep], d[keep], matches[keep]
+    edges, _ = prune(i, j, n, tau, GraphConfig(loop_rule=LoopRule.KMEANS))
+    out = {"tau": tau, "ravel": node_f1(uni, gt, edges["i"], edges["j"])["f1"]}
+    out["ceiling R"] = node_f1(uni, gt, i, j)["recall"]
+
+    in_forest = maximum_spanning_forest(i, j, n)
+    forest = nx.Graph()
+    forest.add_edges_from(zip(i[in_forest].tolist(), j[in_forest].tolist()))
+    rest = np.flatnonzero(~in_forest)
+    apart = np.array(
+        [
+            nx.shortest_path_length(forest, int(i[k]), int(j[k]))
+            if nx.has_path(forest, int(i[k]), int(j[k]))
+            else 10**9
+            for k in rest
+        ]
+    )
+    for hops, inl in LOOP_RULES:
+        add = rest[(apart >= hops) & (n[rest] >= inl)]
+        sel = np.r_[np.flatnonzero(in_forest), add]
+        out[f"loop L>={hops}, n>={inl}"] = node_f1(uni, gt, i[sel], j[sel])["f1"]
+
+    yaw = pd.Series(uni.yaw_rad, index=uni.image_id)
+    turn = np.abs((yaw.reindex(i).to_numpy() - yaw.reindex(j).to_numpy() + np.pi) % (2 * np.pi) - np.pi)
+    for name, w in (
+        ("w = inliers x similarity", n * (2.0 - d)),
+        ("w = inliers^2 / matches", n * n / matches),
+        ("w = similarity", 2.0 - d),
+        ("oracle w = inliers x cos(turn)", n * np.cos(turn)),
+    ):
+        sel = maximum_spanning_forest(i, j, w)
+        out[name] = node_f1(uni, gt, i[sel], j[sel])["f1"]
+    small = turn < np.radians(45.0)
+    sel = maximum_spanning_forest(i[small], j[small], n[small])
+    out["oracle turn < 45 deg"] = node_f1(uni, gt, i[small][sel], j[small][sel])["f1"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("root", type=Path, help="benchmark data root (data/paper): runs/WORLD/clean/ravel, worlds/WORLD")
+    ap.add_argument("worlds", nargs="*", help="worlds (default: every runs/*/clean/ravel with a map)")
+    args = ap.parse_args(argv)
+    worlds = args.worlds or sorted(
+        p.parts[-3] for p in (args.root / "runs").glob("*/clean/ravel") if (p / "edges.parquet").is_file()
+    )
+    if not worlds:
+        print(f"{args.root}: no clean ravel maps under runs/", file=sys.stderr)
+        return 2
+    table = pd.DataFrame({w: world_rows(args.root, w) for w in worlds})
+    table["mean"] = table.mean(axis=1)
+    print(table.round(3).to_markdown())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
