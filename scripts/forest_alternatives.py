@@ -31,8 +31,8 @@ import networkx as nx
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import read_json, read_table
-from pipeline.config import GraphConfig, LoopRule
+from pipeline.artifacts import DatasetLayout, RunLayout, read_json, read_table
+from pipeline.descriptors.encode import run_build_config
 from pipeline.evaluate import metrics as em
 from pipeline.graph import maximum_spanning_forest, prune
 
@@ -45,19 +45,17 @@ def node_f1(universe: em.Universe, gt: pd.DataFrame, i: np.ndarray, j: np.ndarra
 
 
 def world_rows(root: Path, world: str) -> dict[str, float]:
-    run, ds = root / "runs" / world / "clean" / "ravel", root / "worlds" / world
-    ver = read_table(run / "verified.parquet", "verified").to_pandas()
-    tau = float(read_json(run / "calibration.json")["tau"])
-    uni = em.join_images(
-        read_table(run / "images.parquet", "images"), read_table(ds / "images.parquet", "dataset_images")
-    )
-    gt = read_table(ds / "gt_edges.parquet", "gt_edges", columns=["node_a", "node_b"]).to_pandas()
+    run, ds = RunLayout(root / "runs" / world / "clean" / "ravel"), DatasetLayout(root / "worlds" / world)
+    ver = read_table(run.verified, "verified").to_pandas()
+    tau = float(read_json(run.calibration)["tau"])
+    uni = em.join_images(read_table(run.images, "images"), read_table(ds.images, "dataset_images"))
+    gt = read_table(ds.gt_edges, "gt_edges", columns=["node_a", "node_b"]).to_pandas()
     i, j = ver["i"].to_numpy(np.int64), ver["j"].to_numpy(np.int64)
     n, d = ver["inliers"].to_numpy(np.float64), ver["distance"].to_numpy(np.float64)
     matches = np.maximum(ver["num_matches"].to_numpy(np.float64), 1.0)
     keep = n > tau
     i, j, n, d, matches = i[keep], j[keep], n[keep], d[keep], matches[keep]
-    edges, _ = prune(i, j, n, tau, GraphConfig(loop_rule=LoopRule.KMEANS))
+    edges, _ = prune(i, j, n, tau, run_build_config(run).graph)  # the run's own rule
     out = {"tau": tau, "ravel": node_f1(uni, gt, edges["i"], edges["j"])["f1"]}
     out["ceiling R"] = node_f1(uni, gt, i, j)["recall"]
 
@@ -65,14 +63,8 @@ def world_rows(root: Path, world: str) -> dict[str, float]:
     forest = nx.Graph()
     forest.add_edges_from(zip(i[in_forest].tolist(), j[in_forest].tolist()))
     rest = np.flatnonzero(~in_forest)
-    apart = np.array(
-        [
-            nx.shortest_path_length(forest, int(i[k]), int(j[k]))
-            if nx.has_path(forest, int(i[k]), int(j[k]))
-            else 10**9
-            for k in rest
-        ]
-    )
+    # a non-forest pair always lies inside one tree of the forest, so the path exists
+    apart = np.array([nx.shortest_path_length(forest, int(i[k]), int(j[k])) for k in rest])
     for hops, inl in LOOP_RULES:
         add = rest[(apart >= hops) & (n[rest] >= inl)]
         sel = np.r_[np.flatnonzero(in_forest), add]
