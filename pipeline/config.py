@@ -207,6 +207,7 @@ class SimConfig:
     jpeg_quality: int = 92  # JPEG quality of the written images (0-100)
     figures: bool = True  # write floorplan.png and contact_sheet.png into the dataset
     surface_detail: float = 0.3  # amplitude of the non-periodic surface wear on every albedo (0 = off, sim-1 look)
+    clutter: float = 0.0  # share of 1.2-2.4 m wall slots in corridors and halls that hold an item (cabinet, radiator, plant, blade sign, pilaster); 0 = none (the benchmark worlds)
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -44,8 +44,8 @@ def node_f1(universe: em.Universe, gt: pd.DataFrame, i: np.ndarray, j: np.ndarra
     return m
 
 
-def world_rows(root: Path, world: str) -> dict[str, float]:
-    run, ds = RunLayout(root / "runs" / world / "clean" / "ravel"), DatasetLayout(root / "worlds" / world)
+def world_rows(root: Path, world: str, method: str = "ravel") -> dict[str, float]:
+    run, ds = RunLayout(root / "runs" / world / "clean" / method), DatasetLayout(root / "worlds" / world)
     ver = read_table(run.verified, "verified").to_pandas()
     tau = float(read_json(run.calibration)["tau"])
     uni = em.join_images(read_table(run.images, "images"), read_table(ds.images, "dataset_images"))
@@ -89,15 +89,16 @@ def world_rows(root: Path, world: str) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("root", type=Path, help="benchmark data root (data/paper): runs/WORLD/clean/ravel, worlds/WORLD")
-    ap.add_argument("worlds", nargs="*", help="worlds (default: every runs/*/clean/ravel with a map)")
+    ap.add_argument("worlds", nargs="*", help="worlds (default: every runs/*/clean/METHOD with a map)")
+    ap.add_argument("--method", default="ravel", help="the map's method directory (default: ravel)")
     args = ap.parse_args(argv)
     worlds = args.worlds or sorted(
-        p.parts[-3] for p in (args.root / "runs").glob("*/clean/ravel") if (p / "edges.parquet").is_file()
+        p.parts[-3] for p in (args.root / "runs").glob(f"*/clean/{args.method}") if (p / "edges.parquet").is_file()
     )
     if not worlds:
-        print(f"{args.root}: no clean ravel maps under runs/", file=sys.stderr)
+        print(f"{args.root}: no clean {args.method} maps under runs/", file=sys.stderr)
         return 2
-    table = pd.DataFrame({w: world_rows(args.root, w) for w in worlds})
+    table = pd.DataFrame({w: world_rows(args.root, w, args.method) for w in worlds})
     table["mean"] = table.mean(axis=1)
     print(table.round(3).to_markdown())
     return 0

@@ -52,7 +52,7 @@ PAPER_RANGE = (216, 540)
 
 
 def build_world(
-    scene: str, seed: int, scale: float, images_per_node: int = 2, robot_radius_m: float = 0.2
+    scene: str, seed: int, scale: float, images_per_node: int = 2, robot_radius_m: float = 0.2, clutter: float = 0.0
 ) -> tuple[World, groundtruth.GroundTruth]:
     """Generate the world and its ground truth; at scale 1 search the size knob so the image count
     lands near the paper's count for the size class (and inside 216..540)."""
@@ -62,13 +62,13 @@ def build_world(
     params = groundtruth.GTParams(robot_radius_m=robot_radius_m)
     units = default_units(family, k, scale)
     if abs(scale - 1.0) > 1e-9:
-        world = generate(scene, seed, scale, units)
+        world = generate(scene, seed, scale, units, clutter)
         return world, groundtruth.compute(world, params)
     target = PAPER_IMAGES[family][k % 5]
     lo, hi = max(PAPER_RANGE[0], int(0.8 * target)), min(PAPER_RANGE[1], int(1.2 * target))
     tried: dict[int, tuple[World, groundtruth.GroundTruth, int]] = {}
     for _ in range(8):
-        world = generate(scene, seed, scale, units)
+        world = generate(scene, seed, scale, units, clutter)
         gt = groundtruth.compute(world, params)
         n_img = len(gt.nodes_xy) * images_per_node
         tried[units] = (world, gt, n_img)
@@ -149,6 +149,16 @@ def write_frames(path: Path, plan: StreamPlan, files: list[str], chash: str, fp:
     )
 
 
+def dataset_hash(cfg: SimConfig, scene: str, seed: int) -> str:
+    """The config hash a dataset is written (and found up to date) under. ``sim.clutter`` came
+    later than the other settings: at 0 it is left out, so worlds without clutter keep the hash
+    they had before the option existed and are not rendered again."""
+    settings = to_dict(cfg)
+    if not cfg.clutter:
+        settings.pop("clutter")
+    return config_hash(settings, scene, seed)
+
+
 def main(cfg: SimConfig, scene: str, out: Path) -> Path:
     """Generate world ``scene`` and write its dataset directory to ``out``; returns ``out``.
 
@@ -169,7 +179,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
     seed = cfg.seed if cfg.seed >= 0 else default_seed(family, k)
     out = Path(out)
     layout = DatasetLayout(out)
-    chash = config_hash(cfg, scene, seed)
+    chash = dataset_hash(cfg, scene, seed)
     fp = GENERATOR_VERSION
     if is_fresh(layout.world_json, chash, fp):
         log.info("%s: dataset is up to date, skipping", out)
@@ -182,7 +192,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
             shutil.rmtree(stale)
     rng = np.random.default_rng([seed, k, 7])
 
-    world, gt = build_world(scene, seed, cfg.scale, cfg.images_per_node, cfg.robot_radius_m)
+    world, gt = build_world(scene, seed, cfg.scale, cfg.images_per_node, cfg.robot_radius_m, cfg.clutter)
     wj = world.to_json()
     # textures, mesh
     tex_dir = out / render.TEXTURES_DIR

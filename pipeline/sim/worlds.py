@@ -743,6 +743,101 @@ def _commercial(b: _Builder, size_class: int, scale: float, units: int | None) -
             b.box((px - 0.2, py - 0.2, 0.0), (px + 0.2, py + 0.2, b.H), pillar_tex, uv_m=1.0, kind="pillar")
 
 
+# ----------------------------------------------------------------------------------------------
+# corridor clutter (sim.clutter > 0; off in the sim-2 benchmark worlds)
+
+
+def _clutter(b: _Builder, density: float, rng: np.random.Generator) -> None:
+    """Things that stand along corridor and hall walls in real buildings: door casings on the
+    corridor side of every door, and cabinets, radiators, plants, blade signs (perpendicular to the
+    wall, above the robot's height slice) and pilasters.
+
+    Slots are drawn every 1.2-2.4 m along each free wall span (the first 0.1-0.5 m from its start),
+    and each slot holds an item that fits with probability ``density``. Deep items never leave
+    less than 1.0 m of free corridor width. The aim: shorter sight lines and more near-field
+    parallax, so that two views a node apart differ more than two GT-adjacent views (measured: no
+    gain in RAVEL's F1, docs/mapping.md). ``rng`` is separate from the layout's, so a world with
+    clutter has exactly the rooms, materials and furniture of the same world without it.
+    """
+    saved, b.rng = b.rng, rng  # material() and photo() draw from b.rng
+    try:
+        metal = b.tex(TextureSpec("stripes", 301))
+        casing = b.material(("wood", "marble", "concrete"))
+        open_kinds = ("corridor", "connector", "hall")
+        for op in b.openings:  # door casings on the corridor side of every door
+            if op["kind"] != "door":
+                continue
+            c, (g0, g1) = op["coord_m"], op["span_m"]
+            for rid, sign in zip(op["rooms"], (-1.0, 1.0)):
+                if rid < 0 or b.rooms[rid].kind not in open_kinds:
+                    continue
+                face = c + sign * WALL_THICKNESS_M / 2
+                d0, d1 = sorted((face, face + sign * 0.05))
+                for u0, u1, z0, z1 in (
+                    (g0 - 0.08, g0, 0.0, DOOR_HEIGHT_M + 0.08),
+                    (g1, g1 + 0.08, 0.0, DOOR_HEIGHT_M + 0.08),
+                    (g0 - 0.08, g1 + 0.08, DOOR_HEIGHT_M, DOOR_HEIGHT_M + 0.08),
+                ):
+                    if op["axis"] == "x":
+                        b.box((d0, u0, z0), (d1, u1, z1), casing, uv_m=0.8)
+                    else:
+                        b.box((u0, d0, z0), (u1, d1, z1), casing, uv_m=0.8)
+        for r in b.rooms:
+            if r.kind not in open_kinds:
+                continue
+            for span in b.free_spans(r, 0.35):
+                facing = span[0]
+                across = r.w if facing[0] == "x" else r.h  # room size perpendicular to this wall
+                max_depth = min(0.45, (across - 1.0) / 2.0 - WALL_THICKNESS_M / 2)
+                u = span[2] + float(rng.uniform(0.1, 0.5))
+                while u < span[3] - 0.3:
+                    room_left = span[3] - u
+                    fits = [
+                        k
+                        for k, ok in (
+                            ("cabinet", max_depth >= 0.3 and room_left > 0.7),
+                            ("radiator", room_left > 0.5),
+                            ("plant", max_depth >= 0.35 and room_left > 0.5),
+                            ("blade_sign", True),
+                            ("pilaster", True),
+                        )
+                        if ok
+                    ]
+                    kind = fits[int(rng.integers(len(fits)))]
+                    if rng.random() < density:
+                        if kind == "cabinet":
+                            w = float(rng.uniform(0.6, min(1.2, room_left)))
+                            tex = b.material(("wood", "marble", "concrete"))
+                            b.against_wall(span, u, w, min(0.4, max_depth), 0.0, float(rng.uniform(0.9, 1.9)), tex)
+                            u += w
+                        elif kind == "radiator":
+                            w = float(rng.uniform(0.5, min(1.2, room_left)))
+                            b.against_wall(span, u, w, 0.1, 0.15, float(rng.uniform(0.6, 0.8)), metal).uv_m = 0.3
+                            u += w
+                        elif kind == "plant":
+                            w = float(rng.uniform(0.35, 0.5))
+                            tex = b.material(("fabric", "gravel", "grass"))
+                            b.against_wall(span, u, w, min(w, max_depth), 0.0, float(rng.uniform(0.9, 1.6)), tex)
+                            u += w
+                        elif kind == "blade_sign":
+                            face = b.photo()
+                            frame = b.tex(TextureSpec("concrete", 5))
+                            z0 = float(rng.uniform(1.9, 2.1))
+                            sign = b.against_wall(span, u, 0.04, float(rng.uniform(0.35, 0.5)), z0, z0 + 0.3, frame)
+                            faces = list(sign.tex)
+                            side = {"x+": 2, "x-": 2, "y+": 0, "y-": 0}[facing]  # the faces seen along the corridor
+                            faces[side] = faces[side + 1] = face
+                            sign.tex = tuple(faces)  # type: ignore[assignment]
+                            u += 0.04
+                        else:  # pilaster
+                            w = float(rng.uniform(0.2, 0.3))
+                            b.against_wall(span, u, w, float(rng.uniform(0.08, 0.12)), 0.0, b.H, r.wall_tex)
+                            u += w
+                    u += float(rng.uniform(1.2, 2.4))
+    finally:
+        b.rng = saved
+
+
 def default_units(family: str, size_class: int, scale: float = 1.0) -> int:
     """The size knob of a family and size class: rooms per band (homes) or offices per row (commercial)."""
     if family == "home":
@@ -750,11 +845,12 @@ def default_units(family: str, size_class: int, scale: float = 1.0) -> int:
     return max(1, round((_COMMERCIAL_CLASSES[size_class % 5][0] - 1) * scale))
 
 
-def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None = None) -> World:
+def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None = None, clutter: float = 0.0) -> World:
     """Generate world ``scene`` (``home-K`` / ``commercial-K``) from ``seed`` (-1 = the scene default).
 
     ``units`` overrides the size knob (rooms per band / offices per row, see :func:`default_units`);
     the dataset writer uses it to land the benchmark worlds in the paper's image-count range.
+    ``clutter`` in [0, 1] adds corridor and hall clutter (:func:`_clutter`; 0 = none, the sim-2 worlds).
 
     Returns:
         The :class:`World` (rooms, boxes, texture specs); deterministic in (scene, seed, scale).
@@ -771,6 +867,10 @@ def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None =
         _home(b, k, scale, units)
     else:
         _commercial(b, k, scale, units)
+    if not (0.0 <= clutter <= 1.0) or not math.isfinite(clutter):
+        raise UserError("sim.clutter", f"clutter must be in [0, 1], got {clutter}")
+    if clutter > 0.0:
+        _clutter(b, clutter, np.random.default_rng([seed, k, 0 if family == "home" else 1, 11]))
     return World(
         name=scene,
         family=family,

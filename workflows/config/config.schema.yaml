@@ -535,6 +535,11 @@ properties:
         type: number
         default: 0.3
         description: amplitude of the non-periodic surface wear on every albedo (0 = off, sim-1 look)
+      clutter:
+        type: number
+        default: 0.0
+        description: share of 1.2-2.4 m wall slots in corridors and halls that hold an item (cabinet, radiator, plant, blade
+          sign, pilaster); 0 = none (the benchmark worlds)
     description: Simulated worlds (pipeline.config.SimConfig).
   paths:
     type: object
