@@ -860,17 +860,18 @@ def generate(scene: str, seed: int = -1, scale: float = 1.0, units: int | None =
         seed = default_seed(family, k)
     if not (0.05 <= scale <= 4.0) or not math.isfinite(scale):
         raise UserError("--scale", f"scale must be in [0.05, 4], got {scale}")
-    rng = np.random.default_rng([seed, k, 0 if family == "home" else 1])
+    if not (0.0 <= clutter <= 1.0) or not math.isfinite(clutter):
+        raise UserError("sim.clutter", f"clutter must be in [0, 1], got {clutter}")
+    fam = 0 if family == "home" else 1
+    rng = np.random.default_rng([seed, k, fam])
     height = float(rng.uniform(2.5, 2.7)) if family == "home" else float(rng.uniform(2.9, 3.2))
     b = _Builder(rng, height)
     if family == "home":
         _home(b, k, scale, units)
     else:
         _commercial(b, k, scale, units)
-    if not (0.0 <= clutter <= 1.0) or not math.isfinite(clutter):
-        raise UserError("sim.clutter", f"clutter must be in [0, 1], got {clutter}")
     if clutter > 0.0:
-        _clutter(b, clutter, np.random.default_rng([seed, k, 0 if family == "home" else 1, 11]))
+        _clutter(b, clutter, np.random.default_rng([seed, k, fam, 11]))
     return World(
         name=scene,
         family=family,
