@@ -14,7 +14,17 @@ For each clean RAVEL run it recomputes, from the run's own verified pairs and ca
 * ``oracle ...``: the forest with the *true* relative heading of the two cameras (from the
   dataset, which a real collection does not have): weight inliers x cos(heading change), or
   pairs turning more than 45 degrees left out. An upper bound for a rotation-aware weight that
-  an essential-matrix decomposition could estimate.
+  an essential-matrix decomposition could estimate;
+* ``oracle w = -camera distance``: the forest with the *true* distance between the two cameras
+  as the weight (nearest pairs first), the best any baseline-length estimate could give the
+  forest; ``oracle pairs >= 1 m apart left out``: the forest on the pairs whose cameras stand
+  closer than the ground truth's own d_max (1 m), and which share of the distance forest's false
+  image edges join parts of the map that no chain of true verified pairs connects; ``oracle triangle skips left out``: the
+  pairs (a, c) with a common verified neighbour b whose camera stands between theirs (angle
+  a-b-c over 120 degrees, true positions) left out, the bound of a three-view ordering test;
+* ``GT edges unverified``: the share of GT edges with no verified pair above tau at all, and of
+  those the share whose two nodes' view axes differ by more than 45 degrees and the share that
+  touch a junction node (beside the same shares over all GT edges).
 
     .venv/bin/python scripts/forest_alternatives.py data/paper [home-0 home-1 ...]
 
@@ -83,6 +93,53 @@ def world_rows(root: Path, world: str, method: str = "ravel") -> dict[str, float
     small = turn < np.radians(45.0)
     sel = maximum_spanning_forest(i[small], j[small], n[small])
     out["oracle turn < 45 deg"] = node_f1(uni, gt, i[small][sel], j[small][sel])["f1"]
+
+    xy = pd.DataFrame(uni.xy_m, index=uni.image_id, columns=["x", "y"])
+    dist = np.hypot(*(xy.reindex(i).to_numpy() - xy.reindex(j).to_numpy()).T)
+    sel = maximum_spanning_forest(i, j, -dist)
+    out["oracle w = -camera distance"] = node_f1(uni, gt, i[sel], j[sel])["f1"]
+    node_of = pd.Series(uni.node, index=uni.image_id)
+    na, nb = node_of.reindex(i).to_numpy(), node_of.reindex(j).to_numpy()
+    gt_pairs = set(zip(gt["node_a"].tolist(), gt["node_b"].tolist()))
+    true = np.array([a == b or (min(a, b), max(a, b)) in gt_pairs for a, b in zip(na.tolist(), nb.tolist())])
+    part = {v: c for c, cc in enumerate(nx.connected_components(nx.Graph(list(zip(i[true].tolist(), j[true].tolist()))))) for v in cc}
+    false = np.flatnonzero(sel & ~true)
+    apart = [part.get(int(i[k]), -1 - int(i[k])) != part.get(int(j[k]), -1 - int(j[k])) for k in false]
+    out["  its false edges joining parts no true pair chain joins"] = float(np.mean(apart)) if len(false) else 0.0
+    near = dist < 1.0
+    sel = maximum_spanning_forest(i[near], j[near], n[near])
+    out["oracle pairs >= 1 m apart left out"] = node_f1(uni, gt, i[near][sel], j[near][sel])["f1"]
+
+    nbr: dict[int, set[int]] = {}
+    for a, c in zip(i.tolist(), j.tolist()):
+        nbr.setdefault(a, set()).add(c)
+        nbr.setdefault(c, set()).add(a)
+    pos = xy.to_numpy()
+    row = pd.Series(np.arange(len(xy)), index=xy.index)
+    skip = np.zeros(i.size, dtype=bool)
+    for k, (a, c) in enumerate(zip(i.tolist(), j.tolist())):
+        for b in nbr[a] & nbr[c]:
+            u, v = pos[row[a]] - pos[row[b]], pos[row[c]] - pos[row[b]]
+            nu, nv = np.linalg.norm(u), np.linalg.norm(v)
+            if nu > 0.1 and nv > 0.1 and u @ v < -0.5 * nu * nv:
+                skip[k] = True
+                break
+    sel = maximum_spanning_forest(i[~skip], j[~skip], n[~skip])
+    out["oracle triangle skips left out"] = node_f1(uni, gt, i[~skip][sel], j[~skip][sel])["f1"]
+
+    # which GT edges no verified pair covers at all
+    covered = set(zip(np.minimum(na, nb).tolist(), np.maximum(na, nb).tolist()))
+    ga, gb = gt["node_a"].to_numpy(), gt["node_b"].to_numpy()
+    miss = np.array([(min(a, b), max(a, b)) not in covered for a, b in zip(ga.tolist(), gb.tolist())])
+    axis = pd.Series(uni.yaw_rad, index=uni.node).groupby(level=0).first()  # the two views are opposite
+    d = np.abs((axis.reindex(ga).to_numpy() - axis.reindex(gb).to_numpy()) % np.pi)
+    turned = np.minimum(d, np.pi - d) > np.radians(45.0)
+    nodes = read_table(ds.nodes, "nodes", columns=["node_id", "junction"]).to_pandas()
+    junction = set(nodes["node_id"][nodes["junction"].astype(bool)].tolist())
+    at_junction = np.array([a in junction or b in junction for a, b in zip(ga.tolist(), gb.tolist())])
+    out["GT edges unverified"] = miss.mean()
+    out["  of them turning > 45 deg (of all GT)"] = f"{turned[miss].mean():.2f} ({turned.mean():.2f})"
+    out["  of them at a junction (of all GT)"] = f"{at_junction[miss].mean():.2f} ({at_junction.mean():.2f})"
     return out
 
 
@@ -99,8 +156,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.root}: no clean {args.method} maps under runs/", file=sys.stderr)
         return 2
     table = pd.DataFrame({w: world_rows(args.root, w, args.method) for w in worlds})
-    table["mean"] = table.mean(axis=1)
-    print(table.round(3).to_markdown())
+    numeric = table.apply(pd.to_numeric, errors="coerce")
+    table["mean"] = numeric.mean(axis=1).round(3).astype(object).where(numeric.notna().all(axis=1), "")
+    print(table.map(lambda v: round(v, 3) if isinstance(v, float) else v).to_markdown())
     return 0
 
 
