@@ -17,11 +17,13 @@ For each clean RAVEL run it recomputes, from the run's own verified pairs and ca
   an essential-matrix decomposition could estimate;
 * ``oracle w = -camera distance``: the forest with the *true* distance between the two cameras
   as the weight (nearest pairs first), the best any baseline-length estimate could give the
-  forest; ``oracle pairs >= 1 m apart left out``: the forest on the pairs whose cameras stand
-  closer than the ground truth's own d_max (1 m), and which share of the distance forest's false
-  image edges join parts of the map that no chain of true verified pairs connects; ``oracle triangle skips left out``: the
-  pairs (a, c) with a common verified neighbour b whose camera stands between theirs (angle
-  a-b-c over 120 degrees, true positions) left out, the bound of a three-view ordering test;
+  forest, and the share of its false image edges that join parts of the map which no chain of
+  true verified pairs (same or GT-adjacent nodes) connects;
+* ``oracle pairs >= 1 m apart left out``: the forest (inlier weights) on the pairs whose cameras
+  stand closer than the ground truth's own d_max (1 m);
+* ``oracle triangle skips left out``: the forest without the pairs (a, c) that have a common
+  verified neighbour b whose camera stands between theirs (angle a-b-c over 120 degrees, true
+  positions), the bound of a three-view ordering test;
 * ``GT edges unverified``: the share of GT edges with no verified pair above tau at all, and of
   those the share whose two nodes' view axes differ by more than 45 degrees and the share that
   touch a junction node (beside the same shares over all GT edges).
@@ -54,7 +56,7 @@ def node_f1(universe: em.Universe, gt: pd.DataFrame, i: np.ndarray, j: np.ndarra
     return m
 
 
-def world_rows(root: Path, world: str, method: str = "ravel") -> dict[str, float]:
+def world_rows(root: Path, world: str, method: str = "ravel") -> dict[str, float | str]:
     run, ds = RunLayout(root / "runs" / world / "clean" / method), DatasetLayout(root / "worlds" / world)
     ver = read_table(run.verified, "verified").to_pandas()
     tau = float(read_json(run.calibration)["tau"])
@@ -102,10 +104,11 @@ def world_rows(root: Path, world: str, method: str = "ravel") -> dict[str, float
     na, nb = node_of.reindex(i).to_numpy(), node_of.reindex(j).to_numpy()
     gt_pairs = set(zip(gt["node_a"].tolist(), gt["node_b"].tolist()))
     true = np.array([a == b or (min(a, b), max(a, b)) in gt_pairs for a, b in zip(na.tolist(), nb.tolist())])
-    part = {v: c for c, cc in enumerate(nx.connected_components(nx.Graph(list(zip(i[true].tolist(), j[true].tolist()))))) for v in cc}
+    true_pairs = nx.Graph(list(zip(i[true].tolist(), j[true].tolist())))
+    part = {v: c for c, members in enumerate(nx.connected_components(true_pairs)) for v in members}
     false = np.flatnonzero(sel & ~true)
     apart = [part.get(int(i[k]), -1 - int(i[k])) != part.get(int(j[k]), -1 - int(j[k])) for k in false]
-    out["  its false edges joining parts no true pair chain joins"] = float(np.mean(apart)) if len(false) else 0.0
+    out["  its false edges joining parts no true chain joins"] = float(np.mean(apart)) if len(false) else 0.0
     near = dist < 1.0
     sel = maximum_spanning_forest(i[near], j[near], n[near])
     out["oracle pairs >= 1 m apart left out"] = node_f1(uni, gt, i[near][sel], j[near][sel])["f1"]
