@@ -246,6 +246,7 @@ class LocalizeConfig:
     verify_top: int = 0  # verified likelihood: the frame's M nearest map vertices re-scored by geometric verification of local features (0 = off), count
     verify_weight: float = 100.0  # log-likelihood bonus of the best-verified vertex; others get weight * inliers / max(best, verify_min_inliers) (10 x lambda: the inliers, not the descriptor, rank the candidates; docs/localization.md)
     verify_min_inliers: int = 15  # inlier count that earns a full bonus at least (fewer: a proportional share), count
+    verify_guided: int = 0  # verified likelihood, BPL only: also verify the G vertices the filter's prediction ranks highest that the M nearest miss (0 = off), count
     seed: int = 0  # seed of the query perturbations and of the lambda sample
 
 

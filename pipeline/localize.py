@@ -54,7 +54,7 @@ import contextlib
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -602,6 +602,16 @@ class BPLFilter:
     def _spread_by_likelihood(self) -> bool:
         return self.cfg.jump > 0.0 and self.cfg.jump_spread == "likelihood"
 
+    def predicted_top(self, g: int) -> np.ndarray:
+        """The ``g`` vertices the next update's prediction ``b_{t-1} T`` holds most mass on, most
+        first (ties by index; the uniform jump share does not change the order). Dense belief only."""
+        if self.sparse:
+            raise UserError("localize.verify_guided", "needs the dense belief (belief_support = 0)")
+        pred = self.transition.predict(self._b)
+        g = min(int(g), self.n)
+        part = np.argpartition(-pred, g - 1)[:g] if g < self.n else np.arange(self.n)
+        return part[np.lexsort((part, -pred[part]))]
+
     def update(self, descriptor: np.ndarray, bonus: Bonus | None = None) -> StepResult:
         """One prediction-correction cycle for a query descriptor [D] (and the frame's verified
         likelihood bonus, see :meth:`log_likelihood`); returns the new state."""
@@ -1024,9 +1034,12 @@ def replay(
     queries: np.ndarray,
     desc: str = "localize",
     bonus: tuple[np.ndarray, np.ndarray] | None = None,
+    bonus_fn: Callable[[int, Localizer], Bonus] | None = None,
 ) -> dict[str, np.ndarray]:
     """Run a localizer over query descriptors [F x D] from a fresh reset; ``bonus``: the verified
-    likelihood of every frame (candidates [F x M], log-likelihood bonus [F x M]) or None.
+    likelihood of every frame (candidates [F x M], log-likelihood bonus [F x M]) or None;
+    ``bonus_fn(t, localizer)``: the frame's bonus computed just before its update instead (guided
+    verification, which asks the filter's prediction where to look).
 
     Returns arrays: estimate [F] (vertex index), map_prob [F], entropy [F], w_p [F],
     top5 [F x 5] (vertex indices, -1 padded), latency_ms [F] (per update).
@@ -1040,8 +1053,13 @@ def replay(
     top5 = np.full((f, 5), -1, np.int64)
     lat = np.empty(f)
     for t in progress(range(f), desc=desc, total=f, unit="frame"):
+        frame_bonus = None
+        if bonus_fn is not None:  # before the clock: the update's latency leaves the matching out
+            frame_bonus = bonus_fn(t, localizer)
+        elif bonus is not None:
+            frame_bonus = (bonus[0][t], bonus[1][t])
         t0 = time.perf_counter()
-        r = localizer.update(queries[t]) if bonus is None else localizer.update(queries[t], (bonus[0][t], bonus[1][t]))  # type: ignore[call-arg]
+        r = localizer.update(queries[t]) if frame_bonus is None else localizer.update(queries[t], frame_bonus)  # type: ignore[call-arg]
         lat[t] = (time.perf_counter() - t0) * 1e3
         est[t], prob[t], ent[t], wp[t] = r.estimate, r.map_prob, r.entropy, r.w_p
         top5[t, : r.top5.size] = r.top5[:5]
@@ -1192,13 +1210,28 @@ def main(
         return out
 
     localizer = make_localizer(method, mcfg, md)
-    bonus, verify_s = None, None
+    bonus, verify_s, guided = None, None, None
     if mcfg.verify_top > 0:
-        from pipeline.replay.verified import verify_bonus
+        from pipeline.replay.verified import GuidedVerification, nearest_candidates, verified_inliers, verify_bonus
 
-        cand, gain, verify_s = verify_bonus(md, stream_dir, data["file"], condition, mcfg, queries)
-        bonus = (cand, gain)
-    res = replay(localizer, queries, desc=f"{method} {stream_dir.name}", bonus=bonus)
+        if mcfg.verify_guided > 0:
+            cand = nearest_candidates(queries, md, mcfg.verify_top, mcfg.distance)
+            inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
+            guided = GuidedVerification(md, stream_dir, data["file"], condition, mcfg, cand, inl)
+        else:
+            cand, gain, verify_s = verify_bonus(md, stream_dir, data["file"], condition, mcfg, queries)
+            bonus = (cand, gain)
+    try:
+        res = replay(
+            localizer,
+            queries,
+            desc=f"{method} {stream_dir.name}",
+            bonus=bonus,
+            bonus_fn=None if guided is None else guided.bonus,
+        )
+    finally:
+        if guided is not None:
+            guided.save()  # what was verified is kept even when the replay stops
     est_node = md.vertex_node[res["estimate"]]
     has_gt = (md.vertex_node >= 0).any() and any(v is not None for v in true_node)
     correct = metrics.correct_frames(est_node, true_node, inp.valid) if has_gt else [None] * n_frames
@@ -1236,6 +1269,10 @@ def main(
         "mean_update_ms": float(res["latency_ms"].mean()),
         "p95_update_ms": float(np.percentile(res["latency_ms"], 95)),
         "verify_s_per_frame": verify_s,  # the verified likelihood's matching (once per stream + condition), s
+        "verify_guided_per_frame": None
+        if guided is None
+        else guided.added / max(n_frames, 1),  # candidates added, count
+        "verify_guided_s_per_frame": None if guided is None else guided.seconds / max(n_frames, 1),  # their matching, s
         "config": to_dict(mcfg),
     }
     if has_gt:

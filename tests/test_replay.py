@@ -51,7 +51,7 @@ def test_main_writes_table_and_summary_and_skips_when_fresh(synthetic) -> None:
     assert out.stat().st_mtime_ns == mtime  # fresh: skipped
 
 
-@pytest.mark.parametrize("method", [m for m in METHODS if not m.endswith("-verify")])  # -verify: test_verified.py
+@pytest.mark.parametrize("method", [m for m in METHODS if "-verify" not in m])  # -verify*: test_verified.py
 def test_every_method_beats_chance(synthetic, method: str) -> None:
     _world, run, ds = synthetic
     out = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method)

@@ -150,3 +150,54 @@ def test_missing_map_features_name_the_file(photo_map, tmp_path) -> None:
     shutil.rmtree(copy.features_dir)
     with pytest.raises(UserError, match="local features of map image"):
         localize.main(LocalizeConfig(), copy, ds.stream("view"), "rotation", "vpr-verify")
+
+
+def test_predicted_top_ranks_the_prediction() -> None:
+    z, tm = _map()
+    flt = BPLFilter(tm, z, LocalizeConfig())
+    flt.update(z[10])
+    pred = tm.predict(flt._b)
+    top = flt.predicted_top(4)
+    assert top.size == 4 and 10 in top
+    np.testing.assert_array_equal(top, np.argsort(-pred, kind="stable")[:4])
+    assert np.all(np.diff(pred[top]) <= 0)  # most first
+    assert flt.predicted_top(1000).size == z.shape[0]
+
+
+def test_guided_methods_and_their_limits() -> None:
+    cfg = LocalizeConfig()
+    assert cfg.verify_guided == 0
+    g = method_config("bpl-verify-guided", cfg)
+    assert (g.verify_top, g.verify_guided) == (10, 5)
+    with pytest.raises(UserError, match="BPL only"):
+        make_localizer("vpr", dataclasses.replace(cfg, verify_top=5, verify_guided=2), None)  # type: ignore[arg-type]
+    with pytest.raises(UserError, match="verify_top > 0"):
+        make_localizer("bpl", dataclasses.replace(cfg, verify_guided=2), None)  # type: ignore[arg-type]
+    with pytest.raises(UserError, match="dense belief"):
+        make_localizer("bpl", dataclasses.replace(cfg, verify_top=5, verify_guided=2, belief_support=4), None)  # type: ignore[arg-type]
+
+
+def test_guided_replay_verifies_the_predicted_vertices(photo_map) -> None:
+    ds, run = photo_map
+    stream = ds.stream("view")
+    cfg = LocalizeConfig(verify_top=1, verify_guided=2)
+    out = localize.main(cfg, run, stream, "rot+crop", "bpl-verify-guided")
+    summary = read_json(out.with_suffix(".json"))
+    assert summary["accuracy"] >= 7 / 8, summary["accuracy"]
+    assert 0 < summary["verify_guided_per_frame"] <= 2
+    near = read_table(
+        run.localization_dir / "queries" / "view-rot+crop-verify1.parquet", "verified_queries"
+    ).to_pydict()
+    cache = run.localization_dir / "queries" / "view-rot+crop-verify-extra.parquet"
+    extra = read_table(cache, "verified_queries").to_pydict()
+    assert extra["frame"] == list(range(8))
+    counted = 0
+    for k in range(8):
+        assert len(extra["candidates"][k]) == len(extra["inliers"][k]) <= 2
+        assert near["candidates"][k][0] not in extra["candidates"][k]  # only what the nearest missed
+        counted += len(extra["candidates"][k])
+    assert counted == round(summary["verify_guided_per_frame"] * 8)
+    # a replay with another weight reads the counts back: nothing is verified again
+    stamp = read_meta(cache)["created_at"]
+    localize.main(dataclasses.replace(cfg, verify_weight=50.0), run, stream, "rot+crop", "bpl-verify-guided")
+    assert read_meta(cache)["created_at"] == stamp

@@ -18,6 +18,9 @@ name                what
 ``bpl-verify``      BPL with the verified likelihood (our addition): the frame's 10 nearest map
                     vertices re-scored by geometric verification of local features at three
                     query scales (``verify_top``, :mod:`pipeline.replay.verified`)
+``bpl-verify-guided`` ``bpl-verify`` whose candidates also include the 5 vertices the filter's
+                    prediction ranks highest that the descriptor's 10 nearest miss
+                    (``verify_guided``): the filter tells the verification where to look
 ``vpr``             single-frame VPR: the nearest map descriptor (the MegaLoc row of the paper)
 ``vpr-verify``      single-frame VPR re-ranked by the same verification (hloc-style two stages)
 ``seq``/``seq-wN``  graph sequence matching (SeqSLAM family) over a window of N frames (default 5)
@@ -97,6 +100,7 @@ METHODS = (
     "bpl-nojump",
     "bpl-jump-lik",
     "bpl-verify",
+    "bpl-verify-guided",
     "vpr",
     "vpr-verify",
     "seq",
@@ -107,6 +111,7 @@ METHODS = (
 DISTINCT_METHODS = tuple(m for m in METHODS if m not in ("bpl-k3", "bpl-lambda-fixed"))
 DEFAULT_WINDOW = 5
 VERIFY_TOP = 10  # candidates re-scored by the -verify methods when the config sets no verify_top
+VERIFY_GUIDED = 5  # prediction candidates added by bpl-verify-guided when the config sets no verify_guided
 _PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
 
 
@@ -142,6 +147,8 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(cfg, jump_spread="likelihood")
     if method in ("bpl-verify", "vpr-verify"):
         return rep(cfg, verify_top=cfg.verify_top or VERIFY_TOP)
+    if method == "bpl-verify-guided":
+        return rep(cfg, verify_top=cfg.verify_top or VERIFY_TOP, verify_guided=cfg.verify_guided or VERIFY_GUIDED)
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
     raise UserError(
@@ -154,6 +161,14 @@ def make_localizer(method: str, cfg: LocalizeConfig, md: MapData) -> Localizer:
     method, _ = split_pyramid(method)  # the pyramid is in cfg.query_pyramid
     if cfg.verify_top > 0 and not (method.startswith("bpl") or method.startswith("vpr")):
         raise UserError("localize.verify_top", f"the verified likelihood applies to BPL and VPR only, not '{method}'")
+    if cfg.verify_guided > 0 and not method.startswith("bpl"):
+        raise UserError(
+            "localize.verify_guided", f"guided verification needs the filter's prediction: BPL only, not '{method}'"
+        )
+    if cfg.verify_guided > 0 and cfg.verify_top <= 0:
+        raise UserError("localize.verify_guided", "needs the verified likelihood on (verify_top > 0)")
+    if cfg.verify_guided > 0 and cfg.belief_support > 0:
+        raise UserError("localize.verify_guided", "needs the dense belief (belief_support = 0)")
     if method.startswith("bpl"):
         return BPLFilter(md.transition(cfg.hops), md.descriptors, cfg)
     if method in ("vpr", "vpr-verify"):

@@ -18,6 +18,15 @@ The counts depend on the map, the stream, the condition and the seed only, not o
 state, so they are computed once per stream and condition and cached in
 ``RUN/localization/queries/<stream>-<condition>-verify<M>.parquet`` (table 'verified_queries':
 frame, candidates [M] vertex image ids, inliers [M]) for every method that uses them.
+
+Guided verification (``verify_guided = G > 0``, method ``bpl-verify-guided``; BPL only): the
+descriptor's M nearest can miss the true place when the descriptor is what fails (a magnified
+crop). The filter knows where the robot probably is, so before each update the G vertices its
+prediction ``b_{t-1} T`` ranks highest are verified too, where the M nearest do not hold them,
+and the frame's bonus is computed over all its candidates. Which vertices those are depends on
+the filter's state, but a count depends only on the frame and the vertex, so the added counts
+are cached per frame and vertex in ``<stream>-<condition>-verify-extra.parquet`` (same table)
+and grow with each method or setting that asks for new ones.
 """
 
 from __future__ import annotations
@@ -40,9 +49,9 @@ if TYPE_CHECKING:
 
     from pipeline.config import BuildConfig, LocalizeConfig
     from pipeline.features.store import LocalFeatures
-    from pipeline.localize import MapData
+    from pipeline.localize import BPLFilter, MapData
 
-__all__ = ["VERIFY_SCALES", "log_bonus", "nearest_candidates", "verified_inliers", "verify_bonus"]
+__all__ = ["VERIFY_SCALES", "GuidedVerification", "log_bonus", "nearest_candidates", "verified_inliers", "verify_bonus"]
 
 log = logging.getLogger(__name__)
 
@@ -104,23 +113,49 @@ def _map_features(md: MapData) -> tuple[BuildConfig, Callable[[int], LocalFeatur
     return cfg, read
 
 
+def _frame_features(cfg: BuildConfig, rgb: np.ndarray) -> list[LocalFeatures]:
+    """The local features of one perturbed frame at each of :data:`VERIFY_SCALES`."""
+    from pipeline.features.extract import features_of
+    from pipeline.features.image import resize_long_side
+    from pipeline.localize import _shrink
+
+    h, w = rgb.shape[:2]
+    out = []
+    for s in VERIFY_SCALES:
+        small = resize_long_side(np.ascontiguousarray(_shrink(rgb, s)), cfg.features.resize_long_side)
+        out.append(features_of(cfg.features, small, (w, h)))
+    return out
+
+
+def _best_inliers(
+    cfg: BuildConfig, read: Callable[[int], LocalFeatures], scales: list[LocalFeatures], cand: np.ndarray
+) -> np.ndarray:
+    """Best inlier count over the frame's scales (:func:`_frame_features`) against each candidate."""
+    from pipeline.matching import match_pair
+
+    best = np.zeros(cand.size, np.int32)
+    for feats in scales:
+        for k, v in enumerate(cand.tolist()):
+            best[k] = max(best[k], match_pair(cfg, feats, read(v)).inliers)
+    return best
+
+
 def _frame_inliers(
     cfg: BuildConfig, read: Callable[[int], LocalFeatures], rgb: np.ndarray, cand: np.ndarray
 ) -> np.ndarray:
     """Best inlier count over :data:`VERIFY_SCALES` of one perturbed frame against each candidate."""
-    from pipeline.features.extract import features_of
-    from pipeline.features.image import resize_long_side
-    from pipeline.localize import _shrink
-    from pipeline.matching import match_pair
+    return _best_inliers(cfg, read, _frame_features(cfg, rgb), cand)
 
-    h, w = rgb.shape[:2]
-    best = np.zeros(cand.size, np.int32)
-    for s in VERIFY_SCALES:
-        small = resize_long_side(np.ascontiguousarray(_shrink(rgb, s)), cfg.features.resize_long_side)
-        feats = features_of(cfg.features, small, (w, h))
-        for k, v in enumerate(cand.tolist()):
-            best[k] = max(best[k], match_pair(cfg, feats, read(v)).inliers)
-    return best
+
+def _query_fingerprint(md: MapData, stream_dir: Path, *extra: str) -> str:
+    """What a cached count depends on: the stream's frames and the map (descriptors, images, run)."""
+    return fingerprint(
+        file_fingerprint(Path(stream_dir) / "frames.parquet"),
+        md.descriptors_fp,
+        file_fingerprint(md.run.images),
+        file_fingerprint(md.run.run_json),
+        *extra,
+    )
 
 
 def verified_inliers(
@@ -137,13 +172,7 @@ def verified_inliers(
     cand_ids = md.vertex_ids[candidates].astype(np.int64)
     cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}-verify{m}.parquet"
     chash = config_hash("query-verify", condition, seed, m, list(VERIFY_SCALES))
-    fp = fingerprint(
-        file_fingerprint(stream_dir / "frames.parquet"),
-        md.descriptors_fp,
-        file_fingerprint(md.run.images),
-        file_fingerprint(md.run.run_json),
-        hashlib.sha256(np.ascontiguousarray(cand_ids).tobytes()).hexdigest(),
-    )
+    fp = _query_fingerprint(md, stream_dir, hashlib.sha256(np.ascontiguousarray(cand_ids).tobytes()).hexdigest())
     with _exclusive(cache.with_suffix(".lock")):
         if is_fresh(cache, chash, fp):
             t = read_table(cache, "verified_queries")
@@ -188,3 +217,110 @@ def verify_bonus(
     cand = nearest_candidates(queries, md, cfg.verify_top, cfg.distance)
     inl, seconds = verified_inliers(md, stream_dir, files, condition, cfg.seed, cand)
     return cand, log_bonus(inl, cfg.verify_weight, cfg.verify_min_inliers), seconds
+
+
+class GuidedVerification:
+    """The per-frame bonus of guided verification (module docstring), for ``replay(bonus_fn=...)``.
+
+    ``candidates`` / ``inliers`` [F x M]: the descriptor's nearest vertices and their cached counts
+    (:func:`verified_inliers`). :meth:`bonus` adds the filter's G most predicted vertices that the
+    M nearest miss, verifies those it has no count for, and returns the frame's bonus over all its
+    candidates; :meth:`save` writes the counts added this run to the extra cache.
+    """
+
+    def __init__(
+        self,
+        md: MapData,
+        stream_dir: Path,
+        files: list[str],
+        condition: str,
+        cfg: LocalizeConfig,
+        candidates: np.ndarray,
+        inliers: np.ndarray,
+    ) -> None:
+        from pipeline.localize import frame_paths
+
+        self.md, self.cfg, self.condition = md, cfg, condition
+        self.candidates, self.inliers = np.asarray(candidates, np.int64), np.asarray(inliers, np.int32)
+        self.paths = frame_paths(Path(stream_dir), files)
+        self.cache = md.run.localization_dir / "queries" / f"{Path(stream_dir).name}-{condition}-verify-extra.parquet"
+        self.chash = config_hash("query-verify-extra", condition, cfg.seed, list(VERIFY_SCALES))
+        self.fp = _query_fingerprint(md, stream_dir)
+        self.known: list[dict[int, int]] = []  # per frame: vertex index -> inliers
+        self._load()
+        self.added = 0  # prediction candidates added to frames' candidate sets, this replay
+        self.verified = 0  # of those, counts computed (not in the cache), this replay
+        self.seconds = 0.0  # time spent computing them, s
+        self._images: list[np.ndarray] | None = None
+        self._features: tuple[BuildConfig, Callable[[int], LocalFeatures]] | None = None
+
+    def _read_cache(self) -> list[dict[int, int]]:
+        """The cached counts per frame (empty when the cache is missing or stale); hold the lock."""
+        known: list[dict[int, int]] = [{} for _ in self.paths]
+        if not is_fresh(self.cache, self.chash, self.fp):
+            return known
+        t = read_table(self.cache, "verified_queries").to_pydict()
+        row_of = {int(v): k for k, v in enumerate(self.md.vertex_ids.tolist())}
+        for f, ids, counts in zip(t["frame"], t["candidates"], t["inliers"], strict=True):
+            if 0 <= f < len(known):
+                known[f].update({row_of[int(i)]: int(n) for i, n in zip(ids, counts, strict=True) if int(i) in row_of})
+        return known
+
+    def _load(self) -> None:
+        from pipeline.localize import _exclusive
+
+        with _exclusive(self.cache.with_suffix(".lock")):
+            self.known = self._read_cache()
+
+    def _frame(self, t: int) -> np.ndarray:
+        from pipeline.localize import query_images
+
+        if self._images is None:  # one seeded draw for the whole stream, as the replay's queries
+            self._images = list(query_images(self.paths, self.condition, self.cfg.seed))
+        return self._images[t]
+
+    def bonus(self, t: int, localizer: BPLFilter) -> tuple[np.ndarray, np.ndarray]:
+        """Candidates and log-likelihood bonus of frame ``t``, asked just before its update."""
+        near = self.candidates[t]
+        top = localizer.predicted_top(self.cfg.verify_guided)
+        extra = top[~np.isin(top, near)]
+        todo = np.array([v for v in extra.tolist() if v not in self.known[t]], np.int64)
+        if todo.size:
+            start = time.perf_counter()
+            if self._features is None:
+                self._features = _map_features(self.md)
+            cfg, read = self._features
+            counts = _best_inliers(cfg, read, _frame_features(cfg, self._frame(t)), todo)
+            self.known[t].update(zip(todo.tolist(), counts.tolist(), strict=True))
+            self.verified += int(todo.size)
+            self.seconds += time.perf_counter() - start
+        self.added += int(extra.size)
+        cand = np.concatenate([near, extra])
+        n = np.concatenate([self.inliers[t], np.array([self.known[t][v] for v in extra.tolist()], np.int32)])
+        return cand, log_bonus(n, self.cfg.verify_weight, self.cfg.verify_min_inliers)
+
+    def save(self) -> None:
+        """Merge the counts known now into the extra cache (another replay may have added some)."""
+        if not self.verified:
+            return
+        from pipeline.localize import _exclusive
+
+        with _exclusive(self.cache.with_suffix(".lock")):
+            merged = self._read_cache()  # keep what another replay wrote meanwhile
+            for f, d in enumerate(self.known):
+                merged[f].update(d)
+            self.known = merged
+            ids = self.md.vertex_ids
+            write_table(
+                self.cache,
+                "verified_queries",
+                {
+                    "frame": np.arange(len(self.known), dtype=np.int32),
+                    "candidates": [np.array([int(ids[v]) for v in sorted(d)], np.int32) for d in self.known],
+                    "inliers": [np.array([d[v] for v in sorted(d)], np.int32) for d in self.known],
+                },
+                config_hash=self.chash,
+                input_fingerprint=self.fp,
+                extra={"condition": self.condition, "scales": list(VERIFY_SCALES)},
+            )
+        log.info("guided verification: %d counts added to %s", self.verified, self.cache.name)

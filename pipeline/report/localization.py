@@ -93,6 +93,7 @@ ABLATION_ORDER = (
     "bpl-nojump",
     "bpl-jump-lik",
     "bpl-verify",
+    "bpl-verify-guided",
 )
 METHOD_NOTES = {
     "bpl": "BPL, defaults: K = 3, fixed lambda = 10 (squared L2), piecewise entropy fusion, uniform jump share",
@@ -105,6 +106,7 @@ METHOD_NOTES = {
     "bpl-nojump": "no jump share (jump = 0): the paper's filter as written",
     "bpl-jump-lik": "the jump share spread by the frame's likelihood (sensor resetting) instead of uniformly",
     "bpl-verify": "the verified likelihood: the frame's 10 nearest vertices re-scored by local-feature verification at 3 query scales",
+    "bpl-verify-guided": "the verified likelihood, also verifying the 5 vertices the filter's prediction ranks highest that the 10 nearest miss",
     "vpr": "single-frame VPR (MegaLoc row)",
     "vpr-verify": "single-frame VPR re-ranked by the same verification",
     "seq": "sequence matching over a window (JIST row)",

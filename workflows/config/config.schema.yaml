@@ -662,6 +662,11 @@ properties:
         type: integer
         default: 15
         description: 'inlier count that earns a full bonus at least (fewer: a proportional share), count'
+      verify_guided:
+        type: integer
+        default: 0
+        description: 'verified likelihood, BPL only: also verify the G vertices the filter''s prediction ranks highest that
+          the M nearest miss (0 = off), count'
       seed:
         type: integer
         default: 0
