@@ -1033,13 +1033,11 @@ def replay(
     localizer: Localizer,
     queries: np.ndarray,
     desc: str = "localize",
-    bonus: tuple[np.ndarray, np.ndarray] | None = None,
     bonus_fn: Callable[[int, Localizer], Bonus] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Run a localizer over query descriptors [F x D] from a fresh reset; ``bonus``: the verified
-    likelihood of every frame (candidates [F x M], log-likelihood bonus [F x M]) or None;
-    ``bonus_fn(t, localizer)``: the frame's bonus computed just before its update instead (guided
-    verification, which asks the filter's prediction where to look).
+    """Run a localizer over query descriptors [F x D] from a fresh reset; ``bonus_fn(t, localizer)``:
+    frame t's verified-likelihood bonus (candidates, log-likelihood bonus), asked just before its
+    update (guided verification asks the filter's prediction where to look), or None.
 
     Returns arrays: estimate [F] (vertex index), map_prob [F], entropy [F], w_p [F],
     top5 [F x 5] (vertex indices, -1 padded), latency_ms [F] (per update).
@@ -1053,11 +1051,8 @@ def replay(
     top5 = np.full((f, 5), -1, np.int64)
     lat = np.empty(f)
     for t in progress(range(f), desc=desc, total=f, unit="frame"):
-        frame_bonus = None
-        if bonus_fn is not None:  # before the clock: the update's latency leaves the matching out
-            frame_bonus = bonus_fn(t, localizer)
-        elif bonus is not None:
-            frame_bonus = (bonus[0][t], bonus[1][t])
+        # before the clock: the update's latency leaves the matching out
+        frame_bonus = None if bonus_fn is None else bonus_fn(t, localizer)
         t0 = time.perf_counter()
         r = localizer.update(queries[t]) if frame_bonus is None else localizer.update(queries[t], frame_bonus)  # type: ignore[call-arg]
         lat[t] = (time.perf_counter() - t0) * 1e3
@@ -1210,25 +1205,23 @@ def main(
         return out
 
     localizer = make_localizer(method, mcfg, md)
-    bonus, verify_s, guided = None, None, None
+    bonus_fn, verify_s, guided = None, None, None
     if mcfg.verify_top > 0:
-        from pipeline.replay.verified import GuidedVerification, nearest_candidates, verified_inliers, verify_bonus
+        from pipeline.replay.verified import GuidedVerification, log_bonus, nearest_candidates, verified_inliers
 
+        cand = nearest_candidates(queries, md, mcfg.verify_top, mcfg.distance)
+        inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
         if mcfg.verify_guided > 0:
-            cand = nearest_candidates(queries, md, mcfg.verify_top, mcfg.distance)
-            inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
             guided = GuidedVerification(md, stream_dir, data["file"], condition, mcfg, cand, inl)
+            bonus_fn = guided.bonus
         else:
-            cand, gain, verify_s = verify_bonus(md, stream_dir, data["file"], condition, mcfg, queries)
-            bonus = (cand, gain)
+            gain = log_bonus(inl, mcfg.verify_weight, mcfg.verify_min_inliers)
+
+            def bonus_fn(t: int, _localizer: Localizer) -> Bonus:
+                return cand[t], gain[t]
+
     try:
-        res = replay(
-            localizer,
-            queries,
-            desc=f"{method} {stream_dir.name}",
-            bonus=bonus,
-            bonus_fn=None if guided is None else guided.bonus,
-        )
+        res = replay(localizer, queries, desc=f"{method} {stream_dir.name}", bonus_fn=bonus_fn)
     finally:
         if guided is not None:
             guided.save()  # what was verified is kept even when the replay stops

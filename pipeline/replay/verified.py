@@ -51,7 +51,7 @@ if TYPE_CHECKING:
     from pipeline.features.store import LocalFeatures
     from pipeline.localize import BPLFilter, MapData
 
-__all__ = ["VERIFY_SCALES", "GuidedVerification", "log_bonus", "nearest_candidates", "verified_inliers", "verify_bonus"]
+__all__ = ["VERIFY_SCALES", "GuidedVerification", "log_bonus", "nearest_candidates", "verified_inliers"]
 
 log = logging.getLogger(__name__)
 
@@ -206,17 +206,6 @@ def verified_inliers(
         )
         log.info("verified %d frames x %d candidates (%s, %s): %.2f s/frame", f, m, stream_dir.name, condition, seconds)
     return out, seconds
-
-
-def verify_bonus(
-    md: MapData, stream_dir: Path, files: list[str], condition: str, cfg: LocalizeConfig, queries: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, float | None]:
-    """Per frame, the candidates [F x M] (vertex indices) and their log-likelihood bonus [F x M]
-    for a method with ``cfg.verify_top > 0`` (module docstring), and the verification's seconds
-    per frame (:func:`verified_inliers`)."""
-    cand = nearest_candidates(queries, md, cfg.verify_top, cfg.distance)
-    inl, seconds = verified_inliers(md, stream_dir, files, condition, cfg.seed, cand)
-    return cand, log_bonus(inl, cfg.verify_weight, cfg.verify_min_inliers), seconds
 
 
 class GuidedVerification:
