@@ -1144,7 +1144,8 @@ def main_methods(
     out_pattern: str | None = None,
 ) -> list[Path]:
     """Replay one stream under one condition with several methods, in one process (:func:`main`
-    for each, in order).
+    for each, in order, except that guided-verification methods go first); returns the outputs
+    in the order of ``methods``.
 
     ``out_pattern`` names each output with ``{method}`` in it (for example
     ``RUN/localization/stream00__clean__{method}.parquet``); without it every method goes to its
@@ -1161,14 +1162,15 @@ def main_methods(
         raise UserError("--method", f"a method is listed twice: {','.join(methods)}")
     if out_pattern is not None and len(methods) > 1 and "{method}" not in out_pattern:
         raise UserError("--output", "several methods need '{method}' in the output name")
-    for m in methods:
-        method_config(m, cfg)  # raises on an unknown name
+    guided = [method_config(m, cfg).verify_guided > 0 for m in methods]  # raises on an unknown name
     loaded = _map_and_stream(run, Path(stream_dir))  # read once, shared by every method
-    outs = []
-    for m in methods:
+    outs: dict[str, Path] = {}
+    # guided methods first: they verify the nearest candidates with the features they extract
+    # anyway, and write the counts the other verified methods then read
+    for m in sorted(methods, key=lambda m: not guided[methods.index(m)]):
         out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))
-        outs.append(main(cfg, run, stream_dir, condition, m, out, loaded=loaded))
-    return outs
+        outs[m] = main(cfg, run, stream_dir, condition, m, out, loaded=loaded)
+    return [outs[m] for m in methods]
 
 
 def main(
@@ -1210,11 +1212,11 @@ def main(
         from pipeline.replay.verified import GuidedVerification, log_bonus, nearest_candidates, verified_inliers
 
         cand = nearest_candidates(queries, md, mcfg.verify_top, mcfg.distance)
-        inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
-        if mcfg.verify_guided > 0:
-            guided = GuidedVerification(md, stream_dir, data["file"], condition, mcfg, cand, inl)
+        if mcfg.verify_guided > 0:  # verifies the nearest itself when uncached, sharing each frame's features
+            guided = GuidedVerification(md, stream_dir, data["file"], condition, mcfg, cand)
             bonus_fn = guided.bonus
         else:
+            inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
             gain = log_bonus(inl, mcfg.verify_weight, mcfg.verify_min_inliers)
 
             def bonus_fn(t: int, _localizer: Localizer) -> Bonus:
@@ -1225,6 +1227,7 @@ def main(
     finally:
         if guided is not None:
             guided.save()  # what was verified is kept even when the replay stops
+            verify_s = guided.base_seconds
     est_node = md.vertex_node[res["estimate"]]
     has_gt = (md.vertex_node >= 0).any() and any(v is not None for v in true_node)
     correct = metrics.correct_frames(est_node, true_node, inp.valid) if has_gt else [None] * n_frames

@@ -201,3 +201,31 @@ def test_guided_replay_verifies_the_predicted_vertices(photo_map) -> None:
     stamp = read_meta(cache)["created_at"]
     localize.main(dataclasses.replace(cfg, verify_weight=50.0), run, stream, "rot+crop", "bpl-verify-guided")
     assert read_meta(cache)["created_at"] == stamp
+
+
+def test_guided_replay_computes_the_nearest_counts_once(photo_map) -> None:
+    """With no cached counts for the nearest, the guided replay computes them from the same
+    extracted features as its own candidates, and writes the cache bpl-verify then reads: the
+    counts equal those of the batch verification."""
+    from pipeline.localize import replay_inputs
+    from pipeline.replay.verified import nearest_candidates, verified_inliers
+
+    ds, run = photo_map
+    stream = ds.stream("view")
+    cfg = LocalizeConfig(verify_top=2, verify_guided=2)
+    cache = run.localization_dir / "queries" / "view-rot+gauss-verify2.parquet"
+    assert not cache.exists()
+    out = localize.main(cfg, run, stream, "rot+gauss", "bpl-verify-guided")
+    summary = read_json(out.with_suffix(".json"))
+    assert summary["verify_s_per_frame"] is not None and summary["verify_s_per_frame"] > 0
+    shared = read_table(cache, "verified_queries").to_pydict()
+    assert shared["frame"] == list(range(8))
+    stamp = read_meta(cache)["created_at"]
+    localize.main(cfg, run, stream, "rot+gauss", "bpl-verify")  # reads the cache the guided replay wrote
+    assert read_meta(cache)["created_at"] == stamp
+    inp = replay_inputs(cfg, run, stream, "rot+gauss", "bpl-verify-guided")
+    cand = nearest_candidates(inp.queries, inp.map, 2, cfg.distance)
+    np.testing.assert_array_equal(np.asarray(shared["candidates"]), inp.map.vertex_ids[cand])
+    cache.unlink()
+    batch, _ = verified_inliers(inp.map, stream, inp.stream["file"], "rot+gauss", cfg.seed, cand)
+    np.testing.assert_array_equal(batch, np.asarray(shared["inliers"]))

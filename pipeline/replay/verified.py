@@ -26,7 +26,9 @@ prediction ``b_{t-1} T`` ranks highest are verified too, where the M nearest do 
 and the frame's bonus is computed over all its candidates. Which vertices those are depends on
 the filter's state, but a count depends only on the frame and the vertex, so the added counts
 are cached per frame and vertex in ``<stream>-<condition>-verify-extra.parquet`` (same table)
-and grow with each method or setting that asks for new ones.
+and grow with each method or setting that asks for new ones. When the M nearest's counts are not
+cached yet, the guided replay computes them too, from the features it extracts for the frame
+anyway, and writes their cache for ``bpl-verify`` / ``vpr-verify`` (one extraction a frame, not two).
 """
 
 from __future__ import annotations
@@ -158,27 +160,73 @@ def _query_fingerprint(md: MapData, stream_dir: Path, *extra: str) -> str:
     )
 
 
+def _base_cache(
+    md: MapData, stream_dir: Path, condition: str, seed: int, cand_ids: np.ndarray
+) -> tuple[Path, str, str]:
+    """Path, config hash and input fingerprint of the counts of a stream's nearest candidates."""
+    m = cand_ids.shape[1]
+    cache = md.run.localization_dir / "queries" / f"{Path(stream_dir).name}-{condition}-verify{m}.parquet"
+    chash = config_hash("query-verify", condition, seed, m, list(VERIFY_SCALES))
+    fp = _query_fingerprint(md, stream_dir, hashlib.sha256(np.ascontiguousarray(cand_ids).tobytes()).hexdigest())
+    return cache, chash, fp
+
+
+def _read_base(cache: Path, chash: str, fp: str, shape: tuple[int, int]) -> tuple[np.ndarray, float | None] | None:
+    """The cached counts [F x M] and their seconds per frame, or None when missing or stale."""
+    if not is_fresh(cache, chash, fp):
+        return None
+    t = read_table(cache, "verified_queries")
+    flat = t.column("inliers").combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    seconds = read_meta(cache).get("extra", {}).get("seconds_per_frame")
+    return np.asarray(flat, np.int32).reshape(shape), seconds
+
+
+def _write_base(
+    cache: Path,
+    chash: str,
+    fp: str,
+    cand_ids: np.ndarray,
+    inliers: np.ndarray,
+    stream_dir: Path,
+    condition: str,
+    seconds: float,
+) -> None:
+    write_table(
+        cache,
+        "verified_queries",
+        {
+            "frame": np.arange(inliers.shape[0], dtype=np.int32),
+            "candidates": list(cand_ids.astype(np.int32)),
+            "inliers": list(inliers.astype(np.int32)),
+        },
+        config_hash=chash,
+        input_fingerprint=fp,
+        extra={
+            "stream": str(stream_dir),
+            "condition": condition,
+            "scales": list(VERIFY_SCALES),
+            "seconds_per_frame": seconds,
+        },
+    )
+
+
 def verified_inliers(
     md: MapData, stream_dir: Path, files: list[str], condition: str, seed: int, candidates: np.ndarray
 ) -> tuple[np.ndarray, float | None]:
     """Inliers [F x M] of every frame against its ``candidates`` [F x M] (vertex indices), cached
     in the run (module docstring), and the seconds per frame the verification took when it ran
-    (read back from the cache otherwise; None if it does not say); the frames are perturbed as the replay's queries are
-    (:func:`pipeline.localize.query_images`, same seed)."""
+    (read back from the cache otherwise; None if it does not say); the frames are perturbed as the
+    replay's queries are (:func:`pipeline.localize.query_images`, same seed)."""
     from pipeline.localize import _exclusive, frame_paths, query_images
 
     stream_dir = Path(stream_dir)
     f, m = candidates.shape
     cand_ids = md.vertex_ids[candidates].astype(np.int64)
-    cache = md.run.localization_dir / "queries" / f"{stream_dir.name}-{condition}-verify{m}.parquet"
-    chash = config_hash("query-verify", condition, seed, m, list(VERIFY_SCALES))
-    fp = _query_fingerprint(md, stream_dir, hashlib.sha256(np.ascontiguousarray(cand_ids).tobytes()).hexdigest())
+    cache, chash, fp = _base_cache(md, stream_dir, condition, seed, cand_ids)
     with _exclusive(cache.with_suffix(".lock")):
-        if is_fresh(cache, chash, fp):
-            t = read_table(cache, "verified_queries")
-            flat = t.column("inliers").combine_chunks().flatten().to_numpy(zero_copy_only=False)
-            seconds = read_meta(cache).get("extra", {}).get("seconds_per_frame")
-            return np.asarray(flat, np.int32).reshape(f, m), seconds
+        cached = _read_base(cache, chash, fp, (f, m))
+        if cached is not None:
+            return cached
         paths = frame_paths(stream_dir, files)
         cfg, read = _map_features(md)
         out = np.zeros((f, m), np.int32)
@@ -187,23 +235,7 @@ def verified_inliers(
         for t, rgb in enumerate(progress(images, desc=f"verify {condition}", total=f, unit="frame")):
             out[t] = _frame_inliers(cfg, read, rgb, candidates[t])
         seconds = (time.perf_counter() - start) / max(f, 1)
-        write_table(
-            cache,
-            "verified_queries",
-            {
-                "frame": np.arange(f, dtype=np.int32),
-                "candidates": list(cand_ids.astype(np.int32)),
-                "inliers": list(out),
-            },
-            config_hash=chash,
-            input_fingerprint=fp,
-            extra={
-                "stream": str(stream_dir),
-                "condition": condition,
-                "scales": list(VERIFY_SCALES),
-                "seconds_per_frame": seconds,
-            },
-        )
+        _write_base(cache, chash, fp, cand_ids, out, stream_dir, condition, seconds)
         log.info("verified %d frames x %d candidates (%s, %s): %.2f s/frame", f, m, stream_dir.name, condition, seconds)
     return out, seconds
 
@@ -211,10 +243,13 @@ def verified_inliers(
 class GuidedVerification:
     """The per-frame bonus of guided verification (module docstring), for ``replay(bonus_fn=...)``.
 
-    ``candidates`` / ``inliers`` [F x M]: the descriptor's nearest vertices and their cached counts
-    (:func:`verified_inliers`). :meth:`bonus` adds the filter's G most predicted vertices that the
-    M nearest miss, verifies those it has no count for, and returns the frame's bonus over all its
-    candidates; :meth:`save` writes the counts added this run to the extra cache.
+    ``candidates`` [F x M]: the descriptor's nearest vertices. Their counts are read from the
+    cache of :func:`verified_inliers` when it is fresh; otherwise each frame's are computed in
+    :meth:`bonus` from the same extracted features as its guided candidates (one extraction a
+    frame, not two), and :meth:`save` writes that cache too once every frame has them.
+    :meth:`bonus` adds the filter's G most predicted vertices that the M nearest miss, verifies
+    those it has no count for, and returns the frame's bonus over all its candidates; :meth:`save`
+    writes the counts added this run to the extra cache.
     """
 
     def __init__(
@@ -225,21 +260,33 @@ class GuidedVerification:
         condition: str,
         cfg: LocalizeConfig,
         candidates: np.ndarray,
-        inliers: np.ndarray,
     ) -> None:
-        from pipeline.localize import frame_paths
+        from pipeline.localize import _exclusive, frame_paths
 
         self.md, self.cfg, self.condition = md, cfg, condition
-        self.candidates, self.inliers = np.asarray(candidates, np.int64), np.asarray(inliers, np.int32)
-        self.paths = frame_paths(Path(stream_dir), files)
-        self.cache = md.run.localization_dir / "queries" / f"{Path(stream_dir).name}-{condition}-verify-extra.parquet"
+        self.stream_dir = Path(stream_dir)
+        self.candidates = np.asarray(candidates, np.int64)
+        self.paths = frame_paths(self.stream_dir, files)
+        f, m = self.candidates.shape
+        self._base = _base_cache(
+            md, self.stream_dir, condition, cfg.seed, md.vertex_ids[self.candidates].astype(np.int64)
+        )
+        with _exclusive(self._base[0].with_suffix(".lock")):
+            cached = _read_base(*self._base, (f, m))
+        self.base_cached = cached is not None
+        # the nearest's counts (-1: not yet computed) and the seconds per frame they took
+        self.inliers, self.base_seconds = cached if cached is not None else (np.full((f, m), -1, np.int32), None)
+        self._base_spent = 0.0
+        self.cache = md.run.localization_dir / "queries" / f"{self.stream_dir.name}-{condition}-verify-extra.parquet"
         self.chash = config_hash("query-verify-extra", condition, cfg.seed, list(VERIFY_SCALES))
-        self.fp = _query_fingerprint(md, stream_dir)
+        self.fp = _query_fingerprint(md, self.stream_dir)
         self.known: list[dict[int, int]] = []  # per frame: vertex index -> inliers
         self._load()
         self.added = 0  # prediction candidates added to frames' candidate sets, this replay
         self.verified = 0  # of those, counts computed (not in the cache), this replay
-        self.seconds = 0.0  # time spent computing them, s
+        self.seconds = (
+            0.0  # time spent matching them, s (the frame's extraction counts to the nearest when it is shared)
+        )
         self._images: list[np.ndarray] | None = None
         self._features: tuple[BuildConfig, Callable[[int], LocalFeatures]] | None = None
 
@@ -274,22 +321,52 @@ class GuidedVerification:
         top = localizer.predicted_top(self.cfg.verify_guided)
         extra = top[~np.isin(top, near)]
         todo = np.array([v for v in extra.tolist() if v not in self.known[t]], np.int64)
-        if todo.size:
-            start = time.perf_counter()
+        need_base = bool(self.inliers[t, 0] < 0)
+        if todo.size or need_base:
             if self._features is None:
                 self._features = _map_features(self.md)
             cfg, read = self._features
-            counts = _best_inliers(cfg, read, _frame_features(cfg, self._frame(t)), todo)
-            self.known[t].update(zip(todo.tolist(), counts.tolist(), strict=True))
-            self.verified += int(todo.size)
+            start = time.perf_counter()
+            scales = _frame_features(cfg, self._frame(t))
+            if need_base:
+                self.inliers[t] = _best_inliers(cfg, read, scales, near)
+                self._base_spent += time.perf_counter() - start
+                start = time.perf_counter()
+            if todo.size:
+                counts = _best_inliers(cfg, read, scales, todo)
+                self.known[t].update(zip(todo.tolist(), counts.tolist(), strict=True))
+                self.verified += int(todo.size)
             self.seconds += time.perf_counter() - start
         self.added += int(extra.size)
         cand = np.concatenate([near, extra])
         n = np.concatenate([self.inliers[t], np.array([self.known[t][v] for v in extra.tolist()], np.int32)])
         return cand, log_bonus(n, self.cfg.verify_weight, self.cfg.verify_min_inliers)
 
+    def _save_base(self) -> None:
+        """Write the nearest's counts computed here to the cache of :func:`verified_inliers`, once
+        every frame has them (so ``bpl-verify`` / ``vpr-verify`` reuse them)."""
+        from pipeline.localize import _exclusive
+
+        if self.base_cached or (self.inliers < 0).any():
+            return
+        f = self.inliers.shape[0]
+        self.base_seconds = self._base_spent / max(f, 1)
+        cand_ids = self.md.vertex_ids[self.candidates].astype(np.int64)
+        with _exclusive(self._base[0].with_suffix(".lock")):
+            if _read_base(*self._base, self.inliers.shape) is None:  # another replay may have written it
+                _write_base(*self._base, cand_ids, self.inliers, self.stream_dir, self.condition, self.base_seconds)
+        self.base_cached = True
+        log.info(
+            "verified %d frames x %d candidates with the guided ones: %.2f s/frame",
+            f,
+            self.inliers.shape[1],
+            self.base_seconds,
+        )
+
     def save(self) -> None:
-        """Merge the counts known now into the extra cache (another replay may have added some)."""
+        """Merge the counts known now into the extra cache (another replay may have added some),
+        and write the nearest's counts when this replay computed them all."""
+        self._save_base()
         if not self.verified:
             return
         from pipeline.localize import _exclusive
