@@ -197,3 +197,19 @@ def test_verified_variants_state_the_weight_they_ran_with() -> None:
     assert "10 nearest map vertices" in sec.text[0] and "log-likelihood of 100 " in sec.text[0]
     crop = next(r for r in sec.rows if r[0] == "rot+crop")
     assert crop[1].startswith("0.600 ±") and crop[2].startswith("0.900 ±")
+
+
+def test_guided_verification_sits_beside_its_base_method() -> None:
+    recs = []
+    for w, base in (("a", 0.5), ("b", 0.7)):
+        for c in ("clean", *locrep.PERTURBED):
+            recs += [
+                _rec(w, c, "bpl", base),
+                {**_rec(w, c, "bpl-verify", base + 0.2), "verify_top": 10, "verify_weight": 100.0},
+                {**_rec(w, c, "bpl-verify-guided", base + 0.25), "verify_top": 10, "verify_guided": 5},
+            ]
+    sec = next(s for s in locrep.tables(recs) if s.title == "Verified likelihood")
+    assert sec.headers == ["condition", "bpl", "bpl-verify", "bpl-verify-guided"]
+    assert "also the 5 vertices the filter's prediction ranks highest" in sec.text[0]
+    crop = next(r for r in sec.rows if r[0] == "rot+crop")
+    assert crop[3].startswith("0.850 ±")

@@ -210,6 +210,7 @@ def collect(runs: list[Path]) -> list[dict[str, Any]]:
                     # the verified likelihood's candidate count and weight (None: the replay does not say)
                     "verify_top": cfg.get("verify_top"),
                     "verify_weight": cfg.get("verify_weight"),
+                    "verify_guided": cfg.get("verify_guided"),
                     "wall_s": s.get("wall_s"),
                     "table": str(path.with_suffix(".parquet")),
                 }
@@ -526,7 +527,7 @@ def _pyramid_section(acc: dict, methods: list[str], conditions: list[str]) -> Se
     return _variant_section(acc, methods, conditions, base_of, "Query pyramid", note)
 
 
-_VERIFIED = re.compile(r"-verify(?=-|$)")
+_VERIFIED = re.compile(r"-verify(?:-guided)?(?=-|$)")  # bpl-verify, vpr-verify-pyr2, bpl-verify-guided
 
 
 def _verify_section(
@@ -548,6 +549,14 @@ def _verify_section(
         f"{ran_with('verify_weight')} (localize.verify_weight; docs/localization.md; not in the paper). "
         "Cells: mean ± std over worlds."
     )
+    if any(r["method"].endswith("-verify-guided") for r in verified):
+        guided = [r for r in verified if r["method"].endswith("-verify-guided")]
+        values = sorted({int(r["verify_guided"]) for r in guided if r.get("verify_guided") is not None})
+        note += (
+            " `<name>-verify-guided`: the same, and before each update also the "
+            f"{' / '.join(str(v) for v in values) or 'unknown'} vertices the filter's prediction ranks highest "
+            "where the nearest miss them (localize.verify_guided; BPL only)."
+        )
     return _variant_section(acc, methods, conditions, base_of, "Verified likelihood", note)
 
 
