@@ -284,9 +284,8 @@ class GuidedVerification:
         self._load()
         self.added = 0  # prediction candidates added to frames' candidate sets, this replay
         self.verified = 0  # of those, counts computed (not in the cache), this replay
-        self.seconds = (
-            0.0  # time spent matching them, s (the frame's extraction counts to the nearest when it is shared)
-        )
+        # time spent matching them, s (a frame's extraction counts to the nearest when it is shared)
+        self.seconds = 0.0
         self._images: list[np.ndarray] | None = None
         self._features: tuple[BuildConfig, Callable[[int], LocalFeatures]] | None = None
 
