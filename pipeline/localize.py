@@ -1162,12 +1162,13 @@ def main_methods(
         raise UserError("--method", f"a method is listed twice: {','.join(methods)}")
     if out_pattern is not None and len(methods) > 1 and "{method}" not in out_pattern:
         raise UserError("--output", "several methods need '{method}' in the output name")
-    guided = [method_config(m, cfg).verify_guided > 0 for m in methods]  # raises on an unknown name
+    guided = {m: method_config(m, cfg).verify_guided > 0 for m in methods}  # raises on an unknown name
     loaded = _map_and_stream(run, Path(stream_dir))  # read once, shared by every method
     outs: dict[str, Path] = {}
     # guided methods first: they verify the nearest candidates with the features they extract
     # anyway, and write the counts the other verified methods then read
-    for m in sorted(methods, key=lambda m: not guided[methods.index(m)]):
+    order = sorted(methods, key=lambda m: not guided[m])  # stable: otherwise as given
+    for m in order:
         out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))
         outs[m] = main(cfg, run, stream_dir, condition, m, out, loaded=loaded)
     return [outs[m] for m in methods]

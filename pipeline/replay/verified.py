@@ -268,9 +268,8 @@ class GuidedVerification:
         self.candidates = np.asarray(candidates, np.int64)
         self.paths = frame_paths(self.stream_dir, files)
         f, m = self.candidates.shape
-        self._base = _base_cache(
-            md, self.stream_dir, condition, cfg.seed, md.vertex_ids[self.candidates].astype(np.int64)
-        )
+        self._cand_ids = md.vertex_ids[self.candidates].astype(np.int64)
+        self._base = _base_cache(md, self.stream_dir, condition, cfg.seed, self._cand_ids)
         with _exclusive(self._base[0].with_suffix(".lock")):
             cached = _read_base(*self._base, (f, m))
         self.base_cached = cached is not None
@@ -350,10 +349,11 @@ class GuidedVerification:
             return
         f = self.inliers.shape[0]
         self.base_seconds = self._base_spent / max(f, 1)
-        cand_ids = self.md.vertex_ids[self.candidates].astype(np.int64)
         with _exclusive(self._base[0].with_suffix(".lock")):
             if _read_base(*self._base, self.inliers.shape) is None:  # another replay may have written it
-                _write_base(*self._base, cand_ids, self.inliers, self.stream_dir, self.condition, self.base_seconds)
+                _write_base(
+                    *self._base, self._cand_ids, self.inliers, self.stream_dir, self.condition, self.base_seconds
+                )
         self.base_cached = True
         log.info(
             "verified %d frames x %d candidates with the guided ones: %.2f s/frame",

@@ -538,8 +538,8 @@ def _verify_section(
     base_of = {m: _VERIFIED.sub("", m) for m in methods if _VERIFIED.search(m) and _VERIFIED.sub("", m) in methods}
     verified = [r for r in records if _VERIFIED.search(r["method"])]
 
-    def ran_with(key: str) -> str:  # the values of a config field over the verified replays
-        values = sorted({float(r[key]) for r in verified if r.get(key) is not None})
+    def ran_with(key: str, recs: list[dict[str, Any]] = verified) -> str:  # a config field's values over replays
+        values = sorted({float(r[key]) for r in recs if r.get(key) is not None})
         return " / ".join(f"{v:g}" for v in values) or "unknown"
 
     note = (
@@ -549,13 +549,12 @@ def _verify_section(
         f"{ran_with('verify_weight')} (localize.verify_weight; docs/localization.md; not in the paper). "
         "Cells: mean ± std over worlds."
     )
-    if any(r["method"].endswith("-verify-guided") for r in verified):
-        guided = [r for r in verified if r["method"].endswith("-verify-guided")]
-        values = sorted({int(r["verify_guided"]) for r in guided if r.get("verify_guided") is not None})
+    guided = [r for r in verified if r["method"].endswith("-verify-guided")]
+    if guided:
         note += (
-            " `<name>-verify-guided`: the same, and before each update also the "
-            f"{' / '.join(str(v) for v in values) or 'unknown'} vertices the filter's prediction ranks highest "
-            "where the nearest miss them (localize.verify_guided; BPL only)."
+            f" `<name>-verify-guided`: the same, and before each update also the {ran_with('verify_guided', guided)} "
+            "vertices the filter's prediction ranks highest where the nearest miss them (localize.verify_guided; "
+            "BPL only)."
         )
     return _variant_section(acc, methods, conditions, base_of, "Verified likelihood", note)
 
