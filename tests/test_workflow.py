@@ -117,6 +117,27 @@ def test_each_query_scale_is_encoded_by_one_two_core_replay(tmp_path):
     }
 
 
+def test_verified_replays_wait_for_one_verifier_guided_first(tmp_path):
+    """The verified methods of a stream + condition share one cache of inlier counts: the guided
+    method (listed last here) computes it with both cores, first of all, and encodes the queries;
+    the other verified methods wait for it instead of computing the same counts beside it."""
+    cfg = tmp_path / "ver.yaml"
+    cfg.write_text(
+        "datadir: data/v\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\n"
+        "localize_methods: [bpl, bpl-verify, vpr-verify, bpl-verify-guided]\n"
+    )
+    res = _snakemake(tmp_path, "-n", "--cores", "2", timeout=300, config=cfg)
+    out = res.stdout + res.stderr
+    assert res.returncode == 0, out
+    lead = "stream00__clean__bpl-verify-guided.parquet"
+    assert _localize_jobs(out) == {
+        lead: (2, []),
+        "stream00__clean__bpl.parquet": (1, [lead]),
+        "stream00__clean__bpl-verify.parquet": (1, [lead]),
+        "stream00__clean__vpr-verify.parquet": (1, [lead]),
+    }
+
+
 def test_localize_jobs_stream_replays_every_method_of_a_stream_in_one_job(tmp_path):
     """localize_jobs = stream: one two-core job per stream + query condition, its outputs the
     condition's methods, one `pipeline localize --method a,b,...` with a {method} output name."""

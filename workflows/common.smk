@@ -250,40 +250,78 @@ def _query_levels(method):
     )
 
 
+def _verification(method):
+    """(verify_top, guided) of a localization method under the config's localize section: the
+    candidates it verifies per frame (0: none) and whether it adds the filter's predicted ones.
+    """
+    from pipeline.config import LocalizeConfig, from_dict
+    from pipeline.replay.baselines import method_config
+
+    cfg = method_config(
+        method, from_dict(LocalizeConfig, config.get("localize"), "localize")
+    )
+    return cfg.verify_top, cfg.verify_guided > 0
+
+
+def replay_order(scene, qcond):
+    """The methods of a world + query condition in the order their caches are filled: config
+    order, except that guided-verification methods go first (as in `pipeline localize`): they
+    verify the nearest candidates with the features they extract anyway and write the counts the
+    other verified methods read."""
+    return sorted(replay_jobs(scene, qcond), key=lambda m: not _verification(m)[1])
+
+
 def query_encoders(wildcards):
     """Pyramid level -> the method whose replay encodes it, for this world + query condition: the
-    first method in config order that needs the level. The query descriptors of a stream +
+    first method in replay order that needs the level. The query descriptors of a stream +
     condition are cached in the run per scale; the encoders run with both cores (encoding is
     torch on two threads: two encoding jobs side by side take 1.8x as long as one after the
     other) and every other replay of the stream waits for them (then reads the caches).
     """
     first = {}
-    for m in replay_jobs(wildcards.scene, wildcards.qcond):
+    for m in replay_order(wildcards.scene, wildcards.qcond):
         for level in range(_query_levels(m)):
             first.setdefault(level, m)
     return first
 
 
-def localize_waits_for(wildcards):
-    first = query_encoders(wildcards)
-    waits = sorted(
-        {
-            first[k]
-            for k in range(_query_levels(wildcards.loc))
-            if first.get(k, wildcards.loc) != wildcards.loc
-        }
+def query_verifier(wildcards, method):
+    """The method whose replay verifies the stream's frames against their nearest candidates for
+    ``method`` (the first in replay order with the same verify_top; None when ``method`` verifies
+    nothing). The counts are cached in the run; without this wait two replays side by side would
+    both compute them."""
+    top = _verification(method)[0]
+    if top <= 0:
+        return None
+    return next(
+        m
+        for m in replay_order(wildcards.scene, wildcards.qcond)
+        if _verification(m)[0] == top
     )
+
+
+def localize_waits_for(wildcards):
+    """The replays this one reads the caches of: the encoders of its query scales and its
+    verifier. Each is earlier in replay order, so the waits never form a cycle."""
+    first = query_encoders(wildcards)
+    waits = {first[k] for k in range(_query_levels(wildcards.loc)) if k in first}
+    waits.add(query_verifier(wildcards, wildcards.loc))
+    waits -= {wildcards.loc, None}
     run = run_dir(wildcards.scene, wildcards.condition, wildcards.method)
     return [
         f"{run}/localization/{wildcards.stream}__{wildcards.qcond}__{m}.parquet"
-        for m in waits
+        for m in sorted(waits)
     ]
 
 
 def localize_threads(wildcards):
+    """Two cores for a replay that encodes a query scale or verifies (torch extraction), else one."""
     first = query_encoders(wildcards)
     levels = range(_query_levels(wildcards.loc))
-    return 2 if any(first.get(k, wildcards.loc) == wildcards.loc for k in levels) else 1
+    encodes = any(first.get(k) == wildcards.loc for k in levels)
+    return (
+        2 if encodes or query_verifier(wildcards, wildcards.loc) == wildcards.loc else 1
+    )
 
 
 def localize_output_pattern(wildcards):
