@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
-.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-all paper-small sensitivity clean
+.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-verify paper-all paper-small sensitivity clean
 
 help:
 	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
@@ -16,6 +16,7 @@ help:
 	@echo "make bench        benchmarks (results in reports/bench/)"
 	@echo "make paper-small  reduced paper benchmark (about 20 min); make paper: the full mapping benchmark"
 	@echo "make paper-localization  the localization benchmark; make paper-all: both"
+	@echo "make paper-verify the verified likelihood on the ten worlds' node paths (about 2 h)"
 	@echo "make sensitivity  hyperparameter sensitivity on the paper-small worlds"
 
 setup: $(STAMP)
@@ -63,6 +64,11 @@ paper: $(STAMP)
 
 paper-localization: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun localization_report -- localization_report
+
+# make paper-verify: the verified likelihood on the ten worlds' node paths
+# (reports/localization/verify-ten-w100, on the maps of make paper, built or reused; ~2 h once they exist).
+paper-verify: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/verify-ten.yaml --cores 2 --forcerun localization_report -- localization_report
 
 paper-all: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper localization_report -- paper localization_report
