@@ -96,18 +96,26 @@ def _localize_jobs(out: str) -> dict[str, tuple[int, list[str]]]:
     return jobs
 
 
-def test_each_query_scale_is_encoded_by_one_two_core_replay(tmp_path):
-    """The first method (config order) that needs a stream's query scale encodes it with both
-    cores; every other replay of the stream + condition waits for the encoders and runs on one."""
-    cfg = tmp_path / "enc.yaml"
-    cfg.write_text(
-        "datadir: data/e\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\nlocalize_conditions: [clean, rotation]\n"
-        "localize_methods: [bpl, vpr-pyr2, seq, bpl-pyr2]\nlocalize_perturbed_methods: [vpr, bpl-pyr2]\n"
-    )
+def _planned_localize_jobs(tmp_path: Path, extra: str) -> dict[str, tuple[int, list[str]]]:
+    """The localize jobs (:func:`_localize_jobs`) of a dry run on one small world, one continuous
+    stream, with the config lines ``extra`` added."""
+    cfg = tmp_path / "replay.yaml"
+    cfg.write_text("datadir: data/e\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\n" + extra)
     res = _snakemake(tmp_path, "-n", "--cores", "2", timeout=300, config=cfg)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
-    assert _localize_jobs(out) == {
+    return _localize_jobs(out)
+
+
+def test_each_query_scale_is_encoded_by_one_two_core_replay(tmp_path):
+    """The first method (config order) that needs a stream's query scale encodes it with both
+    cores; every other replay of the stream + condition waits for the encoders and runs on one."""
+    jobs = _planned_localize_jobs(
+        tmp_path,
+        "localize_conditions: [clean, rotation]\n"
+        "localize_methods: [bpl, vpr-pyr2, seq, bpl-pyr2]\nlocalize_perturbed_methods: [vpr, bpl-pyr2]\n",
+    )
+    assert jobs == {
         "stream00__clean__bpl.parquet": (2, []),
         "stream00__clean__vpr-pyr2.parquet": (2, ["stream00__clean__bpl.parquet"]),  # encodes scale 2^-1/2
         "stream00__clean__seq.parquet": (1, ["stream00__clean__bpl.parquet"]),
@@ -121,16 +129,9 @@ def test_verified_replays_wait_for_one_verifier_guided_first(tmp_path):
     """The verified methods of a stream + condition share one cache of inlier counts: the guided
     method (listed last here) computes it with both cores, first of all, and encodes the queries;
     the other verified methods wait for it instead of computing the same counts beside it."""
-    cfg = tmp_path / "ver.yaml"
-    cfg.write_text(
-        "datadir: data/v\nworlds: [home-0]\nmethods:\n  ravel: fast\nsim: {streams: 1}\n"
-        "localize_methods: [bpl, bpl-verify, vpr-verify, bpl-verify-guided]\n"
-    )
-    res = _snakemake(tmp_path, "-n", "--cores", "2", timeout=300, config=cfg)
-    out = res.stdout + res.stderr
-    assert res.returncode == 0, out
+    jobs = _planned_localize_jobs(tmp_path, "localize_methods: [bpl, bpl-verify, vpr-verify, bpl-verify-guided]\n")
     lead = "stream00__clean__bpl-verify-guided.parquet"
-    assert _localize_jobs(out) == {
+    assert jobs == {
         lead: (2, []),
         "stream00__clean__bpl.parquet": (1, [lead]),
         "stream00__clean__bpl-verify.parquet": (1, [lead]),
