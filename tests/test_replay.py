@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -99,6 +100,14 @@ def test_method_configs() -> None:
     main = method_config("bpl-main", cfg)
     assert (main.fusion, main.lambda_mode, main.lambda_fixed) == ("entropy", "fixed", 5.0)
     assert method_config("seq-w3", cfg) == cfg
+    # -kN on any BPL method sets its hops and keeps the rest of that method's config
+    assert method_config("bpl-verify-k1", cfg) == dataclasses.replace(method_config("bpl-verify", cfg), hops=1)
+    assert method_config("bpl-jump-lik-k0-pyr2", cfg) == dataclasses.replace(
+        method_config("bpl-jump-lik", cfg), hops=0, query_pyramid=2
+    )
+    for bad in ("vpr-k1", "bpl-magic-k1"):
+        with pytest.raises(UserError, match="unknown method"):
+            method_config(bad, cfg)
 
 
 def test_user_errors(synthetic, tmp_path) -> None:
@@ -374,18 +383,26 @@ def _oracle_module():
 
 def test_oracle_prior_script(tmp_path, capsys) -> None:
     """scripts/oracle_prior.py: exact queries are always placed right from a perfect prior; noisy
-    ones are scored per step as right / one GT hop off / farther, and the table adds up."""
+    ones are scored per step as right / one GT hop off / farther, and the table adds up; its own-
+    belief and single-frame columns are the replays of the filter and of VPR on the same steps."""
     oracle = _oracle_module()
     exact = make_world("loop", size=20, steps=30, query_noise=0.0, seed=3, alias_share=0.0)
     run, ds = write_synthetic(exact, tmp_path / "exact")
     steps = oracle.oracle_steps(run, ds.stream("walk"), "clean", "bpl", LocalizeConfig())
-    assert steps == [0] * 29  # every step t >= 1 of a stream whose frames all have truth
+    assert steps == [(0, 0, 0)] * 29  # every step t >= 1 of a stream whose frames all have truth
     noisy = make_world("loop", size=30, steps=80, query_noise=2.2, seed=11, alias_share=0.3)
     run, ds = write_synthetic(noisy, tmp_path / "noisy")
     steps = oracle.oracle_steps(run, ds.stream("walk"), "clean", "bpl", LocalizeConfig())
-    assert len(steps) == 79 and set(steps) <= {0, 1, 2} and 0 < steps.count(0) < 79
+    perfect = [s[1] for s in steps]
+    assert len(steps) == 79 and {g for s in steps for g in s} <= {0, 1, 2} and 0 < perfect.count(0) < 79
     assert oracle.main([str(run.root), "--streams", "walk", "--conditions", "clean"]) == 0
-    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| clean |"))
-    cells = [float(c) for c in row.strip("|").split("|")[2:]]
-    assert row.startswith("| clean | 79 |") and abs(sum(cells) - 1.0) < 2e-3
-    assert cells[0] == pytest.approx(steps.count(0) / 79, abs=1e-3)
+    out = capsys.readouterr().out
+    assert "- git commit:" in out and "- machine:" in out and "wall time" in out
+    row = next(line for line in out.splitlines() if line.startswith("| clean |"))
+    own, right, hop, farther, alone = (float(c) for c in row.strip("|").split("|")[2:])
+    assert row.startswith("| clean | 79 |") and abs(right + hop + farther - 1.0) < 2e-3
+    assert right == pytest.approx(perfect.count(0) / 79, abs=1e-3)
+    for method, share in (("bpl", own), ("vpr", alone)):
+        out_path = localize.main(LocalizeConfig(), run, ds.stream("walk"), method=method)
+        replayed = read_table(out_path, "localization").to_pydict()
+        assert share == pytest.approx(sum(replayed["correct"][1:]) / 79, abs=1e-3)

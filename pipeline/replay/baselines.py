@@ -113,6 +113,7 @@ DEFAULT_WINDOW = 5
 VERIFY_TOP = 10  # candidates re-scored by the -verify methods when the config sets no verify_top
 VERIFY_GUIDED = 5  # prediction candidates added by bpl-verify-guided when the config sets no verify_guided
 _PYRAMID = re.compile(r"(?P<base>.+)-pyr(?P<levels>\d)")
+_HOPS = re.compile(r"(?P<base>bpl(?:-[a-z-]+?)?)-k(?P<hops>\d)")
 
 
 def split_pyramid(method: str) -> tuple[str, int]:
@@ -130,9 +131,9 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(method_config(base, cfg), query_pyramid=levels)
     if method in ("bpl", "vpr", "placenav") or re.fullmatch(r"seq(-avg)?(-w\d+)?", method):
         return cfg
-    m = re.fullmatch(r"bpl-k(\d)", method)
-    if m:
-        return rep(cfg, hops=int(m.group(1)))
+    m = _HOPS.fullmatch(method)
+    if m:  # any BPL method with K hops: bpl-k1, bpl-verify-k1, ...
+        return rep(method_config(m["base"], cfg), hops=int(m["hops"]))
     if method == "bpl-fixed":
         return rep(cfg, fusion="fixed")
     if method == "bpl-entropy":
@@ -152,7 +153,8 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
     if method == "bpl-main":
         return rep(cfg, fusion="entropy", lambda_mode="fixed", lambda_fixed=5.0, distance="l2sq")
     raise UserError(
-        "--method", f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN, <name>-pyrN)"
+        "--method",
+        f"unknown method '{method}' (known: {', '.join(METHODS)}, seq-wN, seq-avg-wN, bpl-kN, <bpl name>-kN, <name>-pyrN)",
     )
 
 

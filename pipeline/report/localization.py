@@ -135,8 +135,12 @@ def protocol_of(stream: str) -> str:
 
 
 def _note(method: str) -> str:
-    m = re.fullmatch(r"bpl-k(\d)", method)
-    return METHOD_NOTES.get(method) or (f"K = {m.group(1)}" if m else method)
+    if method in METHOD_NOTES:
+        return METHOD_NOTES[method]
+    m = re.fullmatch(r"(?P<base>bpl(?:-[a-z-]+?)?)-k(?P<hops>\d)", method)
+    if m is None:
+        return method
+    return f"K = {m['hops']}" if m["base"] == "bpl" else f"{_note(m['base'])}; K = {m['hops']}"
 
 
 def _jump_note(records: list[dict[str, Any]]) -> str:
