@@ -1,7 +1,8 @@
 # The verified likelihood on the ten benchmark worlds (`make paper-verify` ->
 # reports/localization/verify-ten-w100/): BPL and single-frame VPR with and without the verified
 # likelihood (each frame's 10 nearest map vertices re-scored by local-feature matching at three
-# scales, docs/localization.md), the jump share spread by the likelihood, and the baselines `seq`
+# scales, docs/localization.md; `bpl-verify-k1` with K = 1, reports/localization/verify-k.md), the jump
+# share spread by the likelihood, and the baselines `seq`
 # and `placenav`, on the five node paths of 20 nodes per world (the paper's protocol) under every
 # query condition. The RAVEL maps are those of `make paper` (same datadir, same `fast` preset): a
 # mapping run already on disk is reused, a missing one is built (~3.5 min a world on the 2-core VM).
@@ -28,8 +29,8 @@ localize_conditions: [clean, rotation, rot+gauss, rot+poisson, rot+crop]
 # one job per node path + query condition, every method in one process (the verified methods share
 # one computation of the counts per path and condition)
 localize_jobs: stream
-localize_methods: [bpl, bpl-jump-lik, vpr, seq, placenav, bpl-verify, vpr-verify]
-localize_perturbed_methods: [bpl, vpr, seq, placenav, bpl-verify, vpr-verify]
+localize_methods: [bpl, bpl-jump-lik, vpr, seq, placenav, bpl-verify, vpr-verify, bpl-verify-k1]
+localize_perturbed_methods: [bpl, vpr, seq, placenav, bpl-verify, vpr-verify, bpl-verify-k1]
 sim:
   width: 320
   height: 240
