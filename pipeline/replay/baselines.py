@@ -82,6 +82,7 @@ __all__ = [
     "WindowAverageLocalizer",
     "make_localizer",
     "method_config",
+    "split_hops",
     "split_pyramid",
 ]
 
@@ -123,6 +124,13 @@ def split_pyramid(method: str) -> tuple[str, int]:
     return (m["base"], int(m["levels"])) if m else (method, 1)
 
 
+def split_hops(method: str) -> tuple[str, int] | None:
+    """``(base BPL method, K)`` of a name with the ``-kN`` suffix: ``bpl-verify-k1`` ->
+    ``("bpl-verify", 1)``, ``bpl-k2`` -> ``("bpl", 2)``; None for any other name."""
+    m = _HOPS.fullmatch(method)
+    return (m["base"], int(m["hops"])) if m else None
+
+
 def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
     """The effective config of a method (BPL ablations override fields of ``cfg``)."""
     rep = dataclasses.replace
@@ -131,9 +139,9 @@ def method_config(method: str, cfg: LocalizeConfig) -> LocalizeConfig:
         return rep(method_config(base, cfg), query_pyramid=levels)
     if method in ("bpl", "vpr", "placenav") or re.fullmatch(r"seq(-avg)?(-w\d+)?", method):
         return cfg
-    m = _HOPS.fullmatch(method)
-    if m:  # any BPL method with K hops: bpl-k1, bpl-verify-k1, ...
-        return rep(method_config(m["base"], cfg), hops=int(m["hops"]))
+    hops = split_hops(method)
+    if hops is not None:  # any BPL method with K hops: bpl-k1, bpl-verify-k1, ...
+        return rep(method_config(hops[0], cfg), hops=hops[1])
     if method == "bpl-fixed":
         return rep(cfg, fusion="fixed")
     if method == "bpl-entropy":

@@ -35,7 +35,7 @@ import numpy as np
 from pipeline.artifacts import DatasetLayout, RunLayout, git_commit, read_json, write_json
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
-from pipeline.replay.baselines import split_pyramid
+from pipeline.replay.baselines import split_hops, split_pyramid
 from pipeline.report.markdown import Section, fmt, fmt_pm
 
 __all__ = ["PAPER_LOCALIZATION", "aggregate", "collect", "main", "tables"]
@@ -137,10 +137,11 @@ def protocol_of(stream: str) -> str:
 def _note(method: str) -> str:
     if method in METHOD_NOTES:
         return METHOD_NOTES[method]
-    m = re.fullmatch(r"(?P<base>bpl(?:-[a-z-]+?)?)-k(?P<hops>\d)", method)
-    if m is None:
+    hops = split_hops(method)
+    if hops is None:
         return method
-    return f"K = {m['hops']}" if m["base"] == "bpl" else f"{_note(m['base'])}; K = {m['hops']}"
+    base, k = hops
+    return f"K = {k}" if base == "bpl" else f"{_note(base)}; K = {k}"
 
 
 def _jump_note(records: list[dict[str, Any]]) -> str:
