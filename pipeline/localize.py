@@ -89,6 +89,7 @@ __all__ = [
     "TransitionModel",
     "adaptive_lambda",
     "adjacency_matrix",
+    "cache_fill_order",
     "distances_to",
     "load_map",
     "main",
@@ -1135,6 +1136,18 @@ def replay_inputs(
     return ReplayInputs(md, data, mcfg, queries, true_node, _valid_sets(stream_dir, n_frames))
 
 
+def cache_fill_order(methods: list[str], cfg: LocalizeConfig) -> list[str]:
+    """The order in which the replays of one stream + condition fill the run's caches: as given,
+    except that guided-verification methods go first (stable). They verify the nearest candidates
+    with the features they extract anyway and write the counts the other verified methods read.
+    :func:`main_methods` and the workflow's job waits (workflows/common.smk) both follow it.
+    Raises on an unknown method name."""
+    from pipeline.replay.baselines import method_config
+
+    guided = {m: method_config(m, cfg).verify_guided > 0 for m in methods}
+    return sorted(methods, key=lambda m: not guided[m])
+
+
 def main_methods(
     cfg: LocalizeConfig,
     run: RunLayout,
@@ -1154,20 +1167,15 @@ def main_methods(
     The query descriptors of each pyramid scale are encoded once, by the first method that needs
     them, and read from the run's cache by the others.
     """
-    from pipeline.replay.baselines import method_config
-
     if not methods:
         raise UserError("--method", "no method given")
     if len(set(methods)) != len(methods):
         raise UserError("--method", f"a method is listed twice: {','.join(methods)}")
     if out_pattern is not None and len(methods) > 1 and "{method}" not in out_pattern:
         raise UserError("--output", "several methods need '{method}' in the output name")
-    guided = {m: method_config(m, cfg).verify_guided > 0 for m in methods}  # raises on an unknown name
+    order = cache_fill_order(methods, cfg)  # raises on an unknown name, before any reading
     loaded = _map_and_stream(run, Path(stream_dir))  # read once, shared by every method
     outs: dict[str, Path] = {}
-    # guided methods first: they verify the nearest candidates with the features they extract
-    # anyway, and write the counts the other verified methods then read
-    order = sorted(methods, key=lambda m: not guided[m])  # stable: otherwise as given
     for m in order:
         out = None if out_pattern is None else Path(out_pattern.replace("{method}", m))
         outs[m] = main(cfg, run, stream_dir, condition, m, out, loaded=loaded)

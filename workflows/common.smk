@@ -1,4 +1,5 @@
 # Shared helpers: config validation, paths, the CLI command. No rules here.
+import functools
 import json
 import shlex
 import sys
@@ -250,25 +251,28 @@ def _query_levels(method):
     )
 
 
-def _verification(method):
-    """(verify_top, guided) of a localization method under the config's localize section: the
-    candidates it verifies per frame (0: none) and whether it adds the filter's predicted ones.
-    """
+@functools.cache
+def _localize_config():
+    """The config's localize section as the typed LocalizeConfig (built once)."""
     from pipeline.config import LocalizeConfig, from_dict
+
+    return from_dict(LocalizeConfig, config.get("localize"), "localize")
+
+
+def _verify_top(method):
+    """The candidates a localization method verifies per frame (0: none)."""
     from pipeline.replay.baselines import method_config
 
-    cfg = method_config(
-        method, from_dict(LocalizeConfig, config.get("localize"), "localize")
-    )
-    return cfg.verify_top, cfg.verify_guided > 0
+    return method_config(method, _localize_config()).verify_top
 
 
 def replay_order(scene, qcond):
-    """The methods of a world + query condition in the order their caches are filled: config
-    order, except that guided-verification methods go first (as in `pipeline localize`): they
-    verify the nearest candidates with the features they extract anyway and write the counts the
-    other verified methods read."""
-    return sorted(replay_jobs(scene, qcond), key=lambda m: not _verification(m)[1])
+    """The methods of a world + query condition in the order their caches are filled, the order
+    of `pipeline localize` (pipeline.localize.cache_fill_order: guided methods first).
+    """
+    from pipeline.localize import cache_fill_order
+
+    return cache_fill_order(replay_jobs(scene, qcond), _localize_config())
 
 
 def query_encoders(wildcards):
@@ -290,13 +294,13 @@ def query_verifier(wildcards, method):
     ``method`` (the first in replay order with the same verify_top; None when ``method`` verifies
     nothing). The counts are cached in the run; without this wait two replays side by side would
     both compute them."""
-    top = _verification(method)[0]
+    top = _verify_top(method)
     if top <= 0:
         return None
     return next(
         m
         for m in replay_order(wildcards.scene, wildcards.qcond)
-        if _verification(m)[0] == top
+        if _verify_top(m) == top
     )
 
 
