@@ -1218,15 +1218,14 @@ def main(
     localizer = make_localizer(method, mcfg, md)
     bonus_fn, verify_s, guided = None, None, None
     if mcfg.verify_top > 0:
-        from pipeline.replay.verified import GuidedVerification, log_bonus, nearest_candidates, verified_inliers
+        from pipeline.replay.verified import GuidedVerification, nearest_candidates, verified_bonus
 
         cand = nearest_candidates(queries, md, mcfg.verify_top, mcfg.distance)
         if mcfg.verify_guided > 0:  # verifies the nearest itself when uncached, sharing each frame's features
             guided = GuidedVerification(md, stream_dir, data["file"], condition, mcfg, cand)
             bonus_fn = guided.bonus
         else:
-            inl, verify_s = verified_inliers(md, stream_dir, data["file"], condition, mcfg.seed, cand)
-            gain = log_bonus(inl, mcfg.verify_weight, mcfg.verify_min_inliers)
+            gain, verify_s = verified_bonus(md, stream_dir, data["file"], condition, mcfg, cand)
 
             def bonus_fn(t: int, _localizer: Localizer) -> Bonus:
                 return cand[t], gain[t]

@@ -37,7 +37,7 @@ from pipeline.localize import Bonus
 from pipeline.perturb import CONDITIONS
 from pipeline.replay import metrics
 from pipeline.replay.baselines import VPRLocalizer, make_localizer
-from pipeline.replay.verified import log_bonus, nearest_candidates, verified_inliers
+from pipeline.replay.verified import nearest_candidates, verified_bonus
 from pipeline.report import machine_info
 
 
@@ -48,8 +48,7 @@ def _bonuses(inp: loc.ReplayInputs, stream_dir: Path, condition: str) -> list[Bo
     if cfg.verify_top <= 0:
         return [None] * len(inp.queries)
     cand = nearest_candidates(inp.queries, md, cfg.verify_top, cfg.distance)
-    inl, _ = verified_inliers(md, stream_dir, inp.stream["file"], condition, cfg.seed, cand)
-    gain = log_bonus(inl, cfg.verify_weight, cfg.verify_min_inliers)
+    gain, _ = verified_bonus(md, stream_dir, inp.stream["file"], condition, cfg, cand)
     return [(cand[t], gain[t]) for t in range(len(cand))]
 
 
@@ -82,9 +81,8 @@ def oracle_steps(
         if belief.sum() == 0:
             continue
         flt.reset(belief / belief.sum())
-        q = queries[t][0] if np.ndim(queries[t]) == 2 else queries[t]
         est = int(md.vertex_node[flt.update(queries[t], bonuses[t]).estimate])
-        alone = int(md.vertex_node[single.update(q, bonuses[t]).estimate])
+        alone = int(md.vertex_node[single.update(queries[t], bonuses[t]).estimate])
         out.append((_grade(own[t], now, md), _grade(est, now, md), _grade(alone, now, md)))
     return out
 

@@ -53,7 +53,14 @@ if TYPE_CHECKING:
     from pipeline.features.store import LocalFeatures
     from pipeline.localize import BPLFilter, MapData
 
-__all__ = ["VERIFY_SCALES", "GuidedVerification", "log_bonus", "nearest_candidates", "verified_inliers"]
+__all__ = [
+    "VERIFY_SCALES",
+    "GuidedVerification",
+    "log_bonus",
+    "nearest_candidates",
+    "verified_bonus",
+    "verified_inliers",
+]
 
 log = logging.getLogger(__name__)
 
@@ -238,6 +245,15 @@ def verified_inliers(
         _write_base(cache, chash, fp, cand_ids, out, stream_dir, condition, seconds)
         log.info("verified %d frames x %d candidates (%s, %s): %.2f s/frame", f, m, stream_dir.name, condition, seconds)
     return out, seconds
+
+
+def verified_bonus(
+    md: MapData, stream_dir: Path, files: list[str], condition: str, cfg: LocalizeConfig, candidates: np.ndarray
+) -> tuple[np.ndarray, float | None]:
+    """The log-likelihood bonus [F x M] of every frame's ``candidates`` (:func:`log_bonus` of the
+    counts of :func:`verified_inliers`, cached in the run) and the verification's seconds per frame."""
+    inliers, seconds = verified_inliers(md, stream_dir, files, condition, cfg.seed, candidates)
+    return log_bonus(inliers, cfg.verify_weight, cfg.verify_min_inliers), seconds
 
 
 class GuidedVerification:
