@@ -60,7 +60,7 @@ def _grade(est: int, now: set[int], md: loc.MapData) -> int:
 
 def oracle_steps(
     run: RunLayout, stream_dir: Path, condition: str, method: str, cfg: LocalizeConfig
-) -> list[tuple[int, int]]:
+) -> list[tuple[int, int, int]]:
     """Per step t >= 1, (the filter with its own belief, the filter with the perfect prior, the
     same likelihood on its own), each 0 = correct, 1 = one GT hop off, 2 = farther (steps
     without truth left out)."""
