@@ -57,8 +57,9 @@ def run_one(
 
     sys.path.insert(0, str(ROOT))
     from pipeline.config import LocalizeConfig
-    from pipeline.localize import BPLFilter, TransitionModel
+    from pipeline.replay.bpl import BPLFilter
     from pipeline.replay.sources.sim import synthetic_graph, synthetic_walk
+    from pipeline.replay.transition import TransitionModel
 
     rss_base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # after the imports
     rng = np.random.default_rng(seed)

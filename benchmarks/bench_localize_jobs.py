@@ -36,9 +36,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from pipeline import timings  # noqa: E402
 from pipeline.artifacts import git_commit, read_meta  # noqa: E402
-from pipeline.report import machine_info  # noqa: E402
+from pipeline.report import machine_info, timings  # noqa: E402
 
 MODES = ("method", "stream")
 REPLAY_RULES = ("localize", "localize_clean", "localize_perturbed")

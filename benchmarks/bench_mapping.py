@@ -69,8 +69,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 DEFAULT_SACRE_COEUR = ROOT.parent / "shared" / "data" / "sacre_coeur"
-STAGE_ORDER = ["ingest", "features", "descriptors", "calibrate", "retrieval", "verify", "graph", "export"]
-CORE_STAGES = ["calibrate", "retrieval", "verify"]  # the stages where the two methods differ in work
+STAGE_ORDER = ["ingest", "features", "describe", "calibrate", "retrieve", "verify", "prune", "export"]
+CORE_STAGES = ["calibrate", "retrieve", "verify"]  # the stages where the two methods differ in work
 TARGET_PAIRS_PER_IMAGE = 8.0
 TARGET_TIME_RATIO = 1.0 / 3.0
 SAMPLE_INTERVAL_S = 0.2

@@ -25,9 +25,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pipeline.perturb import CONDITIONS  # noqa: E402
 from pipeline.replay.baselines import DISTINCT_METHODS  # noqa: E402
 from pipeline.report.localization import PAPER_LOCALIZATION  # noqa: E402
+from pipeline.sim.perturb import CONDITIONS  # noqa: E402
 
 METHODS = [*DISTINCT_METHODS, "bpl-pyr2", "vpr-pyr2"]  # every method that differs from plain BPL
 SOURCES = {"kitti": "kitti_seq1", "corr": "corridor"}

@@ -2,7 +2,7 @@
 
 Each world is a loop or a grid with shortcuts, two map vertices per GT node, 30 % of the nodes
 aliased to another node, and a noisy random walk (see ``pipeline.replay.sources.sim``). It is
-written as a RUN + DATASET pair and replayed with the public ``pipeline.localize.main`` (the
+written as a RUN + DATASET pair and replayed with the public ``pipeline.replay.localize.main`` (the
 stream ships its query descriptors). Writes ``reports/localization/synthetic.{md,json}``.
 
     python benchmarks/replay_synthetic.py [--seeds 3] [--noise 2.2]
@@ -37,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.artifacts import git_commit, write_json
     from pipeline.config import LocalizeConfig
-    from pipeline.localize import main as localize
+    from pipeline.replay.localize import main as localize
     from pipeline.replay.sources.sim import make_world, write_synthetic
 
     start = time.time()

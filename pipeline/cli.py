@@ -81,16 +81,16 @@ def cmd_paths(args: argparse.Namespace) -> int:
 
 
 def cmd_perturb(args: argparse.Namespace) -> int:
-    from pipeline import noise
+    from pipeline.sim import perturb
 
-    out = noise.main(Path(args.dataset), Path(args.out), seed=args.seed)
+    out = perturb.main(Path(args.dataset), Path(args.out), seed=args.seed)
     print(f"+noise copy written to {out}")
     return 0
 
 
 def cmd_build(args: argparse.Namespace) -> int:
-    from pipeline import build
     from pipeline.config import build_config
+    from pipeline.mapping import build
 
     sections = _config_sections(args)
     cfg = build_config(args.preset, sections.get("build", {}))
@@ -112,7 +112,7 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
 
-    fn = _stage("pipeline.colmap_export", "reconstruct", "reconstruct")
+    fn = _stage("pipeline.mapping.export", "reconstruct", "reconstruct")
     out = fn(_existing_run(args.run), threads=args.threads)
     print(f"reconstruction written to {out}")
     return 0
@@ -156,7 +156,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
     from pipeline.config import LocalizeConfig
 
     cfg = _section_config(args, "localize", LocalizeConfig)
-    fn = _stage("pipeline.localize", "main_methods", "localize")
+    fn = _stage("pipeline.replay.localize", "main_methods", "localize")
     methods = [m.strip() for m in args.method.split(",")]
     outs = fn(cfg, _existing_run(args.run), Path(args.stream), args.condition, methods, args.output)
     for out in outs:
@@ -170,7 +170,7 @@ def cmd_navigate(args: argparse.Namespace) -> int:
 
     cfg = _section_config(args, "navigate", NavigateConfig)
     loc = _section_config(args, "localize", LocalizeConfig)
-    fn = _stage("pipeline.plan", "main", "navigate")
+    fn = _stage("pipeline.replay.plan", "main", "navigate")
     out = fn(cfg, loc, _existing_run(args.run), DatasetLayout(Path(args.world)), args.episodes)
     print(f"navigation episodes written to {out}")
     return 0
@@ -215,13 +215,13 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from pipeline import inspect as insp
+    from pipeline.report import inspect as insp
 
     return insp.main(Path(args.run), as_json=args.json)
 
 
 def cmd_timings(args: argparse.Namespace) -> int:
-    from pipeline import timings
+    from pipeline.report import timings
 
     print(timings.main(Path(args.workdir), out_dir=args.out, title=args.title, group=args.group), end="")
     return 0
@@ -322,9 +322,15 @@ def make_parser() -> argparse.ArgumentParser:
     b.add_argument("source", metavar="IMAGES_OR_DATASET_DIR", help="a folder of photos, or a dataset directory")
     b.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created)")
     b.add_argument("--preset", help="named preset, e.g. paper, fast, sift, no-msf; chain with '+' (fast+no-msf)")
-    b.add_argument("--force", action="store_true", help="reuse a RUN directory built with another config")
-    b.add_argument("--only", metavar="STAGE", help="run just this stage (its inputs must exist)")
-    b.add_argument("--until", metavar="STAGE", help="stop after this stage")
+    b.add_argument(
+        "--force",
+        action="store_true",
+        help="build into a RUN made with other settings or another source: its run.json is replaced and each stage "
+        "recomputes what its settings' hash says is stale (features and verified pairs under unchanged settings are reused)",
+    )
+    stages = "ingest, features, describe, calibrate, retrieve, verify, prune, export"
+    b.add_argument("--only", metavar="STAGE", help=f"run just this stage (its inputs must exist); stages: {stages}")
+    b.add_argument("--until", metavar="STAGE", help=f"stop after this stage; stages: {stages}")
     b.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler address for verification")
     b.add_argument(
         "--feature-cache", metavar="DIR", help="share local features with other runs: RUN/features links to DIR"

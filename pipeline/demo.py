@@ -24,7 +24,7 @@ DEMO_SIM = SimConfig(width=320, height=240, scale=0.5, streams=1, stream_frames=
 
 
 def main(out: Path, scene: str = "home-0", preset: str = "fast", fresh: bool = False) -> int:
-    from pipeline import build
+    from pipeline.mapping import build
 
     t0 = time.perf_counter()
     out = Path(out)
@@ -62,7 +62,7 @@ def main(out: Path, scene: str = "home-0", preset: str = "fast", fresh: bool = F
     streams = world.stream_names()
     if streams:
         print(f"[4/4] localize stream '{streams[0]}' with BPL -> {run.localization_dir}")
-        from pipeline.localize import main as localize
+        from pipeline.replay.localize import main as localize
 
         loc_out = localize(LocalizeConfig(), run, world.stream(streams[0]))
         summary_path = Path(loc_out).with_suffix(".json")

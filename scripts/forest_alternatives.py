@@ -44,9 +44,9 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json, read_table
-from pipeline.descriptors.encode import run_build_config
 from pipeline.evaluate import metrics as em
-from pipeline.graph import maximum_spanning_forest, prune
+from pipeline.mapping.descriptors.encode import run_build_config
+from pipeline.mapping.prune import maximum_spanning_forest, prune
 
 LOOP_RULES = ((2, 60), (4, 30), (6, 20), (8, 10))  # (forest hops apart >=, inliers >=)
 

@@ -24,20 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import localize as loc
 from pipeline.artifacts import RunLayout, read_table
 from pipeline.config import LocalizeConfig
-from pipeline.perturb import CONDITIONS
-from pipeline.replay import baselines, metrics
+from pipeline.replay import baselines, bpl, driver, likelihood, mapdata, metrics, queries
+from pipeline.sim.perturb import CONDITIONS
 
-ORIGINAL = loc.distances_to
+ORIGINAL = likelihood.distances_to
 
 
-def crop_descriptors(run: RunLayout, md: loc.MapData, keep: float, cache_dir: Path) -> np.ndarray:
+def crop_descriptors(run: RunLayout, md: mapdata.MapData, keep: float, cache_dir: Path) -> np.ndarray:
     """[N x D] descriptors of the central ``keep`` crop of every map vertex's image (cached)."""
     import cv2
 
-    from pipeline.descriptors import QueryEncoder
+    from pipeline.mapping.descriptors import QueryEncoder
 
     key = hashlib.sha256(str(run.root.resolve()).encode()).hexdigest()[:12]
     path = cache_dir / f"{key}-{keep:g}.npy"
@@ -48,7 +47,7 @@ def crop_descriptors(run: RunLayout, md: loc.MapData, keep: float, cache_dir: Pa
     enc = QueryEncoder(run)
     out = []
     for vid in md.vertex_ids.tolist():
-        rgb = loc._read_rgb(root / images.loc[int(vid), "path"])
+        rgb = queries.read_rgb(root / images.loc[int(vid), "path"])
         h, w = rgb.shape[:2]
         cw, ch = round(w * keep), round(h * keep)
         x0, y0 = (w - cw) // 2, (h - ch) // 2
@@ -73,16 +72,16 @@ class TwoViewDistances:
         rows = np.stack(
             [self.orig(r, descriptors, None, kind) for r in q] + [self.orig(r, self.crop, None, kind) for r in q]
         )
-        gain, offset = loc._scale_match(rows)
-        lo, hi = loc._quantiles(rows[0], (0.025, 0.975))
+        gain, offset = likelihood.match_scales(rows)
+        lo, hi = likelihood.quantiles(rows[0], (0.025, 0.975))
         offset = offset.copy()
         offset[q.shape[0] :] += self.margin * (hi - lo)
-        return loc._matched_min(rows, (gain, offset))
+        return likelihood.matched_min(rows, (gain, offset))
 
 
 def accuracy(run: RunLayout, stream_dir: Path, condition: str, method: str) -> float:
-    inp = loc.replay_inputs(LocalizeConfig(), run, stream_dir, condition, method)
-    res = loc.replay(baselines.make_localizer(method, inp.cfg, inp.map), inp.queries, desc=method)
+    inp = driver.replay_inputs(LocalizeConfig(), run, stream_dir, condition, method)
+    res = driver.replay(baselines.make_localizer(method, inp.cfg, inp.map), inp.queries, desc=method)
     correct = metrics.correct_frames(inp.map.vertex_node[res["estimate"]], inp.true_node, inp.valid)
     return float(np.mean([bool(c) for c in correct if c is not None]))
 
@@ -103,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     crops = {}
     for run in runs:
         first = sorted(run.dataset_root().glob(f"streams/{args.streams}"))[0]
-        crops[run.root] = crop_descriptors(run, loc.load_map(run, first), args.keep, args.cache_dir)
+        crops[run.root] = crop_descriptors(run, mapdata.load_map(run, first), args.keep, args.cache_dir)
     print(f"| views | margin | method | {' | '.join(conds)} | mean of the perturbed |")
     print("|---|---|---|" + "---|" * (len(conds) + 1))
     for margin in [None, *[float(m) for m in args.margins.split(",")]]:
@@ -113,12 +112,14 @@ def main(argv: list[str] | None = None) -> int:
                 per_world = []
                 for run in runs:
                     if margin is not None:
-                        loc.distances_to = baselines.distances_to = TwoViewDistances(crops[run.root], margin)
+                        likelihood.distances_to = bpl.distances_to = baselines.distances_to = TwoViewDistances(
+                            crops[run.root], margin
+                        )
                     try:
                         streams = sorted(run.dataset_root().glob(f"streams/{args.streams}"))
                         per_world.append(np.mean([accuracy(run, sd, cond, method) for sd in streams]))
                     finally:
-                        loc.distances_to = baselines.distances_to = ORIGINAL
+                        likelihood.distances_to = bpl.distances_to = baselines.distances_to = ORIGINAL
                 per_cond.append(float(np.mean(per_world)))
             pert = [a for c, a in zip(conds, per_cond, strict=True) if c != "clean"]
             views = "full" if margin is None else f"full + crop {args.keep:g}"

@@ -30,18 +30,17 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import localize as loc
 from pipeline.artifacts import RunLayout, git_commit
 from pipeline.config import LocalizeConfig, from_dict
-from pipeline.localize import Bonus
-from pipeline.perturb import CONDITIONS
-from pipeline.replay import metrics
+from pipeline.replay import driver, mapdata, metrics
 from pipeline.replay.baselines import VPRLocalizer, make_localizer
+from pipeline.replay.bpl import Bonus
 from pipeline.replay.verified import nearest_candidates, verified_bonus
 from pipeline.report import machine_info
+from pipeline.sim.perturb import CONDITIONS
 
 
-def _bonuses(inp: loc.ReplayInputs, stream_dir: Path, condition: str) -> list[Bonus | None]:
+def _bonuses(inp: driver.ReplayInputs, stream_dir: Path, condition: str) -> list[Bonus | None]:
     """Per frame, the verified likelihood's bonus of a ``-verify`` method (None for the others);
     the counts come from the run's cache when a replay has computed them."""
     cfg, md = inp.cfg, inp.map
@@ -52,7 +51,7 @@ def _bonuses(inp: loc.ReplayInputs, stream_dir: Path, condition: str) -> list[Bo
     return [(cand[t], gain[t]) for t in range(len(cand))]
 
 
-def _grade(est: int, now: set[int], md: loc.MapData) -> int:
+def _grade(est: int, now: set[int], md: mapdata.MapData) -> int:
     if est in now:
         return 0
     return 1 if any(est in md.gt_adjacency.get(v, set()) for v in now) else 2
@@ -64,7 +63,7 @@ def oracle_steps(
     """Per step t >= 1, (the filter with its own belief, the filter with the perfect prior, the
     same likelihood on its own), each 0 = correct, 1 = one GT hop off, 2 = farther (steps
     without truth left out)."""
-    inp = loc.replay_inputs(cfg, run, stream_dir, condition, method)
+    inp = driver.replay_inputs(cfg, run, stream_dir, condition, method)
     md, queries = inp.map, inp.queries
     flt = make_localizer(method, inp.cfg, md)
     single = VPRLocalizer(md.descriptors, inp.cfg)
@@ -121,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         steps: list[tuple[int, int, int]] = []
         for run_dir in args.runs:
             run = RunLayout(run_dir)
-            ds = loc._dataset_for(run, None)
+            ds = mapdata.dataset_for(run, None)
             if ds is None:
                 print(f"error: {run_dir}: no dataset with streams found for this run", file=sys.stderr)
                 return 2

@@ -7,7 +7,7 @@ stage encodes them, and each query
 is given the GT node of its nearest map descriptor (the ``vpr`` baseline). Queries are perturbed
 per condition with the replay's seeded generator, so the frames are the replay's own; with
 ``--pyramid`` the query is also encoded shrunk to 2^-1/2 and a vertex is as far as the nearer
-of the two scales after the scale match of :func:`pipeline.localize.distances_to` (``vpr-pyr2``).
+of the two scales after the scale match of :func:`pipeline.replay.likelihood.distances_to` (``vpr-pyr2``).
 Prints a Markdown table: accuracy per condition (frames of all paths pooled per world, then the
 mean over the worlds) and the mean of the four perturbations.
 
@@ -28,17 +28,17 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import localize as loc
 from pipeline.artifacts import RunLayout, read_table
 from pipeline.config import LocalizeConfig
-from pipeline.descriptors import QueryEncoder
-from pipeline.descriptors.encode import _encode_vlad, _fit
-from pipeline.features import features_hash
-from pipeline.features.extract import extract
-from pipeline.features.image import resize_long_side
-from pipeline.features.store import FeatureStore
-from pipeline.perturb import CONDITIONS
-from pipeline.replay import metrics
+from pipeline.mapping.descriptors import QueryEncoder
+from pipeline.mapping.descriptors.encode import _encode_vlad, _fit
+from pipeline.mapping.features import features_hash
+from pipeline.mapping.features.extract import extract
+from pipeline.mapping.features.image import resize_long_side
+from pipeline.mapping.features.store import FeatureStore
+from pipeline.replay import driver, likelihood, mapdata, metrics
+from pipeline.replay.queries import query_images, query_scales
+from pipeline.sim.perturb import CONDITIONS
 
 
 def query_features(
@@ -54,8 +54,7 @@ def query_features(
     files = [stream_dir / "images" / name for name in frames["file"]]
     size = enc.cfg.features.resize_long_side
     out = [
-        extract(enc.cfg.features, resize_long_side(im, size))[2]
-        for im in loc.query_images(files, condition, seed, scale)
+        extract(enc.cfg.features, resize_long_side(im, size))[2] for im in query_images(files, condition, seed, scale)
     ]
     cache.mkdir(parents=True, exist_ok=True)
     np.savez(path, **{str(i): d for i, d in enumerate(out)})
@@ -65,21 +64,24 @@ def query_features(
 def world_accuracy(run: RunLayout, sizes: list[int], conditions: list[str], pyramid: bool, cache: Path) -> dict:
     """{K: {condition: accuracy}} of single-frame VPR over the run's dataset's node paths."""
     streams = sorted(run.dataset_root().glob("streams/path*"))
-    md = loc.load_map(run, streams[0])
+    md = mapdata.load_map(run, streams[0])
     enc = QueryEncoder(run)
     store = FeatureStore(run.features_dir, features_hash(enc.cfg.features))
     images = read_table(run.images, "images").to_pydict()
     sha = dict(zip(images["image_id"], images["sha256"]))
     local = [store.read(sha[int(v)]).descriptors for v in md.vertex_ids]
     seed = LocalizeConfig().seed
-    scales = loc.query_scales(2 if pyramid else 1)
+    scales = query_scales(2 if pyramid else 1)
     queries = {
         (sd, c): [query_features(enc, sd, c, seed, s, cache) for s in scales] for sd in streams for c in conditions
     }
     truth = {}
     for sd in streams:
         frames = read_table(sd / "frames.parquet", "frames").to_pydict()
-        truth[sd] = ([None if v is None else int(v) for v in frames["node_id"]], loc._valid_sets(sd, len(frames["t"])))
+        truth[sd] = (
+            [None if v is None else int(v) for v in frames["node_id"]],
+            driver.valid_sets(sd, len(frames["t"])),
+        )
     out = {}
     for k in sizes:
         cfg = replace(enc.cfg, descriptors=replace(enc.cfg.descriptors, vocabulary_size=k))
@@ -91,7 +93,9 @@ def world_accuracy(run: RunLayout, sizes: list[int], conditions: list[str], pyra
             for sd in streams:
                 per_scale = [_encode_vlad(vocabulary, q) for q in queries[(sd, c)]]
                 q = np.stack(per_scale, axis=1)  # [F x S x D]
-                nearest = [int(np.argmin(loc.distances_to(row if len(scales) > 1 else row[0], mapdesc))) for row in q]
+                nearest = [
+                    int(np.argmin(likelihood.distances_to(row if len(scales) > 1 else row[0], mapdesc))) for row in q
+                ]
                 correct += metrics.correct_frames(md.vertex_node[nearest], *truth[sd])
             acc[c] = float(np.mean([bool(x) for x in correct if x is not None]))
         out[k] = acc

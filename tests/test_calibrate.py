@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.calibrate import choose_anchors, derive_thresholds, two_means
 from pipeline.config import CalibrationConfig, build_config
 from pipeline.errors import UserError
+from pipeline.mapping.calibrate import choose_anchors, derive_thresholds, two_means
 
 
 def test_two_well_separated_groups_give_midpoint_tau_and_max_distance() -> None:
@@ -75,7 +75,7 @@ def test_anchors_farthest_neighbour_matches_brute_force() -> None:
 
 
 def test_stage_writes_json_samples_and_plot(tmp_path: Path) -> None:
-    from pipeline import calibrate
+    from pipeline.mapping import calibrate
     from tests.test_verify import mnn_cfg, table, warped_images, write_run
 
     cfg = mnn_cfg()
@@ -109,8 +109,8 @@ def test_stage_writes_json_samples_and_plot(tmp_path: Path) -> None:
 
 def test_log_space_split_keeps_ordinary_overlaps_in_the_high_cluster() -> None:
     """Two near-duplicates (111, 238 inliers) must not push every ordinary overlap into S_l."""
-    from pipeline.calibrate import derive_thresholds
     from pipeline.config import CalibrationConfig
+    from pipeline.mapping.calibrate import derive_thresholds
 
     inliers = np.array([0] * 60 + [1, 2] + [9, 10, 14, 15, 15, 21, 25] + [111, 238], np.float64)
     distances = np.where(inliers > 5, 1.0 + inliers / 1000.0, 1.5)
@@ -146,7 +146,7 @@ def test_too_few_nonzero_pairs_fall_back() -> None:
 def test_degenerate_anchors_are_retried_with_another_pair(tmp_path: Path, monkeypatch) -> None:
     from dataclasses import replace
 
-    from pipeline import calibrate
+    from pipeline.mapping import calibrate
     from tests.test_verify import mnn_cfg, table, warped_images, write_run
 
     imgs = warped_images(per_group=3)

@@ -6,9 +6,10 @@ import json
 
 import pytest
 
-from pipeline import build, cli
+from pipeline import cli
 from pipeline.artifacts import RunLayout, read_json, write_json, write_table
 from pipeline.config import build_config
+from pipeline.mapping import build
 
 COMMANDS = [
     "simulate",
@@ -130,22 +131,19 @@ def test_algorithm_version_bump_redoes_the_stage_and_what_follows(image_folder, 
 
     run = RunLayout(tmp_path / "run")
     cfg = build_config("fast")
-    build.main(cfg, image_folder, run.root, until="descriptors")
+    build.main(cfg, image_folder, run.root, until="describe")
     before = {p: read_meta(p)["config_hash"] for p in (run.images, run.descriptors)}
     mtime = run.descriptors.stat().st_mtime_ns
     stages = read_json(run.run_json)["stages"]
-    build.main(cfg, image_folder, run.root, until="descriptors")  # same code: nothing redone
+    build.main(cfg, image_folder, run.root, until="describe")  # same code: nothing redone
     assert run.descriptors.stat().st_mtime_ns == mtime
     again = read_json(run.run_json)["stages"]
     # an up-to-date stage keeps the time of the computation that made its output, and says it checked
-    assert again["descriptors"]["wall_time_s"] == stages["descriptors"]["wall_time_s"]
-    assert (
-        again["descriptors"]["finished_at"] == stages["descriptors"]["finished_at"]
-        and "checked_at" in again["descriptors"]
-    )
+    assert again["describe"]["wall_time_s"] == stages["describe"]["wall_time_s"]
+    assert again["describe"]["finished_at"] == stages["describe"]["finished_at"] and "checked_at" in again["describe"]
     bumped = {**config_mod.ALGORITHM_VERSIONS, "descriptors": config_mod.ALGORITHM_VERSIONS["descriptors"] + 1}
     monkeypatch.setattr(config_mod, "ALGORITHM_VERSIONS", bumped)  # encode.py imports it per call
-    build.main(cfg, image_folder, run.root, until="descriptors")
+    build.main(cfg, image_folder, run.root, until="describe")
     assert read_meta(run.images)["config_hash"] == before[run.images]  # upstream untouched
     assert read_meta(run.descriptors)["config_hash"] != before[run.descriptors]  # the bumped stage redone
 
@@ -156,12 +154,12 @@ def test_runs_sharing_a_feature_cache_share_the_vlad_descriptors(image_folder, t
     from PIL import Image
 
     from pipeline.artifacts import read_table
-    from pipeline.descriptors import encode
+    from pipeline.mapping.descriptors import encode
 
     cfg = build_config("fast")
     cache = tmp_path / "cache" / "features"
     first = RunLayout(tmp_path / "first")
-    build.main(cfg, image_folder, first.root, until="descriptors", feature_cache=cache)
+    build.main(cfg, image_folder, first.root, until="describe", feature_cache=cache)
     entries = list((cache / "vlad").iterdir())
     assert len(entries) == 1 and (entries[0] / "descriptors.parquet").is_file()
 
@@ -170,7 +168,7 @@ def test_runs_sharing_a_feature_cache_share_the_vlad_descriptors(image_folder, t
 
     monkeypatch.setattr(encode, "_fit", no_fit)
     second = RunLayout(tmp_path / "second")  # another method on the same images: copies, computes nothing
-    build.main(build_config("fast+no-msf"), image_folder, second.root, until="descriptors", feature_cache=cache)
+    build.main(build_config("fast+no-msf"), image_folder, second.root, until="describe", feature_cache=cache)
     assert second.descriptors.read_bytes() == first.descriptors.read_bytes()
     assert second.vocabulary.read_bytes() == first.vocabulary.read_bytes()
     monkeypatch.undo()
@@ -180,6 +178,6 @@ def test_runs_sharing_a_feature_cache_share_the_vlad_descriptors(image_folder, t
     shutil.copytree(image_folder, grown)
     Image.open(next(image_folder.glob("*.jpg"))).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(grown / "new.jpg")
     third = RunLayout(tmp_path / "third")
-    build.main(cfg, grown, third.root, until="descriptors", feature_cache=cache)
+    build.main(cfg, grown, third.root, until="describe", feature_cache=cache)
     assert len(list((cache / "vlad").iterdir())) == 2
     assert read_table(third.descriptors, "descriptors").num_rows == 7

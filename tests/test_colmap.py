@@ -19,7 +19,7 @@ import pytest
 from pipeline.artifacts import RunLayout, read_table, write_json, write_table
 from pipeline.config import build_config
 from pipeline.errors import UserError
-from pipeline.features.store import LocalFeatures
+from pipeline.mapping.features.store import LocalFeatures
 
 W, H, F = 640, 480, 420.0
 
@@ -46,7 +46,7 @@ def scene_run(root: Path, n_cams: int = 6, known_camera: bool = True, seed: int 
     run = RunLayout(root / "run")
     run.root.mkdir()
     run.run_json.write_text(json.dumps({"images_root": str(img_dir), "dataset_root": str(dataset)}))
-    from pipeline.matching import feature_store
+    from pipeline.mapping.matching import feature_store
 
     store = feature_store(cfg, run.features_dir)
     rows: dict[str, list] = {
@@ -88,13 +88,13 @@ def scene_run(root: Path, n_cams: int = 6, known_camera: bool = True, seed: int 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory):
-    from pipeline import colmap_export, graph, verify
+    from pipeline.mapping import export, prune, verify
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     run, cfg = scene_run(tmp_path_factory.mktemp("colmap"))
     verify.main(cfg, run)
-    graph.main(cfg, run)
-    colmap_export.main(cfg, run)
+    prune.main(cfg, run)
+    export.main(cfg, run)
     return run, cfg
 
 
@@ -111,7 +111,7 @@ def test_database_reads_back(exported) -> None:
         cam = db.read_all_cameras()[0]
         assert cam.has_prior_focal_length and cam.focal_length_x == pytest.approx(F)
         images = {im.name: im.image_id for im in db.read_all_images()}
-        from pipeline.matching import feature_store
+        from pipeline.mapping.matching import feature_store
 
         store = feature_store(cfg, run.features_dir)
         meta = read_table(run.images, "images").to_pandas()
@@ -130,34 +130,34 @@ def test_database_reads_back(exported) -> None:
 
 
 def test_incremental_mapping_registers_images(exported) -> None:
-    from pipeline import colmap_export
+    from pipeline.mapping import export
 
     run, _ = exported
-    colmap_export.reconstruct(run)
+    export.reconstruct(run)
     summary = json.loads((run.sparse_dir / "summary.json").read_text())
     assert summary["registered_images"] >= 3
     assert summary["points"] > 100 and summary["mean_reprojection_error_px"] < 2.0
     # one mapper thread (the default) is repeatable: bundle adjustment sums in a fixed order
-    colmap_export.reconstruct(run)
+    export.reconstruct(run)
     again = json.loads((run.sparse_dir / "summary.json").read_text())
     assert again.pop("_meta")["created_at"] and summary.pop("_meta")  # provenance differs in time only
     assert again == summary
     with pytest.raises(UserError, match="--threads"):
-        colmap_export.reconstruct(run, threads=0)
+        export.reconstruct(run, threads=0)
 
 
 def test_unknown_camera_gives_one_camera_per_image(tmp_path: Path) -> None:
     import pycolmap
 
-    from pipeline import colmap_export, graph, verify
+    from pipeline.mapping import export, prune, verify
 
     run, cfg = scene_run(tmp_path, n_cams=3, known_camera=False)
     verify.main(cfg, run)
-    graph.main(cfg, run)
+    prune.main(cfg, run)
     # drop the stored matches: the export matches the pairs again from the feature store
     for p in run.verify_chunks.rglob("*.npz"):
         p.unlink()
-    colmap_export.main(cfg, run)
+    export.main(cfg, run)
     db = pycolmap.Database.open(str(run.colmap_db))
     try:
         cams = db.read_all_cameras()
@@ -184,8 +184,8 @@ def test_sacre_coeur_real_photos(tmp_path: Path) -> None:
     files = sorted(src.glob("*.jpg"))
     if len(files) < 5:
         pytest.skip("../shared/data/sacre_coeur is not available")
-    from pipeline import colmap_export, graph, verify
-    from pipeline.matching import feature_store
+    from pipeline.mapping import export, prune, verify
+    from pipeline.mapping.matching import feature_store
 
     cfg = build_config(
         "sift", {"verify": {"workers": 1, "mnn_max_ratio": 0.95}, "graph": {"fixed_tau": 20, "msf": False}}
@@ -213,8 +213,8 @@ def test_sacre_coeur_real_photos(tmp_path: Path) -> None:
         ).to_dict("list"),
     )
     verify.main(cfg, run)
-    graph.main(cfg, run)
-    colmap_export.main(cfg, run)
-    colmap_export.reconstruct(run)
+    prune.main(cfg, run)
+    export.main(cfg, run)
+    export.reconstruct(run)
     summary = json.loads((run.sparse_dir / "summary.json").read_text())
     assert summary["registered_images"] >= 3

@@ -15,13 +15,13 @@ from skimage import data
 
 from pipeline import artifacts
 from pipeline.config import BuildConfig, DescriptorsConfig, FeaturesConfig, to_dict
-from pipeline.descriptors import QueryEncoder, encode_collection, l2_normalise, main, vlad
-from pipeline.descriptors.checkpoint import load_checkpoint, save_checkpoint
-from pipeline.descriptors.cnn import GlobalNet, NetEncoder
-from pipeline.descriptors.vlad import Vocabulary, fit_vocabulary, sample_indices
 from pipeline.errors import UserError
-from pipeline.features import load_image
-from pipeline.features import main as features_main
+from pipeline.mapping.descriptors import QueryEncoder, encode_collection, l2_normalise, main, vlad
+from pipeline.mapping.descriptors.checkpoint import load_checkpoint, save_checkpoint
+from pipeline.mapping.descriptors.cnn import GlobalNet, NetEncoder
+from pipeline.mapping.descriptors.vlad import Vocabulary, fit_vocabulary, sample_indices
+from pipeline.mapping.features import load_image
+from pipeline.mapping.features import main as features_main
 
 torch.set_num_threads(1)
 SIZE = 160

@@ -13,9 +13,9 @@ from skimage import data
 
 from pipeline import artifacts
 from pipeline.config import BuildConfig, FeaturesConfig, to_dict
-from pipeline.features import FeatureStore, features_hash, load_image, main
-from pipeline.features import extract as extract_mod
-from pipeline.features.extract import extract, extract_image
+from pipeline.mapping.features import FeatureStore, features_hash, load_image, main
+from pipeline.mapping.features import extract as extract_mod
+from pipeline.mapping.features.extract import extract, extract_image
 
 torch.set_num_threads(1)
 

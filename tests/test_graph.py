@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import GraphConfig, LoopRule
-from pipeline.graph import graph_stats, kmeans_tau_add, maximum_spanning_forest, prune
+from pipeline.mapping.prune import graph_stats, kmeans_tau_add, maximum_spanning_forest, prune
 
 
 def arrays(edges: list[tuple[int, int, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -90,7 +90,7 @@ def test_none_rule_and_no_msf() -> None:
 def test_stats_against_networkx(monkeypatch: pytest.MonkeyPatch) -> None:
     import pandas as pd
 
-    from pipeline import graph
+    from pipeline.mapping import prune
 
     e = pd.DataFrame({"i": [0, 1, 2, 5], "j": [1, 2, 3, 6]})
     s = graph_stats(np.arange(8), e)
@@ -99,8 +99,8 @@ def test_stats_against_networkx(monkeypatch: pytest.MonkeyPatch) -> None:
     path = nx.path_graph(4)
     assert s["avg_shortest_path"] == pytest.approx(nx.average_shortest_path_length(path))
     assert s["diameter"] == nx.diameter(path) and s["mean_degree"] == pytest.approx(1.0)
-    monkeypatch.setattr(graph, "_EXACT_PATHS_MAX", 200)
-    monkeypatch.setattr(graph, "_PATH_SAMPLES", 20)
+    monkeypatch.setattr(prune, "_EXACT_PATHS_MAX", 200)
+    monkeypatch.setattr(prune, "_PATH_SAMPLES", 20)
     big = nx.path_graph(300)
     s = graph_stats(np.arange(300), pd.DataFrame({"i": [a for a, _ in big.edges()], "j": [b for _, b in big.edges()]}))
     assert s["paths_estimated"] and 150 <= s["diameter"] <= 299 and s["avg_shortest_path"] > 50

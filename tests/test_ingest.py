@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline import build
 from pipeline.artifacts import RunLayout, read_table
 from pipeline.config import build_config
 from pipeline.errors import UserError
+from pipeline.mapping import build
 
 from .conftest import textured_image
 

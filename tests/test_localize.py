@@ -12,16 +12,10 @@ import scipy.sparse as sp
 
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
-from pipeline.localize import (
-    BPLFilter,
-    TransitionModel,
-    _scale_match,
-    adaptive_lambda,
-    distances_to,
-    normalized_entropy,
-    piecewise_w_p,
-)
+from pipeline.replay.bpl import BPLFilter, normalized_entropy, piecewise_w_p
+from pipeline.replay.likelihood import adaptive_lambda, distances_to, match_scales
 from pipeline.replay.sources.sim import make_world
+from pipeline.replay.transition import TransitionModel
 
 
 def _random_graph(seed: int, n: int = 25, p: float = 0.12) -> nx.Graph:
@@ -114,7 +108,7 @@ def test_distances_of_a_query_pyramid_are_scale_matched_then_the_minimum() -> No
     # a row whose distances are an affine map of row 0's (a shorter copy of it) matches row 0 exactly
     np.testing.assert_allclose(distances_to(np.stack([rows[0], 0.5 * rows[0]]), z), single[0], atol=1e-5)
     # a match computed elsewhere (a vertex sample) is applied as given
-    g, o = _scale_match(np.stack([distances_to(r, z[:100]) for r in rows]))
+    g, o = match_scales(np.stack([distances_to(r, z[:100]) for r in rows]))
     np.testing.assert_allclose(
         distances_to(rows, z[100:], scale_match=(g, o)), (single[:, 100:] * g[:, None] + o[:, None]).min(0), atol=1e-5
     )

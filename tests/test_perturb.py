@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from pipeline.perturb import CONDITIONS, apply_condition, mapping_noise, motion_blur_kernel
+from pipeline.sim.perturb import CONDITIONS, apply_condition, mapping_noise, motion_blur_kernel
 
 
 def _img() -> np.ndarray:

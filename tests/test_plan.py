@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pipeline.config import LocalizeConfig, NavigateConfig
-from pipeline.localize import BPLFilter, TransitionModel
-from pipeline.plan import (
+from pipeline.replay.bpl import BPLFilter
+from pipeline.replay.plan import (
     BASSPlanner,
     OracleController,
     bottleneck,
@@ -20,6 +20,7 @@ from pipeline.plan import (
     run_episode,
     widest_path,
 )
+from pipeline.replay.transition import TransitionModel
 
 
 @pytest.mark.parametrize("seed", range(12))

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline import localize
 from pipeline.artifacts import RunLayout, read_table, write_table
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
-from pipeline.replay import metrics
+from pipeline.locks import file_lock
+from pipeline.replay import driver, localize, mapdata, metrics, queries, transition
 from pipeline.replay.baselines import METHODS, method_config
 from pipeline.replay.sources import corridor, folder_csv, kitti
 from pipeline.replay.sources.sim import make_world, write_synthetic
@@ -65,8 +65,8 @@ def test_main_methods_replays_a_list_in_one_call(synthetic, tmp_path, monkeypatc
     _world, run, ds = synthetic
     pattern = str(tmp_path / "walk__clean__{method}.parquet")
     loads = []
-    real_load = localize.load_map
-    monkeypatch.setattr(localize, "load_map", lambda *a, **k: loads.append(a) or real_load(*a, **k))
+    real_load = mapdata.load_map
+    monkeypatch.setattr(driver, "load_map", lambda *a, **k: loads.append(a) or real_load(*a, **k))
     outs = localize.main_methods(LocalizeConfig(), run, ds.stream("walk"), "clean", ["vpr", "bpl-k1"], pattern)
     assert len(loads) == 1  # the map is read once for the whole list
     monkeypatch.undo()
@@ -152,7 +152,7 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
         calls.append(condition if scale == 1.0 else (condition, round(scale, 3)))
         return world.queries[: len(files)] * scale  # scale-dependent, so the pyramid's rows differ
 
-    monkeypatch.setattr(localize, "_encode_frames", fake_encode)
+    monkeypatch.setattr(queries, "_encode_frames", fake_encode)
     localize.main(LocalizeConfig(), run, stream, condition="rotation")
     localize.main(LocalizeConfig(), run, stream, condition="rotation", method="vpr")
     assert calls == ["rotation"]  # the second method reused the cached descriptors
@@ -164,7 +164,7 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
 
     lock = run.localization_dir / "queries" / "cam-rot+gauss.lock"
     results = []
-    with localize._exclusive(lock):  # another replay is encoding
+    with file_lock(lock):  # another replay is encoding
         worker = threading.Thread(
             target=lambda: results.append(localize.main(LocalizeConfig(), run, stream, condition="rot+gauss"))
         )
@@ -181,8 +181,8 @@ def test_encoder_path_caches_query_descriptors(synthetic, tmp_path, monkeypatch)
     assert (run.localization_dir / "queries" / "cam-rotation-x0.500.parquet").is_file()
     localize.main(LocalizeConfig(), run, stream, condition="rotation", method="bpl-pyr2")
     assert len(calls) == 4  # both scales cached
-    q = localize.query_descriptors(
-        localize.load_map(run, stream), stream, 80, frames.column("file").to_pylist(), "rotation", 0, pyramid=3
+    q = queries.query_descriptors(
+        mapdata.load_map(run, stream), stream, 80, frames.column("file").to_pylist(), "rotation", 0, pyramid=3
     )
     assert q.shape == (80, 3, world.queries.shape[1])
     assert np.allclose(q[:, 1], world.queries[:80] * 2**-0.5, atol=1e-6)
@@ -195,10 +195,10 @@ def test_query_pyramid_configs_and_scales() -> None:
     k2 = method_config("bpl-k2-pyr2", cfg)
     assert (k2.hops, k2.query_pyramid) == (2, 2)
     assert method_config("vpr-pyr2", cfg).query_pyramid == 2
-    assert localize.query_scales(1) == (1.0,)
-    assert np.allclose(localize.query_scales(3), (1.0, 0.70710678, 0.5))
+    assert queries.query_scales(1) == (1.0,)
+    assert np.allclose(queries.query_scales(3), (1.0, 0.70710678, 0.5))
     with pytest.raises(UserError, match="query_pyramid"):
-        localize.query_scales(0)
+        queries.query_scales(0)
     with pytest.raises(UserError, match="unknown method"):
         method_config("magic-pyr2", cfg)
 
@@ -209,14 +209,14 @@ def test_query_images_share_the_perturbation_draws_across_scales(tmp_path) -> No
     for i in range(3):
         files.append(tmp_path / f"{i}.png")
         Image.fromarray(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)).save(files[-1])
-    full = list(localize.query_images(files, "rot+crop", seed=7))
-    small = list(localize.query_images(files, "rot+crop", seed=7, scale=0.5))
+    full = list(queries.query_images(files, "rot+crop", seed=7))
+    small = list(queries.query_images(files, "rot+crop", seed=7, scale=0.5))
     assert [im.shape for im in full] == [(48, 64, 3)] * 3
     assert [im.shape for im in small] == [(24, 32, 3)] * 3
     # the same perturbed frames, only shrunk: the draws do not depend on the scale
-    assert all(np.array_equal(localize._shrink(f, 0.5), s) for f, s in zip(full, small))
+    assert all(np.array_equal(queries.shrink(f, 0.5), s) for f, s in zip(full, small))
     assert not np.array_equal(full[0], np.asarray(Image.open(files[0])))  # perturbed
-    clean = next(localize.query_images(files, "clean", seed=7))
+    clean = next(queries.query_images(files, "clean", seed=7))
     assert np.array_equal(clean, np.asarray(Image.open(files[0])))
 
 
@@ -228,7 +228,7 @@ def test_kidnapped_stream_reports_reconvergence(synthetic, tmp_path) -> None:
     metrics.kidnap_stream(src, out_dir, (0, 40), (60, 80))
     rows, k = metrics.kidnap_indices(80, (0, 40), (60, 80))
     assert k == 40
-    _, q = localize._read_descriptor_table(out_dir / "descriptors.parquet")
+    _, q = queries.read_descriptor_table(out_dir / "descriptors.parquet")
     np.testing.assert_array_equal(q, world.queries[rows])
     f = read_table(out_dir / "frames.parquet", "frames").to_pydict()
     assert len(f["t"]) == 60 and np.all(np.diff(f["t"]) > 0)
@@ -255,7 +255,7 @@ def test_metrics_by_hand() -> None:
 
 def test_route_support_by_hand() -> None:
     # map: vertices 0-1-2-3-4 in a chain, vertex 5 isolated; nodes: 0->10, 1->10, 2->11, 3->12, 4->13, 5->14
-    adjacency = localize.adjacency_matrix(6, np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4]))
+    adjacency = transition.adjacency_matrix(6, np.array([0, 1, 2, 3]), np.array([1, 2, 3, 4]))
     vertex_node = np.array([10, 10, 11, 12, 13, 14])
     # steps: 10->11 (1 hop from vertex 1), 11->13 (2 hops), 13->14 (isolated), 14->15 (no vertex);
     # repeated nodes and unknown frames are not steps

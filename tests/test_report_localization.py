@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import localize
 from pipeline.artifacts import DatasetLayout, RunLayout
 from pipeline.config import LocalizeConfig
+from pipeline.replay import localize
 from pipeline.replay.sources.sim import make_world, write_synthetic
 from pipeline.report import localization as locrep
 

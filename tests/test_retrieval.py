@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.artifacts import write_json
-from pipeline.retrieval import degree_stats, radius_pairs, topk_pairs
+from pipeline.mapping.retrieve import degree_stats, radius_pairs, topk_pairs
 
 
 @pytest.fixture
@@ -75,7 +75,7 @@ def test_selection_and_distances_are_the_exact_numpy_ones() -> None:
     """Ties in the exact distance are broken by index, the same with 1 or 2 FAISS threads."""
     import faiss
 
-    from pipeline.retrieval import exact_distances
+    from pipeline.mapping.retrieve import exact_distances
 
     rng = np.random.default_rng(3)
     v = rng.normal(size=(400, 64)).astype(np.float32)
@@ -97,37 +97,37 @@ def test_selection_and_distances_are_the_exact_numpy_ones() -> None:
 
 
 def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
-    from pipeline import retrieval
     from pipeline.config import build_config
+    from pipeline.mapping import retrieve
     from tests.test_verify import table, warped_images, write_run
 
     cfg = build_config("sift", {"retrieval": {"max_per_image": 1}})
     run = write_run(tmp_path, cfg, warped_images(per_group=3))
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 0.2})
-    retrieval.main(cfg, run)
+    retrieve.main(cfg, run)
     c = table(run.candidates, "candidates")
     assert len(c) > 0 and (c["i"] < c["j"]).all() and (c["distance"] <= 0.2 + 1e-6).all()
     assert (c["j"] // 3 == c["i"] // 3).all()  # only images of the same picture are within the radius
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 2.0})
     wide = build_config("sift", {"retrieval": {"max_per_image": 0}})
-    retrieval.main(wide, run)
+    retrieve.main(wide, run)
     assert len(table(run.candidates, "candidates")) == 9 * 8 // 2
     meta = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run.candidates).metadata[b"ulvn"])
     assert meta["extra"]["per_image"]["max"] == 8
 
 
 def test_min_per_image_keeps_nearest_beyond_a_tight_radius(tmp_path: Path) -> None:
-    from pipeline import retrieval
     from pipeline.config import build_config
+    from pipeline.mapping import retrieve
     from tests.test_verify import table, warped_images, write_run
 
     cfg = build_config("sift", {"retrieval": {"min_per_image": 2}})
     run = write_run(tmp_path, cfg, warped_images(per_group=3))
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 1e-6})  # a radius that holds nothing
-    retrieval.main(cfg, run)
+    retrieve.main(cfg, run)
     c = table(run.candidates, "candidates")
     deg = np.bincount(np.concatenate([c["i"], c["j"]]), minlength=9)
     assert (deg >= 2).all() and len(c) <= 9 * 2
     paper = build_config("sift", {"retrieval": {"min_per_image": 0}})
-    retrieval.main(paper, run)
+    retrieve.main(paper, run)
     assert len(table(run.candidates, "candidates")) == 0

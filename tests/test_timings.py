@@ -9,9 +9,9 @@ import json
 import pyarrow as pa
 import pytest
 
-from pipeline import timings
 from pipeline.artifacts import TABLES
 from pipeline.errors import UserError
+from pipeline.report import timings
 
 
 def _jobs() -> pa.Table:

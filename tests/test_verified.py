@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline import build, localize
 from pipeline.artifacts import RunLayout, read_json, read_meta, read_table
 from pipeline.config import LocalizeConfig, build_config
 from pipeline.errors import UserError
-from pipeline.localize import BPLFilter, TransitionModel
-from pipeline.replay import verified
+from pipeline.mapping import build
+from pipeline.replay import localize, verified
 from pipeline.replay.baselines import VPRLocalizer, make_localizer, method_config
+from pipeline.replay.bpl import BPLFilter
 from pipeline.replay.sources import folder_csv
+from pipeline.replay.transition import TransitionModel
 
 
 def test_log_bonus_by_hand() -> None:
@@ -207,7 +208,7 @@ def test_guided_replay_computes_the_nearest_counts_once(photo_map) -> None:
     """With no cached counts for the nearest, the guided replay computes them from the same
     extracted features as its own candidates, and writes the cache bpl-verify then reads: the
     counts equal those of the batch verification."""
-    from pipeline.localize import replay_inputs
+    from pipeline.replay.driver import replay_inputs
     from pipeline.replay.verified import nearest_candidates, verified_inliers
 
     ds, run = photo_map

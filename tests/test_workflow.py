@@ -11,8 +11,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline import timings
 from pipeline.artifacts import read_json, read_meta, read_table
+from pipeline.report import timings
 
 ROOT = Path(__file__).resolve().parent.parent
 SNAKEMAKE = str(Path(sys.executable).parent / "snakemake")
@@ -242,7 +242,7 @@ def test_real_run_matches_build(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     # The same stages and config give the same artifacts: Snakemake sets OMP_NUM_THREADS per job,
-    # but feature extraction and k-means pin their thread count (pipeline.features.extract), so the
+    # but feature extraction and k-means pin their thread count (pipeline.mapping.features.extract), so the
     # features, descriptors, calibration and map are identical to a plain `build`'s.
     for name in ("images.parquet", "descriptors.parquet", "candidates.parquet", "verified.parquet", "edges.parquet"):
         assert read_meta(run / name)["content"] == read_meta(other / name)["content"], (name, _where_differ(run, other))

@@ -268,9 +268,9 @@ def _verify_top(method):
 
 def replay_order(scene, qcond):
     """The methods of a world + query condition in the order their caches are filled, the order
-    of `pipeline localize` (pipeline.localize.cache_fill_order: guided methods first).
+    of `pipeline localize` (pipeline.replay.localize.cache_fill_order: guided methods first).
     """
-    from pipeline.localize import cache_fill_order
+    from pipeline.replay.localize import cache_fill_order
 
     return cache_fill_order(replay_jobs(scene, qcond), _localize_config())
 

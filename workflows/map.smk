@@ -80,7 +80,7 @@ if MAP_JOBS == "stage":
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="descriptors",
+            until="describe",
 
     use rule map_ingest as map_calibrate with:
         input:
@@ -115,7 +115,7 @@ if MAP_JOBS == "stage":
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="retrieval",
+            until="retrieve",
 
     use rule map_ingest as map_verify with:
         input:
@@ -151,7 +151,7 @@ if MAP_JOBS == "stage":
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="graph",
+            until="prune",
 
 else:
 
@@ -182,7 +182,7 @@ else:
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="graph",
+            until="prune",
         shell:
             MAP_BUILD
 

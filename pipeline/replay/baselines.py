@@ -58,20 +58,12 @@ import scipy.sparse as sp
 
 from pipeline.config import LocalizeConfig
 from pipeline.errors import UserError
-from pipeline.localize import (
-    Bonus,
-    BPLFilter,
-    Localizer,
-    StepResult,
-    TransitionModel,
-    _top,
-    adjacency_matrix,
-    distances_to,
-    normalized_entropy,
-)
+from pipeline.replay.bpl import Bonus, BPLFilter, Localizer, StepResult, normalized_entropy, top_k
+from pipeline.replay.likelihood import distances_to
+from pipeline.replay.transition import TransitionModel, adjacency_matrix
 
 if TYPE_CHECKING:
-    from pipeline.localize import MapData
+    from pipeline.replay.mapdata import MapData
 
 __all__ = [
     "DISTINCT_METHODS",
@@ -201,7 +193,7 @@ def _pseudo_result(score: np.ndarray, lam: float) -> StepResult:
     p = np.exp(logit)
     p /= p.sum()
     est = int(np.argmin(score))
-    return StepResult(est, float(p[est]), normalized_entropy(p), 0.0, _top(-score), p)
+    return StepResult(est, float(p[est]), normalized_entropy(p), 0.0, top_k(-score), p)
 
 
 class VPRLocalizer:
@@ -316,4 +308,4 @@ class PlaceNavFilter:
         self._b = b
         est = int(np.argmax(b))
         h = normalized_entropy(b)
-        return StepResult(est, float(b[est]), h, 1.0, _top(b), b)
+        return StepResult(est, float(b[est]), h, 1.0, top_k(b), b)

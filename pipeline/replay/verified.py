@@ -10,7 +10,7 @@ features RAVEL verified its edges with. For every query frame:
 2. the frame's local features are extracted at the scales :data:`VERIFY_SCALES` (1, 2^-1/2, 1/2
    of its size: a magnified crop shrunk back to the map photo's scale matches it best) and
    matched to each candidate's stored features with the map's own matcher and robust model
-   (:func:`pipeline.matching.match_pair`); a candidate's count is its best over the scales;
+   (:func:`pipeline.mapping.matching.match_pair`); a candidate's count is its best over the scales;
 3. candidate i gets the log-likelihood bonus ``verify_weight * n_i / max(n_max, verify_min_inliers)``
    (n_max: the frame's best count), every other vertex none (:func:`log_bonus`).
 
@@ -44,14 +44,17 @@ import numpy as np
 from pipeline.artifacts import file_fingerprint, fingerprint, is_fresh, read_meta, read_table, write_table
 from pipeline.config import config_hash
 from pipeline.errors import UserError
+from pipeline.locks import file_lock
 from pipeline.log import progress
+from pipeline.replay.queries import shrink
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from pipeline.config import BuildConfig, LocalizeConfig
-    from pipeline.features.store import LocalFeatures
-    from pipeline.localize import BPLFilter, MapData
+    from pipeline.mapping.features.store import LocalFeatures
+    from pipeline.replay.bpl import BPLFilter
+    from pipeline.replay.mapdata import MapData
 
 __all__ = [
     "VERIFY_SCALES",
@@ -84,7 +87,7 @@ def log_bonus(inliers: np.ndarray, weight: float, min_inliers: int) -> np.ndarra
 def nearest_candidates(queries: np.ndarray, md: MapData, top: int, distance: str) -> np.ndarray:
     """[F x M] vertex indices: the ``top`` map vertices nearest to each frame's scale-1 descriptor
     (``queries`` [F x D], or [F x S x D] for a query pyramid, whose first scale is 1), nearest first."""
-    from pipeline.localize import distances_to
+    from pipeline.replay.likelihood import distances_to
 
     q = np.asarray(queries, dtype=np.float32)
     q = q[:, 0] if q.ndim == 3 else q
@@ -101,9 +104,9 @@ def nearest_candidates(queries: np.ndarray, md: MapData, top: int, distance: str
 
 def _map_features(md: MapData) -> tuple[BuildConfig, Callable[[int], LocalFeatures]]:
     """Reader of the stored local features of a map vertex (the run's feature store)."""
-    from pipeline.descriptors.encode import run_build_config
-    from pipeline.matching import feature_store
-    from pipeline.verify import load_image_table
+    from pipeline.mapping.descriptors.encode import run_build_config
+    from pipeline.mapping.matching import feature_store
+    from pipeline.mapping.verify import load_image_table
 
     cfg = run_build_config(md.run)
     store = feature_store(cfg, md.run.features_dir)
@@ -124,14 +127,13 @@ def _map_features(md: MapData) -> tuple[BuildConfig, Callable[[int], LocalFeatur
 
 def _frame_features(cfg: BuildConfig, rgb: np.ndarray) -> list[LocalFeatures]:
     """The local features of one perturbed frame at each of :data:`VERIFY_SCALES`."""
-    from pipeline.features.extract import features_of
-    from pipeline.features.image import resize_long_side
-    from pipeline.localize import _shrink
+    from pipeline.mapping.features.extract import features_of
+    from pipeline.mapping.features.image import resize_long_side
 
     h, w = rgb.shape[:2]
     out = []
     for s in VERIFY_SCALES:
-        small = resize_long_side(np.ascontiguousarray(_shrink(rgb, s)), cfg.features.resize_long_side)
+        small = resize_long_side(np.ascontiguousarray(shrink(rgb, s)), cfg.features.resize_long_side)
         out.append(features_of(cfg.features, small, (w, h)))
     return out
 
@@ -140,7 +142,7 @@ def _best_inliers(
     cfg: BuildConfig, read: Callable[[int], LocalFeatures], scales: list[LocalFeatures], cand: np.ndarray
 ) -> np.ndarray:
     """Best inlier count over the frame's scales (:func:`_frame_features`) against each candidate."""
-    from pipeline.matching import match_pair
+    from pipeline.mapping.matching import match_pair
 
     best = np.zeros(cand.size, np.int32)
     for feats in scales:
@@ -223,14 +225,14 @@ def verified_inliers(
     """Inliers [F x M] of every frame against its ``candidates`` [F x M] (vertex indices), cached
     in the run (module docstring), and the seconds per frame the verification took when it ran
     (read back from the cache otherwise; None if it does not say); the frames are perturbed as the
-    replay's queries are (:func:`pipeline.localize.query_images`, same seed)."""
-    from pipeline.localize import _exclusive, frame_paths, query_images
+    replay's queries are (:func:`pipeline.replay.queries.query_images`, same seed)."""
+    from pipeline.replay.queries import frame_paths, query_images
 
     stream_dir = Path(stream_dir)
     f, m = candidates.shape
     cand_ids = md.vertex_ids[candidates].astype(np.int64)
     cache, chash, fp = _base_cache(md, stream_dir, condition, seed, cand_ids)
-    with _exclusive(cache.with_suffix(".lock")):
+    with file_lock(cache.with_suffix(".lock")):
         cached = _read_base(cache, chash, fp, (f, m))
         if cached is not None:
             return cached
@@ -277,7 +279,7 @@ class GuidedVerification:
         cfg: LocalizeConfig,
         candidates: np.ndarray,
     ) -> None:
-        from pipeline.localize import _exclusive, frame_paths
+        from pipeline.replay.queries import frame_paths
 
         self.md, self.cfg, self.condition = md, cfg, condition
         self.stream_dir = Path(stream_dir)
@@ -286,7 +288,7 @@ class GuidedVerification:
         f, m = self.candidates.shape
         self._cand_ids = md.vertex_ids[self.candidates].astype(np.int64)
         self._base = _base_cache(md, self.stream_dir, condition, cfg.seed, self._cand_ids)
-        with _exclusive(self._base[0].with_suffix(".lock")):
+        with file_lock(self._base[0].with_suffix(".lock")):
             cached = _read_base(*self._base, (f, m))
         self.base_cached = cached is not None
         # the nearest's counts (-1: not yet computed) and the seconds per frame they took
@@ -317,13 +319,12 @@ class GuidedVerification:
         return known
 
     def _load(self) -> None:
-        from pipeline.localize import _exclusive
 
-        with _exclusive(self.cache.with_suffix(".lock")):
+        with file_lock(self.cache.with_suffix(".lock")):
             self.known = self._read_cache()
 
     def _frame(self, t: int) -> np.ndarray:
-        from pipeline.localize import query_images
+        from pipeline.replay.queries import query_images
 
         if self._images is None:  # one seeded draw for the whole stream, as the replay's queries
             self._images = list(query_images(self.paths, self.condition, self.cfg.seed))
@@ -359,13 +360,12 @@ class GuidedVerification:
     def _save_base(self) -> None:
         """Write the nearest's counts computed here to the cache of :func:`verified_inliers`, once
         every frame has them (so ``bpl-verify`` / ``vpr-verify`` reuse them)."""
-        from pipeline.localize import _exclusive
 
         if self.base_cached or (self.inliers < 0).any():
             return
         f = self.inliers.shape[0]
         self.base_seconds = self._base_spent / max(f, 1)
-        with _exclusive(self._base[0].with_suffix(".lock")):
+        with file_lock(self._base[0].with_suffix(".lock")):
             if _read_base(*self._base, self.inliers.shape) is None:  # another replay may have written it
                 _write_base(
                     *self._base, self._cand_ids, self.inliers, self.stream_dir, self.condition, self.base_seconds
@@ -384,9 +384,8 @@ class GuidedVerification:
         self._save_base()
         if not self.verified:
             return
-        from pipeline.localize import _exclusive
 
-        with _exclusive(self.cache.with_suffix(".lock")):
+        with file_lock(self.cache.with_suffix(".lock")):
             merged = self._read_cache()  # keep what another replay wrote meanwhile
             for f, d in enumerate(self.known):
                 merged[f].update(d)

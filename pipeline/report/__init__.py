@@ -32,7 +32,16 @@ from pipeline.artifacts import DatasetLayout, RunLayout, git_commit, read_json, 
 from pipeline.errors import UserError
 from pipeline.report.markdown import PAPER, Section, category_of, fmt, method_key, paper_tables
 
-__all__ = ["PAPER", "collect_run", "machine_info", "main", "paper_tables"]
+__all__ = [
+    "PAPER",
+    "collect_run",
+    "machine_info",
+    "main",
+    "opening_sections",
+    "paper_tables",
+    "provenance_section",
+    "world_generator",
+]
 
 log = logging.getLogger(__name__)
 
@@ -199,7 +208,7 @@ def opening_sections(meta: dict[str, Any]) -> list[Section]:
     return [Section("How this was produced", [str(p) for p in paras])] if paras else []
 
 
-def _provenance(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
+def provenance_section(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
     command = meta.get("command") or " ".join(["python", *sys.argv])
     wall = meta.get("wall_time_s")
     source = meta.get("wall_time_source", "given")
@@ -597,7 +606,7 @@ def main(
             seen[base] = 0
         records.append(rec)
 
-    sections = [*opening_sections(meta), _provenance(meta, records, machine_info())]
+    sections = [*opening_sections(meta), provenance_section(meta, records, machine_info())]
     means = _method_means_table(records)
     if means is not None:
         sections.append(means)

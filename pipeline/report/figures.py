@@ -16,14 +16,14 @@ import numpy as np
 
 from pipeline.artifacts import DatasetLayout, RunLayout, read_json, read_table
 
-__all__ = ["calibration_histograms", "floorplan_graph", "per_world_bars", "pr_scatter"]
+__all__ = ["calibration_histograms", "floorplan_graph", "per_world_bars", "pr_scatter", "pyplot"]
 
 log = logging.getLogger(__name__)
 
 COLOURS = {"tp": "#2a9d3a", "fp": "#d62728", "missed": "#ff9f1c", "camera": "#1f3b73", "wall": "#9a9a9a"}
 
 
-def _plt() -> Any:
+def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -73,7 +73,7 @@ def floorplan_graph(
                 node_xy[idx] = lookup[n]
     missed = true_keys[~np.isin(true_keys, pred_keys)]
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 6.0))
     occ = es.load_occupancy(gt.occupancy, gt.occupancy_json)
     if occ is not None:
@@ -124,7 +124,7 @@ def calibration_histograms(run: RunLayout, out_png: Path, *, title: str = "") ->
     inliers = np.asarray(t["inliers"], dtype=np.float64)
     dist = np.asarray(t["distance"], dtype=np.float64)
     cluster = np.asarray(t["cluster"], dtype=object)
-    plt = _plt()
+    plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9.0, 3.4))
     groups = [("high", "tab:green"), ("low", "tab:gray"), ("none", "tab:blue")]
     bins_i = np.histogram_bin_edges(inliers, bins=30) if inliers.size else 10
@@ -163,7 +163,7 @@ def per_world_bars(records: Sequence[dict[str, Any]], out_png: Path, *, metric: 
     value = {(r["world"], r["method"]): [] for r in rows}
     for r in rows:
         value[(r["world"], r["method"])].append(float(r["metrics"][metric]))
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(5.0, 1.0 + 0.9 * len(worlds) * max(1, len(methods)) * 0.4), 3.6))
     width = 0.8 / len(methods)
     x = np.arange(len(worlds))
@@ -187,7 +187,7 @@ def pr_scatter(records: Sequence[dict[str, Any]], out_png: Path) -> Path | None:
     rows = [r for r in records if r.get("metrics")]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.8, 4.2))
     for method in sorted({r["method"] for r in rows}):
         pts = np.array([[r["metrics"]["recall"], r["metrics"]["precision"]] for r in rows if r["method"] == method])

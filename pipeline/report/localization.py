@@ -262,7 +262,8 @@ ROUTE_SUPPORT_HOPS = LocalizeConfig().hops  # K of the default BPL transition
 
 def map_graph(run: RunLayout) -> tuple[Any, np.ndarray]:
     """The run's map as (sparse vertex adjacency, GT node of each vertex, -1 unknown)."""
-    from pipeline.localize import adjacency_matrix, load_map
+    from pipeline.replay.mapdata import load_map
+    from pipeline.replay.transition import adjacency_matrix
 
     md = load_map(run)
     return adjacency_matrix(md.n, md.edge_i, md.edge_j), md.vertex_node
@@ -424,7 +425,7 @@ def tables(records: list[dict[str, Any]], protocol: str | None = None) -> list[S
             Section(
                 "Query perturbations",
                 [
-                    "Conditions apply to the query stream only (pipeline/perturb.py). Cells: mean ± std over "
+                    "Conditions apply to the query stream only (pipeline/sim/perturb.py). Cells: mean ± std over "
                     "worlds; the average row pools the four perturbations over all worlds."
                 ],
                 ["condition", *[f"{m} ({PAPER_LOCALIZATION['main'][m][0]})" for m in cond_methods]],
@@ -620,7 +621,7 @@ def belief_figure(records: list[dict[str, Any]], out_png: Path, max_worlds: int 
     """MAP probability, entropy and fusion weight over time for BPL (clean), one panel per world."""
     import pyarrow.parquet as pq
 
-    from pipeline.report.figures import _plt
+    from pipeline.report.figures import pyplot
 
     picks = []
     for r in records:
@@ -630,7 +631,7 @@ def belief_figure(records: list[dict[str, Any]], out_png: Path, max_worlds: int 
     picks = picks[:max_worlds]
     if not picks:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(picks), 1, figsize=(9, 2.2 * len(picks)), squeeze=False)
     for ax, r in zip(axes[:, 0], picks):
         t = pq.read_table(r["table"], columns=["frame", "map_prob", "entropy", "w_p", "correct"]).to_pydict()
@@ -661,8 +662,8 @@ def main(
     meta: dict[str, Any] | None = None,
 ) -> Path:
     """Write ``<out_root>/<name>/`` (README.md, index.html, report.json, belief.png); return it."""
-    from pipeline.report import _provenance, machine_info, opening_sections, world_generator
     from pipeline.report import html as html_render
+    from pipeline.report import machine_info, opening_sections, provenance_section, world_generator
     from pipeline.report import markdown as md_render
 
     if not runs:
@@ -680,7 +681,7 @@ def main(
         meta["wall_time_source"] = f"sum of the {len(walls)} replays' wall time: query encoding + filter"
     roots = sorted({r["dataset"] for r in records if r["dataset"]})
     worlds = [{"gt": root, **world_generator(Path(root))} for root in roots]  # for the provenance
-    sections = [*opening_sections(meta), _provenance(meta, worlds, machine_info())]
+    sections = [*opening_sections(meta), provenance_section(meta, worlds, machine_info())]
     sections += protocol_tables(records)
     if belief_figure(records, out / "belief.png"):
         sections.append(Section("Figures", figures=[("belief.png", "BPL belief over time; red dots: wrong node")]))

@@ -39,7 +39,7 @@ from pipeline.sim.worlds import World, default_seed, default_units, generate, ne
 if TYPE_CHECKING:
     from pipeline.sim.streams import StreamPlan
 
-__all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_lookup"]
+__all__ = ["GENERATOR_VERSION", "PAPER_IMAGES", "build_world", "main", "room_lookup", "save_jpg", "write_frames"]
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ def _choose_views(cfg: SimConfig, n_nodes: int, rng: np.random.Generator) -> np.
     raise UserError("sim.views", f"unknown view choice '{cfg.views}' (tangent | random)")
 
 
-def _save_jpg(path: Path, img: np.ndarray, quality: int) -> None:
+def save_jpg(path: Path, img: np.ndarray, quality: int) -> None:
     import cv2
 
     if not cv2.imwrite(str(path), np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]):
@@ -264,7 +264,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
             yaw = float(headings[node, kk])
             img = renderer.render(float(x), float(y), yaw)
             name = f"n{node:04d}_k{int(kk)}.jpg"
-            _save_jpg(layout.images_dir / name, img, cfg.jpeg_quality)
+            save_jpg(layout.images_dir / name, img, cfg.jpeg_quality)
             rows["image_id"].append(len(rows["file"]))
             rows["file"].append(name)
             rows["node_id"].append(node)
@@ -302,7 +302,7 @@ def main(cfg: SimConfig, scene: str, out: Path) -> Path:
         for i in progress(range(len(plan.t)), desc=f"{scene} {name}", total=len(plan.t), unit="frame"):
             img = renderer.render(float(plan.xy[i, 0]), float(plan.xy[i, 1]), float(plan.yaw[i]))
             fname = f"{i:06d}.jpg"
-            _save_jpg(sdir / fname, img, cfg.jpeg_quality)
+            save_jpg(sdir / fname, img, cfg.jpeg_quality)
             files.append(fname)
             if si == 0 and i in (len(plan.t) // 3, 2 * len(plan.t) // 3):
                 sample_imgs.append(img)

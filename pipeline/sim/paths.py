@@ -67,7 +67,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
             world or one without a rendered mesh raises UserError.
     """
     from pipeline.sim import streams
-    from pipeline.sim.dataset import _save_jpg, write_frames
+    from pipeline.sim.dataset import save_jpg, write_frames
     from pipeline.sim.render import load_renderer
 
     if cfg.paths < 0 or cfg.nodes < 1:
@@ -141,7 +141,7 @@ def main(cfg: PathsConfig, world: Path) -> list[Path]:
         for j in progress(range(cfg.nodes), desc=f"{scene} {path_name(i)}", total=cfg.nodes, unit="node"):
             img = renderer.render(float(p.xy[j, 0]), float(p.xy[j, 1]), float(p.yaw[j]))
             fname = f"{j:06d}.jpg"
-            _save_jpg(sdir / "images" / fname, img, int(info.get("config", {}).get("jpeg_quality", 92)))
+            save_jpg(sdir / "images" / fname, img, int(info.get("config", {}).get("jpeg_quality", 92)))
             files.append(fname)
         # frames.parquet last: it marks the path as complete
         write_frames(frames, p, files, chash, fp, {"protocol": "node-path", "dt_s": cfg.dt_s})

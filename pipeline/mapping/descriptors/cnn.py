@@ -20,6 +20,8 @@ weak baseline, not a VPR model.
 from __future__ import annotations
 
 import logging
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +32,17 @@ from torch import nn
 
 from pipeline.errors import UserError
 
-__all__ = ["BACKBONES", "GeM", "GlobalNet", "NetEncoder", "NetVLAD", "build_backbone", "build_cnn_gem", "build_net"]
+__all__ = [
+    "BACKBONES",
+    "GeM",
+    "GlobalNet",
+    "NetEncoder",
+    "NetVLAD",
+    "build_backbone",
+    "build_cnn_gem",
+    "build_net",
+    "torch_load",
+]
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +57,18 @@ BACKBONES: dict[str, int] = {
 }
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def torch_load(path: str | Path) -> Any:
+    """``torch.load(path, map_location='cpu', weights_only=True)``; any failure is a UserError."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(p, "checkpoint file not found")
+    try:
+        return torch.load(p, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, zipfile.BadZipFile, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(p, f"not a weights-only torch checkpoint ({first})") from None
 
 
 def build_backbone(name: str) -> Any:
@@ -151,8 +175,6 @@ def build_cnn_gem(arch: str, weights: str | Path | None = None, seed: int = 0) -
             arch,
         )
         return net.eval()
-    from .checkpoint import torch_load
-
     state = torch_load(weights)
     if not isinstance(state, dict):
         raise UserError(weights, "expected a torchvision state dict (a mapping of tensors)")
@@ -189,10 +211,10 @@ class NetEncoder:
         mean: tuple[float, ...] = IMAGENET_MEAN,
         std: tuple[float, ...] = IMAGENET_STD,
     ) -> None:
-        from pipeline.features.extract import _setup_torch, _torch_device
+        from pipeline.mapping.features.extract import setup_torch, torch_device
 
-        _setup_torch()
-        self.device = _torch_device(device)
+        setup_torch()
+        self.device = torch_device(device)
         self.model = model.eval().to(self.device)
         self.image_size = int(image_size)
         self.mean = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1).to(self.device)
@@ -200,7 +222,7 @@ class NetEncoder:
         self.dim = int(model.out_dim)
 
     def encode(self, rgb: np.ndarray) -> np.ndarray:
-        from pipeline.features.image import resize_long_side
+        from pipeline.mapping.features.image import resize_long_side
 
         image = resize_long_side(np.ascontiguousarray(rgb[..., :3]), self.image_size)
         x = (

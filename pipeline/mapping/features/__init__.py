@@ -1,6 +1,6 @@
 """RAVEL stage 1: local features, extracted once per distinct image content and stored.
 
-``main(cfg, run)`` fills ``RUN/features/<features_hash>/`` (see :mod:`pipeline.features.store`)
+``main(cfg, run)`` fills ``RUN/features/<features_hash>/`` (see :mod:`pipeline.mapping.features.store`)
 for every accepted, non-duplicate image of ``RUN/images.parquet`` that is not stored yet, so a
 re-run on a grown folder extracts only the new photos. Importing this package is cheap: torch,
 pycolmap and the models load on first use.
@@ -11,9 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, FeaturesConfig, config_hash, to_dict
-from pipeline.features.image import load_image, resize_long_side
-from pipeline.features.store import FeatureStore, LocalFeatures
+from pipeline.config import BuildConfig
+from pipeline.mapping.features.image import load_image, resize_long_side
+from pipeline.mapping.features.store import FeatureStore, LocalFeatures, features_hash, open_store
 
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
@@ -29,18 +29,6 @@ __all__ = [
 ]
 
 
-def features_hash(cfg: FeaturesConfig) -> str:
-    """Hash of the settings that change the features (everything but ``device``); names the store."""
-    values = to_dict(cfg)
-    values.pop("device", None)
-    return config_hash("features", ALGORITHM_VERSIONS["features"], values)
-
-
-def open_store(cfg: BuildConfig, run: RunLayout) -> FeatureStore:
-    """The feature store of ``run`` for the feature settings of ``cfg``."""
-    return FeatureStore(run.features_dir, features_hash(cfg.features))
-
-
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Extract the local features of every accepted image of ``run`` not stored yet; returns the store root.
 
@@ -48,6 +36,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     ``run.images_root() / path`` and writes one ``.npz`` per sha256 (keypoints in original-image px,
     COLMAP convention). Images without keypoints are stored with M = 0 and logged.
     """
-    from pipeline.features.extract import run_stage
+    from pipeline.mapping.features.extract import run_stage
 
     return run_stage(cfg, run)

@@ -1,6 +1,6 @@
 """Stage 5: geometric verification of every retrieval candidate, in parallel on Dask, resumable, incremental.
 
-Every candidate pair (i, j) of ``candidates.parquet`` is matched with :func:`pipeline.matching.match_pair`
+Every candidate pair (i, j) of ``candidates.parquet`` is matched with :func:`pipeline.mapping.matching.match_pair`
 (LightGlue or MNN, then MAGSAC or COLMAP's two-view estimator) and the result is written to
 ``verified.parquet`` (i, j, distance, num_matches, inliers, model), sorted by (i, j).
 
@@ -69,7 +69,7 @@ _WORKER_READY: list[bool] = []
 
 def verify_hash(cfg: BuildConfig) -> str:
     """Hash of everything a pair's verification result depends on (matcher, RANSAC, features)."""
-    from pipeline.matching import feature_store
+    from pipeline.mapping.matching import feature_store
 
     v = cfg.verify
     return config_hash(
@@ -131,8 +131,8 @@ def _match_chunk(
     rows: (i, j, sha256_i, sha256_j, distance) with i < j. Features are read once per image per chunk.
     Returns the results as plain lists (i, j, num_matches, inliers, model) and the compute time.
     """
-    from pipeline.features.store import LocalFeatures
-    from pipeline.matching import feature_store, match_pair
+    from pipeline.mapping.features.store import LocalFeatures
+    from pipeline.mapping.matching import feature_store, match_pair
 
     if in_worker:
         _init_worker()

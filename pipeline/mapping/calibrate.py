@@ -3,7 +3,7 @@
 Two anchors probe the collection: q0 (a seeded random 'ok' image with a descriptor, or
 ``cfg.calibration.anchor``) and qf, the valid image whose global descriptor is farthest from q0's
 (FAISS search over all descriptors, -1 "no result" labels excluded). Each anchor is matched against
-every other image with the verification matcher and RANSAC (:func:`pipeline.verify.verify_pairs`, so
+every other image with the verification matcher and RANSAC (:func:`pipeline.mapping.verify.verify_pairs`, so
 the results also seed the verification cache). The pooled inlier counts are split by 2-means
 (``faiss.Kmeans``, k = 2, seeded; with ``cluster_zeros = False`` only the counts >= 1 are clustered
 and the 0-inlier pairs join S_l): S_h is the cluster with the higher centroid, S_l the other, and
@@ -85,7 +85,7 @@ def choose_anchors(ids: np.ndarray, x: np.ndarray, cc: CalibrationConfig) -> tup
 
 def two_means(values: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """2-means of 1-D ``values`` [n] with faiss.Kmeans; returns (labels [n] with 1 = high cluster, centroids [2] (low, high))."""
-    from pipeline.graph import kmeans_1d
+    from pipeline.mapping.prune import kmeans_1d
 
     lab, cent = kmeans_1d(values, 2, seed, nredo=5)
     hi = int(np.argmax(cent))
@@ -181,7 +181,7 @@ def _anchor_samples(
     cfg: BuildConfig, run: RunLayout, ids: np.ndarray, x: np.ndarray, anchors: list[int]
 ) -> pd.DataFrame:
     """Each anchor matched against every other image: anchor, image_id, distance, num_matches, inliers."""
-    from pipeline.verify import verify_pairs
+    from pipeline.mapping.verify import verify_pairs
 
     row = {int(v): k for k, v in enumerate(ids)}
     parts = []
@@ -206,8 +206,8 @@ def _anchor_samples(
 
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Calibrate tau and d_VPR; writes run.calibration, run.calibration_samples and run.calibration_png."""
-    from pipeline.retrieval import load_descriptors
-    from pipeline.verify import verify_hash
+    from pipeline.mapping.retrieve import load_descriptors
+    from pipeline.mapping.verify import verify_hash
 
     cc = cfg.calibration
     cfg_hash = config_hash(

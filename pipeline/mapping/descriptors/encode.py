@@ -6,13 +6,13 @@ image, duplicates included (they share the stored features of the content they d
 
 Encoders (``descriptors.encoder``):
 
-* ``vlad`` (default): VLAD over the stored local features (:mod:`pipeline.descriptors.vlad`). The
+* ``vlad`` (default): VLAD over the stored local features (:mod:`pipeline.mapping.descriptors.vlad`). The
   vocabulary ``RUN/vocabulary.npy`` is fitted once and then REUSED while its key (features hash +
   vocabulary settings) matches, so the descriptors of a nightly growing collection stay comparable
   from one night to the next; only a config change refits it.
-* ``checkpoint``: a user VPR checkpoint (:mod:`pipeline.descriptors.checkpoint`). The network
+* ``checkpoint``: a user VPR checkpoint (:mod:`pipeline.mapping.descriptors.checkpoint`). The network
   encoders read the images themselves and ignore ``pca_dim`` (PCA-whitening is part of VLAD only).
-* ``cnn-gem``: torchvision CNN + GeM (:mod:`pipeline.descriptors.cnn`), random weights unless
+* ``cnn-gem``: torchvision CNN + GeM (:mod:`pipeline.mapping.descriptors.cnn`), random weights unless
   ``descriptors.checkpoint`` names a local torchvision state dict.
 
 :class:`QueryEncoder` rebuilds the encoder of an existing run from ``run.json`` so that stream
@@ -32,9 +32,9 @@ import numpy as np
 
 from pipeline.config import BuildConfig, Encoder, from_dict, to_dict
 from pipeline.errors import UserError
-from pipeline.features import features_hash
-from pipeline.features.image import load_image, resize_long_side
-from pipeline.features.store import FeatureStore
+from pipeline.mapping.features import features_hash
+from pipeline.mapping.features.image import load_image, resize_long_side
+from pipeline.mapping.features.store import FeatureStore
 
 from .vlad import Vocabulary, fit_pca, fit_vocabulary, l2_normalise, sample_indices
 
@@ -99,7 +99,7 @@ class _VladQuery:
         self.dim = vocabulary.dim
 
     def encode(self, rgb: np.ndarray) -> np.ndarray:
-        from pipeline.features.extract import extract
+        from pipeline.mapping.features.extract import extract
 
         image = resize_long_side(_rgb3(rgb), self.cfg.features.resize_long_side)
         _, _, desc = extract(self.cfg.features, image)
@@ -107,7 +107,7 @@ class _VladQuery:
 
 
 def _net_encoder(cfg: BuildConfig) -> Any:
-    """The CNN/checkpoint encoder of ``cfg`` (a :class:`~pipeline.descriptors.cnn.NetEncoder`)."""
+    """The CNN/checkpoint encoder of ``cfg`` (a :class:`~pipeline.mapping.descriptors.cnn.NetEncoder`)."""
     from .checkpoint import load_checkpoint
     from .cnn import NetEncoder, build_cnn_gem
 
@@ -175,7 +175,7 @@ def encode_collection(cfg: BuildConfig, rgbs: Sequence[np.ndarray]) -> tuple[np.
     if cfg.descriptors.encoder != Encoder.VLAD:
         enc = _net_encoder(cfg)
         return np.stack([enc.encode(_rgb3(r)) for r in rgbs]) if len(rgbs) else np.zeros((0, enc.dim)), None
-    from pipeline.features.extract import extract
+    from pipeline.mapping.features.extract import extract
 
     descs = [extract(cfg.features, resize_long_side(_rgb3(r), cfg.features.resize_long_side))[2] for r in rgbs]
     vocabulary = _fit(cfg, descs, counts=[len(d) for d in descs], info={"source": "in-memory collection"})

@@ -11,7 +11,7 @@
 * for every edge of ``edges.parquet``: the inlier matches of its verification as matches, and a two-view
   geometry re-estimated on those inliers with ``pycolmap.estimate_two_view_geometry`` (config, F/E/H,
   inlier matches). The matches come from the verification cache (the ``.npz`` beside each chunk, see
-  :mod:`pipeline.verify`); pairs without stored matches are matched again from the feature store.
+  :mod:`pipeline.mapping.verify`); pairs without stored matches are matched again from the feature store.
 
 :func:`reconstruct` runs ``pycolmap.incremental_mapping`` on it and writes a short summary.
 Image ids in the database are COLMAP's (1-based); image names are the ``path`` of images.parquet.
@@ -121,8 +121,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     import pandas as pd
     import pycolmap
 
-    from pipeline.matching import feature_store, match_pair
-    from pipeline.verify import load_image_table, load_matches, verify_hash
+    from pipeline.mapping.matching import feature_store, match_pair
+    from pipeline.mapping.verify import load_image_table, load_matches, verify_hash
 
     if not cfg.export.enabled:
         log.info("COLMAP export disabled (export.enabled = false)")

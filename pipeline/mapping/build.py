@@ -1,6 +1,6 @@
 """``build``: run the RAVEL stages in order on one run directory.
 
-ingest -> features -> descriptors -> calibrate -> retrieval -> verify -> graph -> export
+ingest -> features -> describe -> calibrate -> retrieve -> verify -> prune -> export
 
 Each stage is a module with ``main(cfg: BuildConfig, run: RunLayout) -> Path`` that skips its
 work when its output is fresh (same config hash and input fingerprint), so a re-run, or a run on a
@@ -14,7 +14,6 @@ refused by a lock.
 from __future__ import annotations
 
 import datetime as _dt
-import fcntl
 import importlib
 import json
 import logging
@@ -22,7 +21,7 @@ import os
 import platform
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -30,23 +29,47 @@ from pipeline import __version__
 from pipeline.artifacts import RunLayout, git_commit, read_json, write_json
 from pipeline.config import BuildConfig, config_hash, to_dict
 from pipeline.errors import NotImplementedStage, UserError
+from pipeline.locks import LockBusy, file_lock
 
-__all__ = ["STAGES", "build_hash", "main", "print_summary", "resolve_source", "run_lock"]
+__all__ = [
+    "STAGES",
+    "STAGE_ALIASES",
+    "STAGE_NAMES",
+    "build_hash",
+    "main",
+    "print_summary",
+    "resolve_source",
+    "run_lock",
+    "stage_name",
+]
 
 log = logging.getLogger(__name__)
 
 # (stage name, module, attribute)
 STAGES: list[tuple[str, str, str]] = [
-    ("ingest", "pipeline.ingest", "main"),
-    ("features", "pipeline.features", "main"),
-    ("descriptors", "pipeline.descriptors", "main"),
-    ("calibrate", "pipeline.calibrate", "main"),
-    ("retrieval", "pipeline.retrieval", "main"),
-    ("verify", "pipeline.verify", "main"),
-    ("graph", "pipeline.graph", "main"),
-    ("export", "pipeline.colmap_export", "main"),
+    ("ingest", "pipeline.mapping.ingest", "main"),
+    ("features", "pipeline.mapping.features", "main"),
+    ("describe", "pipeline.mapping.descriptors", "main"),
+    ("calibrate", "pipeline.mapping.calibrate", "main"),
+    ("retrieve", "pipeline.mapping.retrieve", "main"),
+    ("verify", "pipeline.mapping.verify", "main"),
+    ("prune", "pipeline.mapping.prune", "main"),
+    ("export", "pipeline.mapping.export", "main"),
 ]
 STAGE_NAMES = [s[0] for s in STAGES]
+# Names the stages had before they were named like their modules and Snakemake rules (map_<stage>);
+# still accepted by --only/--until, and run.json files that use them are read as the new names.
+STAGE_ALIASES = {"descriptors": "describe", "retrieval": "retrieve", "graph": "prune"}
+
+
+def stage_name(name: str) -> str:
+    """The stage ``name`` refers to (an old name maps to its new one, with a warning)."""
+    if name in STAGE_ALIASES:
+        log.warning("stage '%s' is now called '%s'", name, STAGE_ALIASES[name])
+        return STAGE_ALIASES[name]
+    if name not in STAGE_NAMES:
+        raise UserError(None, f"unknown stage '{name}' (stages: {', '.join(STAGE_NAMES)})")
+    return name
 
 
 # Config fields that do not change the map: not in build_hash, not a different request.
@@ -87,24 +110,14 @@ def resolve_source(source: Path) -> tuple[Path, Path | None]:
 
 @contextmanager
 def run_lock(run: RunLayout) -> Iterator[None]:
-    """Exclusive, non-blocking lock on RUN/.lock for the duration of a build."""
+    """Exclusive, non-blocking lock on RUN/.lock for the duration of a build (:mod:`pipeline.locks`)."""
     run.root.mkdir(parents=True, exist_ok=True)
-    fh = open(run.lock, "a+")  # noqa: SIM115 - held for the whole context
-    try:
+    with ExitStack() as held:
         try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            held.enter_context(file_lock(run.lock, wait=False, record_pid=True))
+        except LockBusy:
             raise UserError(run.root, "another build is running on this run directory (locked)") from None
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
         yield
-    finally:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-        finally:
-            fh.close()
 
 
 def _check_run_json(run: RunLayout, cfg: BuildConfig, images_root: Path, force: bool) -> dict[str, Any]:
@@ -166,9 +179,8 @@ def main(
     """
     import dataclasses
 
-    for name in (only, until):
-        if name is not None and name not in STAGE_NAMES:
-            raise UserError(None, f"unknown stage '{name}' (stages: {', '.join(STAGE_NAMES)})")
+    only = None if only is None else stage_name(only)
+    until = None if until is None else stage_name(until)
     if scheduler:
         cfg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, scheduler=scheduler))
     images_root, dataset_root = resolve_source(source)
@@ -186,7 +198,7 @@ def main(
             "requested": requested_settings(cfg),
             "config": to_dict(cfg),
             "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
-            "stages": previous.get("stages", {}),
+            "stages": {STAGE_ALIASES.get(k, k): v for k, v in previous.get("stages", {}).items()},
         }
         write_json(run.run_json, info, config_hash=info["build_hash"])
         if feature_cache is not None:

@@ -69,7 +69,7 @@ def kmeans_1d(values: np.ndarray, k: int, seed: int, nredo: int) -> tuple[np.nda
     """faiss k-means of 1-D ``values`` [n]: (labels [n] in 0..k-1, centroids [k]); deterministic for a seed."""
     import faiss
 
-    from pipeline.features.extract import pin_faiss_threads
+    from pipeline.mapping.features.extract import pin_faiss_threads
 
     pin_faiss_threads()
     v = np.asarray(values, np.float32).reshape(-1, 1)
@@ -170,7 +170,7 @@ def graph_stats(vertices: np.ndarray, edges: pd.DataFrame, seed: int = 0) -> dic
 
 def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolated: list[int]) -> list[int]:
     """The isolated vertices whose stored features have no keypoints (read only those feature files)."""
-    from pipeline.matching import feature_store
+    from pipeline.mapping.matching import feature_store
 
     try:
         store = feature_store(cfg, run.features_dir)

@@ -26,10 +26,16 @@ import os
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-__all__ = ["FeatureStore", "LocalFeatures"]
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, FeaturesConfig, config_hash, to_dict
+
+if TYPE_CHECKING:
+    from pipeline.artifacts import RunLayout
+
+__all__ = ["FeatureStore", "LocalFeatures", "features_hash", "open_store"]
 
 
 @dataclass
@@ -108,3 +114,15 @@ class FeatureStore:
                 feature_size=tuple(int(v) for v in z["feature_size"]),  # type: ignore[arg-type]
                 extractor=str(z["extractor"]),
             )
+
+
+def features_hash(cfg: FeaturesConfig) -> str:
+    """Hash of the settings that change the features (everything but ``device``); names the store."""
+    values = to_dict(cfg)
+    values.pop("device", None)
+    return config_hash("features", ALGORITHM_VERSIONS["features"], values)
+
+
+def open_store(cfg: BuildConfig, run: RunLayout) -> FeatureStore:
+    """The feature store of ``run`` for the feature settings of ``cfg``."""
+    return FeatureStore(run.features_dir, features_hash(cfg.features))

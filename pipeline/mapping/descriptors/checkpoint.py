@@ -9,7 +9,7 @@ key              type       meaning
 ================ ========== ===================================================================
 ``arch``         str        ``resnet-gem`` (trunk + GeM [+ linear], CosPlace-like) or ``netvlad``
                             (trunk + NetVLAD layer [+ linear])
-``state_dict``   dict       weights of :class:`~pipeline.descriptors.cnn.GlobalNet`: keys
+``state_dict``   dict       weights of :class:`~pipeline.mapping.descriptors.cnn.GlobalNet`: keys
                             ``backbone.*`` (torchvision trunk as an ``nn.Sequential``),
                             ``aggregator.*`` (``p`` for GeM; ``assignment.*``, ``centroids`` for
                             NetVLAD) and ``fc.*`` when a projection is present
@@ -30,8 +30,6 @@ does not provide and are not supported yet: their ``arch`` is refused with a cle
 from __future__ import annotations
 
 import logging
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -39,26 +37,14 @@ import torch
 
 from pipeline.errors import UserError
 
-from .cnn import BACKBONES, IMAGENET_MEAN, IMAGENET_STD, GlobalNet, build_net
+from .cnn import BACKBONES, IMAGENET_MEAN, IMAGENET_STD, GlobalNet, build_net, torch_load
 
-__all__ = ["ARCHS", "FORMAT", "load_checkpoint", "save_checkpoint", "torch_load"]
+__all__ = ["ARCHS", "FORMAT", "load_checkpoint", "save_checkpoint"]
 
 log = logging.getLogger(__name__)
 
 FORMAT = "ulvn-vpr/1"
 ARCHS = ("resnet-gem", "netvlad")
-
-
-def torch_load(path: str | Path) -> Any:
-    """``torch.load(path, map_location='cpu', weights_only=True)``; any failure is a UserError."""
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(p, "checkpoint file not found")
-    try:
-        return torch.load(p, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, zipfile.BadZipFile, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(p, f"not a weights-only torch checkpoint ({first})") from None
 
 
 def _field(payload: dict[str, Any], key: str, kind: type, path: Path) -> Any:

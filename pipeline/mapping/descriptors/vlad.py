@@ -121,7 +121,7 @@ def fit_vocabulary(points: np.ndarray, k: int, iterations: int, seed: int) -> np
     """k-means centroids ``[K x D] float32`` of ``points [P x D]`` (faiss, seeded, deterministic)."""
     import faiss
 
-    from pipeline.features.extract import pin_faiss_threads
+    from pipeline.mapping.features.extract import pin_faiss_threads
 
     x = np.ascontiguousarray(l2_normalise(points), dtype=np.float32)
     if len(x) < k:

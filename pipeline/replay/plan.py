@@ -46,7 +46,8 @@ from pipeline.errors import UserError
 from pipeline.log import progress
 
 if TYPE_CHECKING:
-    from pipeline.localize import Localizer, MapData, StepResult
+    from pipeline.replay.bpl import Localizer, StepResult
+    from pipeline.replay.mapdata import MapData
 
 __all__ = [
     "Adjacency",
@@ -199,7 +200,7 @@ class BASSPlanner:
     """Belief-aware subgoal search over a map (vertices = map images).
 
     graph: anything with ``n``, ``edge_i``, ``edge_j``, ``edge_weight`` and ``descriptors``
-    [N x D] (e.g. :class:`pipeline.localize.MapData`); filter: a localizer (BPL) over the same
+    [N x D] (e.g. :class:`pipeline.replay.mapdata.MapData`); filter: a localizer (BPL) over the same
     vertices; cfg: :class:`NavigateConfig`.
     """
 
@@ -462,8 +463,9 @@ def main(cfg: NavigateConfig, loc_cfg: LocalizeConfig, run: RunLayout, world: Da
     pose at least ``min_start_goal_m`` away (geodesic); the goal image is a fresh render at the
     goal pose, encoded like the stream frames.
     """
-    from pipeline.descriptors import QueryEncoder
-    from pipeline.localize import BPLFilter, load_map
+    from pipeline.mapping.descriptors import QueryEncoder
+    from pipeline.replay.bpl import BPLFilter
+    from pipeline.replay.mapdata import load_map
     from pipeline.sim.rollout import Agent
 
     if episodes < 1:

@@ -21,15 +21,30 @@ Localization conditions, :func:`apply_condition` (``CONDITIONS``):
                     peak ~ U[20, 60] photons at full scale;
     ``rot+crop``    rotation, then a random crop keeping U[60, 80] % of each side (aspect kept)
                     at a random position, resized back to the input size.
+
+The ``perturb`` command, :func:`main`: ``python -m pipeline perturb DATASET --out DATASET_NOISE
+[--seed S]`` copies a dataset directory's tables (poses, nodes, ground truth, occupancy, camera,
+streams untouched) and writes every mapping photo through :func:`mapping_noise` with a generator
+seeded by ``(seed, image_id)``, so the copy is identical on every machine and independent of
+processing order.
 """
 
 from __future__ import annotations
 
+import logging
 import math
+import shutil
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CONDITIONS", "apply_condition", "mapping_noise", "motion_blur_kernel", "rotate_shift"]
+from pipeline.artifacts import DatasetLayout, read_table
+from pipeline.errors import UserError
+from pipeline.log import progress
+
+__all__ = ["CONDITIONS", "apply_condition", "main", "mapping_noise", "motion_blur_kernel", "rotate_shift"]
+
+log = logging.getLogger(__name__)
 
 CONDITIONS: tuple[str, ...] = ("clean", "rotation", "rot+gauss", "rot+poisson", "rot+crop")
 
@@ -121,3 +136,39 @@ def apply_condition(img: np.ndarray, condition: str, rng: np.random.Generator) -
         y0 = int(rng.integers(0, h - ch + 1))
         out = cv2.resize(out[y0 : y0 + ch, x0 : x0 + cw], (w, h), interpolation=cv2.INTER_LINEAR)
     return out
+
+
+def main(source: Path, out: Path, seed: int = 0) -> Path:
+    """Write the +noise copy of ``source`` to ``out``; returns ``out``."""
+    from PIL import Image
+
+    src, dst = DatasetLayout(source), DatasetLayout(out)
+    if not src.images.is_file():
+        raise UserError(src.images, "not a dataset directory (no images.parquet)")
+    if dst.root.resolve() == src.root.resolve():
+        raise UserError(dst.root, "output must differ from the input dataset")
+    rows = read_table(src.images, "dataset_images").to_pylist()
+    dst.root.mkdir(parents=True, exist_ok=True)
+    for item in sorted(src.root.iterdir()):
+        if item.name == "images" or item.name == "images.parquet":
+            continue
+        target = dst.root / item.name
+        if item.is_dir():
+            if target.exists():
+                shutil.rmtree(target)
+            shutil.copytree(item, target, symlinks=True)
+        else:
+            shutil.copy2(item, target)
+    for row in progress(rows, desc="perturb", total=len(rows), unit="img"):
+        src_file = src.images_dir / row["file"]
+        dst_file = dst.images_dir / row["file"]
+        dst_file.parent.mkdir(parents=True, exist_ok=True)
+        with Image.open(src_file) as im:
+            rgb = np.asarray(im.convert("RGB"))
+        rng = np.random.default_rng([seed, int(row["image_id"])])
+        noisy = mapping_noise(rgb, rng)
+        options = {"quality": 95} if dst_file.suffix.lower() in (".jpg", ".jpeg") else {}
+        Image.fromarray(noisy).save(dst_file, **options)
+    shutil.copy2(src.images, dst.images)  # last: its presence marks the copy complete
+    log.info("perturb: %d images of %s -> %s (seed %d)", len(rows), src.root, dst.root, seed)
+    return dst.root
