@@ -4,6 +4,8 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# the benchmark targets: started_at lets the report rules state the workflow's wall time
+SNAKEMAKE := $(VENV)/bin/snakemake -s Snakefile --cores 2 --config started_at=$$(date +%s)
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
@@ -52,26 +54,26 @@ bench: $(STAMP)
 # --forcerun: the reports are committed, so without it Snakemake would call them up to date and
 # build none of the runs behind them; forcing the report rules makes it build (or reuse) every run.
 paper-small: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper-small.yaml --cores 2 --forcerun paper -- paper
+	$(SNAKEMAKE) --configfile workflows/config/paper-small.yaml --forcerun paper -- paper
 
 sensitivity: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/sensitivity.yaml --cores 2 --forcerun paper -- paper
+	$(SNAKEMAKE) --configfile workflows/config/sensitivity.yaml --forcerun paper -- paper
 
 # make paper: the mapping tables (reports/paper); make paper-localization: the localization tables
 # (reports/localization/paper, on the same RAVEL maps, built or reused); make paper-all: both.
 paper: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper -- paper
+	$(SNAKEMAKE) --configfile workflows/config/paper.yaml --forcerun paper -- paper
 
 paper-localization: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun localization_report -- localization_report
+	$(SNAKEMAKE) --configfile workflows/config/paper.yaml --forcerun localization_report -- localization_report
 
 # make paper-verify: the verified likelihood on the ten worlds' node paths
 # (reports/localization/verify-ten-w100, on the maps of make paper, built or reused; ~2 h once they exist).
 paper-verify: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/verify-ten.yaml --cores 2 --forcerun localization_report -- localization_report
+	$(SNAKEMAKE) --configfile workflows/config/verify-ten.yaml --forcerun localization_report -- localization_report
 
 paper-all: $(STAMP)
-	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun paper localization_report -- paper localization_report
+	$(SNAKEMAKE) --configfile workflows/config/paper.yaml --forcerun paper localization_report -- paper localization_report
 
 clean:
 	rm -rf data/demo .snakemake .pytest_cache

@@ -190,6 +190,24 @@ def cmd_report(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise UserError(path, f"cannot read the summary: {exc.strerror or exc}") from None
         meta["summary"] = [p.strip() for p in text.split("\n\n") if p.strip()]
+    if args.workflow_config:
+        import os
+
+        import yaml
+
+        path = Path(args.workflow_config)
+        try:
+            settings = yaml.safe_load(path.read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise UserError(path, f"cannot read the workflow config: {exc}") from None
+        shown = Path(os.path.relpath(path.resolve(), Path.cwd())) if path.is_absolute() else path
+        meta["workflow_config"] = {"path": str(shown), "settings": settings}
+    if args.started_at is not None:
+        import datetime as _dt
+
+        started = _dt.datetime.fromtimestamp(args.started_at, _dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+        meta["wall_time_s"] = round(time.time() - args.started_at, 1)
+        meta["wall_time_source"] = f"this workflow run, from its start ({started}) to this report"
     if args.wall_time is not None:
         meta["wall_time_s"] = args.wall_time
         meta["wall_time_source"] = "the run behind the report, as given with --wall-time"
@@ -419,6 +437,17 @@ def make_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="SECONDS",
         help="wall time of the run behind the report (default: the sum of the runs' own wall times)",
+    )
+    rp.add_argument(
+        "--workflow-config",
+        metavar="FILE",
+        help="the Snakemake config file that produced the runs: its settings open the report (the report rules pass it)",
+    )
+    rp.add_argument(
+        "--started-at",
+        type=float,
+        metavar="EPOCH_S",
+        help="when the workflow behind the report started (Unix time): the report's wall time is from then to now",
     )
     rp.set_defaults(func=cmd_report)
 

@@ -315,3 +315,92 @@ def test_real_collection_table_names_the_pose_rule(tmp_path: Path) -> None:
         ["kitti/ravel", "fast", "kitti", "poses: < 3.0 m and < 60 deg", "51", "1.0000", "0.5000", "0.6667", "0.9600"]
     ]
     assert _real_table(recs[1:]) is None
+
+
+def test_figures_name_methods_as_the_tables_and_stay_readable(tmp_path: Path, monkeypatch) -> None:
+    """The summary figures plot the headline (node-level) F1 under the tables' method names, fit a
+    page at 100 % whatever the number of worlds, and the calibration inliers use log axes."""
+    from PIL import Image
+
+    from pipeline.report import figures
+    from pipeline.report.markdown import method_label
+
+    assert method_label("no-msf") == "RAVEL w/o MSF"
+    assert method_label("no-msf-nz") == "RAVEL w/o MSF (tau non-zero)"
+    assert method_label("ravel-cnn-gem") == "RAVEL (CNN-GeM)"
+    assert method_label("ravel [graph.msf=False]") == "RAVEL [graph.msf=False]"
+    records = [
+        {"world": f"home-{w}", "method_key": key, "noise": False, "node": {"f1": f1, "precision": f1, "recall": f1}}
+        for w in range(10)
+        for key, f1 in (("ravel", 0.6 + 0.01 * w), ("top2", 0.5), ("no-msf-nz", 0.4), ("topk-ann", 0.3))
+    ]
+    png = figures.per_world_bars(records, tmp_path / "f1.png")
+    assert png is not None
+    width, height = Image.open(png).size
+    assert width <= 1000 and height <= 800, (width, height)
+    assert figures.pr_scatter(records, tmp_path / "pr.png") is not None
+
+    run = make_run(tmp_path / "ravel", make_world(tmp_path / "home-0"), "paper", [(0, 1)])
+    from matplotlib.figure import Figure
+
+    seen: list[tuple[str, str]] = []
+    real_savefig = Figure.savefig
+
+    def spy(fig, *args, **kwargs):  # record the axes' scales of the figure being saved
+        seen.extend((ax.get_xscale(), ax.get_yscale()) for ax in fig.axes)
+        return real_savefig(fig, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", spy)
+    assert figures.calibration_histograms(run, tmp_path / "cal.png") is not None
+    assert seen == [("symlog", "log"), ("linear", "log")]
+
+
+def test_report_opens_with_its_workflow_config_and_records_no_machine_paths(tmp_path: Path, monkeypatch) -> None:
+    from pipeline.report import opening_sections, portable
+
+    monkeypatch.chdir(tmp_path)
+    inside = str(tmp_path / "data" / "w" / "home-0")
+    assert portable({"gt": inside, "other": ["/elsewhere/x", 3]}) == {
+        "gt": "data/w/home-0",
+        "other": ["/elsewhere/x", 3],
+    }
+    meta = {
+        "workflow_config": {
+            "path": "workflows/config/x.yaml",
+            "settings": {"worlds": ["home-1"], "sim": {"scale": 0.6}},
+        },
+        "summary": ["Ran on the idle VM."],
+    }
+    sections = opening_sections(meta)
+    assert [s.title for s in sections] == ["How this was produced", "Notes on the run (hand-written)"]
+    assert "`worlds`: [home-1]" in sections[0].text[1] and "`sim.scale`: 0.6" in sections[0].text[1]
+    gt = make_world(tmp_path / "data" / "w" / "home-0")
+    run = make_run(tmp_path / "data" / "runs" / "ravel", gt, "paper", [(0, 1), (1, 2)])
+    out = main("rel", [run.root], out_root=tmp_path / "reports", meta={"command": "x", **meta})
+    text = (out / "report.json").read_text()
+    assert str(tmp_path) not in text and '"data/w/home-0"' in text
+    md = (out / "README.md").read_text()
+    assert (
+        md.index("## How this was produced")
+        < md.index("## Notes on the run (hand-written)")
+        < md.index("## Provenance")
+    )
+
+
+def test_report_command_states_the_workflow_and_its_wall_time(tmp_path: Path, monkeypatch) -> None:
+    import re
+    import time
+
+    from pipeline import cli
+
+    monkeypatch.chdir(tmp_path)
+    run = make_run(tmp_path / "runs" / "ravel", make_world(tmp_path / "home-0"), "paper", [(0, 1)])
+    cfg = tmp_path / "w.yaml"
+    cfg.write_text("# a comment\nworlds: [home-0]\n")
+    args = ["report", "r", str(run.root), "--out-root", "reports", "--workflow-config", str(cfg)]
+    assert cli.main([*args, "--started-at", str(time.time() - 90)]) == 0
+    md = (tmp_path / "reports" / "r" / "README.md").read_text()
+    assert "--configfile w.yaml" in md and "`worlds`: [home-0]" in md
+    wall = re.search(r"Wall time: ([0-9.]+) s \(this workflow run, from its start", md)
+    assert wall is not None and float(wall.group(1)) >= 90.0
+    assert cli.main(["report", "r", str(run.root), "--workflow-config", str(tmp_path / "none.yaml")]) == 2

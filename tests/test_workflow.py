@@ -197,8 +197,8 @@ def test_report_rules_pass_the_configured_summary(tmp_path):
     res = _snakemake(tmp_path, "-n", "-p", "paper", "localization_report", timeout=300, config=cfg)
     out = res.stdout + res.stderr
     assert res.returncode == 0, out
-    assert "--summary 'notes/how it ran.md' --title 'Mapping benchmark (paper)'" in out
-    assert "--localization --out-root reports/localization --summary notes/loc.md" in out
+    assert "--summary 'notes/how it ran.md' --workflow-config " in out and "--title 'Mapping benchmark (paper)'" in out
+    assert "--localization --out-root reports/localization --summary notes/loc.md --workflow-config " in out
     plain = tmp_path / "plain.yaml"
     plain.write_text(base)
     res = _snakemake(tmp_path, "-n", "-p", "paper", "localization_report", timeout=300, config=plain)

@@ -123,6 +123,16 @@ def reports_root(wildcards):
     return config.get("reports_dir", "reports")
 
 
+def provenance_flags():
+    """`--workflow-config FILE [--started-at EPOCH_S]` for the report rules: the report opens with the
+    settings of the config that produced it and, when the make target passed `started_at`, states
+    the workflow's wall time from its start."""
+    flags = f"--workflow-config {shlex.quote(str(CONFIGFILE))}"
+    if config.get("started_at"):
+        flags += f" --started-at {int(config['started_at'])}"
+    return flags
+
+
 def summary_flag(key):
     """`--summary FILE` for a report rule when config[key] names a file, else nothing."""
     path = config.get(key)

@@ -17,9 +17,10 @@ rule paper:
     params:
         pipeline=PIPELINE,
         summary=summary_flag("report_summary"),
+        provenance=provenance_flags(),
         name=config.get("report_name", "paper"),
         root=reports_root,
         runs=all_runs(),
     shell:
-        "{params.pipeline} report {params.name} {params.runs} --out-root {params.root} {params.summary} "
+        "{params.pipeline} report {params.name} {params.runs} --out-root {params.root} {params.summary} {params.provenance} "
         "--title 'Mapping benchmark ({params.name})' > {log} 2>&1"

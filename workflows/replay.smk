@@ -129,9 +129,10 @@ rule localization_report:
     params:
         pipeline=PIPELINE,
         summary=summary_flag("localization_summary"),
+        provenance=provenance_flags(),
         name=config.get("report_name", "paper"),
         root=lambda wildcards: f"{reports_root(wildcards)}/localization",
         runs=replay_runs(),
     shell:
-        "{params.pipeline} report {params.name} {params.runs} --localization --out-root {params.root} {params.summary} "
+        "{params.pipeline} report {params.name} {params.runs} --localization --out-root {params.root} {params.summary} {params.provenance} "
         "--title 'Localization replay ({params.name})' > {log} 2>&1"

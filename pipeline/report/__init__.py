@@ -39,6 +39,7 @@ __all__ = [
     "main",
     "opening_sections",
     "paper_tables",
+    "portable",
     "provenance_section",
     "world_generator",
 ]
@@ -202,10 +203,47 @@ def world_generator(dataset_root: Path) -> dict[str, Any]:
     return {"generator": wj.get("generator"), "surface_detail": surface_detail_of(wj)}
 
 
+def _flat_settings(value: Any, prefix: str = "") -> list[str]:
+    """``a.b: value`` lines of a nested settings mapping (lists and scalars as YAML-like text)."""
+    if isinstance(value, dict):
+        return [line for k, v in value.items() for line in _flat_settings(v, f"{prefix}{k}.")]
+    text = "[" + ", ".join(str(v) for v in value) + "]" if isinstance(value, list) else str(value)
+    return [f"`{prefix.rstrip('.')}`: {text}"]
+
+
 def opening_sections(meta: dict[str, Any]) -> list[Section]:
-    """The 'How this was produced' section from ``meta["summary"]`` (paragraphs), if given."""
+    """'How this was produced' from the workflow's config file (``meta["workflow_config"]``: what
+    any regeneration can state), then the hand-written notes of ``meta["summary"]``, if given."""
+    out: list[Section] = []
+    wc = meta.get("workflow_config")
+    if wc:
+        text = [
+            f"Workflow: `snakemake --configfile {wc['path']} ...` (the `make` target of the same name runs it); "
+            "the report rule ran after every job it depends on. The config's settings:",
+            "; ".join(_flat_settings(wc.get("settings") or {})),
+        ]
+        out.append(Section("How this was produced", text))
     paras = meta.get("summary") or []
-    return [Section("How this was produced", [str(p) for p in paras])] if paras else []
+    if paras:
+        title = "Notes on the run (hand-written)" if wc else "How this was produced"
+        out.append(Section(title, [str(p) for p in paras]))
+    return out
+
+
+def portable(value: Any, root: Path | None = None) -> Any:
+    """``value`` with every absolute path string under ``root`` (default: the working directory, the
+    repository when a make target runs) made relative to it, so a report records no machine paths."""
+    base = Path(root or Path.cwd()).resolve()
+    if isinstance(value, dict):
+        return {k: portable(v, base) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [portable(v, base) for v in value]
+    if isinstance(value, str) and value.startswith("/"):
+        try:
+            return str(Path(value).relative_to(base))
+        except ValueError:
+            return value
+    return value
 
 
 def provenance_section(meta: dict[str, Any], records: list[dict[str, Any]], machine: dict[str, Any]) -> Section:
@@ -624,9 +662,9 @@ def main(
         sections.append(sens)
     summary_figs: list[tuple[str, str]] = []
     if figures.pr_scatter(records, out / "pr_scatter.png"):
-        summary_figs.append(("pr_scatter.png", "Precision vs recall (image level), one point per run"))
+        summary_figs.append(("pr_scatter.png", "Precision vs recall (node level), one point per run"))
     if figures.per_world_bars(records, out / "per_world_f1.png"):
-        summary_figs.append(("per_world_f1.png", "Image-level F1 per world and method"))
+        summary_figs.append(("per_world_f1.png", "Node-level F1 per method: one dot per world, the mean marked"))
     if summary_figs:
         sections.append(Section("Summary figures", figures=summary_figs))
     for level in ("node", "image"):
@@ -669,6 +707,6 @@ def main(
     title = title or f"Report {name}"
     (out / "README.md").write_text(md_render.render(title, sections))
     (out / "index.html").write_text(html_render.render(title, sections))
-    write_json(out / "report.json", {"title": title, "runs": records, "meta": meta})
+    write_json(out / "report.json", portable({"title": title, "runs": records, "meta": meta}))
     log.info("report written to %s", out)
     return out

@@ -116,7 +116,12 @@ def floorplan_graph(
 
 
 def calibration_histograms(run: RunLayout, out_png: Path, *, title: str = "") -> Path | None:
-    """Histograms of the calibration samples: inliers with tau marked, distance with d_VPR marked."""
+    """Histograms of the calibration samples: inliers with tau marked, distance with d_VPR marked.
+
+    Inlier counts span decades (0 for most anchor pairs, hundreds for the few that overlap), so the
+    inlier axis is logarithmic above 1 (symlog: 0 keeps its own bin) and both count axes are
+    logarithmic: the small high cluster that sets tau stays visible beside the large low one.
+    """
     if not run.calibration_samples.is_file():
         return None
     t = read_table(run.calibration_samples, "calibration_samples").to_pydict()
@@ -127,7 +132,9 @@ def calibration_histograms(run: RunLayout, out_png: Path, *, title: str = "") ->
     plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9.0, 3.4))
     groups = [("high", "tab:green"), ("low", "tab:gray"), ("none", "tab:blue")]
-    bins_i = np.histogram_bin_edges(inliers, bins=30) if inliers.size else 10
+    top = float(inliers.max()) if inliers.size else 1.0
+    # bin 0 on its own, then log-spaced bins from 1 to the largest count
+    bins_i = np.concatenate([[-0.5, 0.5], np.geomspace(1.0, max(top, 1.0) + 1.0, 30)[1:]]) if top >= 1 else 10
     bins_d = np.histogram_bin_edges(dist, bins=30) if dist.size else 10
     for name, colour in groups:
         m = cluster == name
@@ -139,10 +146,12 @@ def calibration_histograms(run: RunLayout, out_png: Path, *, title: str = "") ->
         ax1.axvline(float(tau), color="k", ls="--", label=f"tau = {float(tau):.1f}")
     if d_vpr is not None:
         ax2.axvline(float(d_vpr), color="k", ls="--", label=f"d_VPR = {float(d_vpr):.3f}")
-    ax1.set_xlabel("RANSAC inliers vs anchor")
+    ax1.set_xscale("symlog", linthresh=1.0)
+    ax1.set_xlabel("RANSAC inliers vs anchor (log above 1)")
     ax2.set_xlabel("descriptor L2 distance to anchor")
     for ax in (ax1, ax2):
-        ax.set_ylabel("images")
+        ax.set_yscale("log")
+        ax.set_ylabel("images (log)")
         ax.legend(fontsize=7)
     fallback = " (fallback values)" if cal.get("fallback_used") else ""
     fig.suptitle((title or run.root.name) + fallback, fontsize=10)
@@ -153,28 +162,81 @@ def calibration_histograms(run: RunLayout, out_png: Path, *, title: str = "") ->
     return out_png
 
 
+def _series(records: Sequence[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Records with node-level metrics grouped by the method's table name (+noise apart)."""
+    from pipeline.report.markdown import method_label
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r in records:
+        if not r.get("node"):
+            continue
+        name = method_label(r.get("method_key") or "ravel") + (" +noise" if r.get("noise") else "")
+        out.setdefault(name, []).append(r)
+    return out
+
+
 def per_world_bars(records: Sequence[dict[str, Any]], out_png: Path, *, metric: str = "f1") -> Path | None:
-    """Grouped bars of one image-level metric: one group per world, one bar per method."""
-    rows = [r for r in records if r.get("metrics")]
-    if not rows:
+    """Node-level ``metric`` (the headline level) per method: one row per method as the tables name
+    it, one dot per simulated world, an open square per real collection, a diamond at the mean over
+    the simulated worlds (the tables' mean; all runs when a method has no simulated one), written at
+    the right; clean runs first, best first. A dot plot rather than grouped bars, so that ten worlds
+    x ten methods stay readable at 100 %.
+    """
+    series = _series(records)
+    if not series:
         return None
-    worlds = sorted({r["world"] for r in rows})
-    methods = sorted({r["method"] for r in rows})
-    value = {(r["world"], r["method"]): [] for r in rows}
-    for r in rows:
-        value[(r["world"], r["method"])].append(float(r["metrics"][metric]))
+
+    def mean_of(rs: list[dict[str, Any]]) -> float:
+        sim = [r for r in rs if r.get("generator")] or rs
+        return float(np.mean([float(r["node"][metric]) for r in sim]))
+
+    means = {k: mean_of(rs) for k, rs in series.items()}
+    names = sorted(series, key=lambda k: (k.endswith("+noise"), -means[k]))
+    worlds = sorted({r["world"] for rs in series.values() for r in rs})
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.0 + 0.9 * len(worlds) * max(1, len(methods)) * 0.4), 3.6))
-    width = 0.8 / len(methods)
-    x = np.arange(len(worlds))
-    for m, method in enumerate(methods):
-        ys = [np.mean(value[(w, method)]) if (w, method) in value else np.nan for w in worlds]
-        ax.bar(x + (m - (len(methods) - 1) / 2) * width, ys, width, label=method)
-    ax.set_xticks(x)
-    ax.set_xticklabels(worlds, rotation=30, ha="right", fontsize=8)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel(f"image-level {metric}")
-    ax.legend(fontsize=7, ncol=min(len(methods), 4))
+    fig, ax = plt.subplots(figsize=(8.0, 1.6 + 0.3 * len(names)))
+    cmap = plt.get_cmap("tab10" if len(worlds) <= 10 else "tab20")
+    colour = {w: cmap(i % cmap.N) for i, w in enumerate(worlds)}
+    real = {r["world"] for rs in series.values() for r in rs if not r.get("generator")}
+    simulated = len(real) < len(worlds)
+    for y, name in enumerate(names):
+        for r in series[name]:
+            x, c = float(r["node"][metric]), colour[r["world"]]
+            if r["world"] in real and simulated:
+                ax.scatter(x, y, s=22, marker="s", facecolors="none", edgecolors=c, zorder=2)
+            else:
+                ax.scatter(x, y, s=14, color=c, alpha=0.8, zorder=2)
+        ax.scatter(means[name], y, s=50, marker="D", color="k", zorder=3)
+        ax.text(1.01, y, f"{means[name]:.3f}", transform=ax.get_yaxis_transform(), va="center", fontsize=7)
+    ax.text(1.01, -1, "mean", transform=ax.get_yaxis_transform(), va="center", fontsize=7, weight="bold")
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels(names, fontsize=8)
+    ax.set_ylim(len(names) - 0.5, -1.5)
+    ax.set_xlim(0, 1.0)
+    what = "mean over the simulated worlds" if simulated and real else "mean"
+    ax.set_xlabel(f"node-level {metric.upper() if metric == 'f1' else metric} (dots: worlds, diamond: {what})")
+    ax.grid(axis="x", alpha=0.3)
+    handles = [
+        plt.Line2D(
+            [],
+            [],
+            marker="s" if w in real and simulated else "o",
+            ls="",
+            markersize=4,
+            label=w,
+            color=colour[w],
+            markerfacecolor="none" if w in real and simulated else colour[w],
+        )
+        for w in worlds[:20]
+    ]
+    ax.legend(
+        handles=handles,
+        fontsize=6,
+        ncol=min(6, len(handles)),
+        loc="upper center",
+        frameon=False,
+        bbox_to_anchor=(0.5, -0.12),
+    )
     fig.tight_layout()
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=100)
@@ -183,21 +245,21 @@ def per_world_bars(records: Sequence[dict[str, Any]], out_png: Path, *, metric: 
 
 
 def pr_scatter(records: Sequence[dict[str, Any]], out_png: Path) -> Path | None:
-    """Precision vs recall (image level), one colour per method, one point per run."""
-    rows = [r for r in records if r.get("metrics")]
-    if not rows:
+    """Precision vs recall at node level, one colour per method (named as the tables do), one point per run."""
+    series = _series(records)
+    if not series:
         return None
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(4.8, 4.2))
-    for method in sorted({r["method"] for r in rows}):
-        pts = np.array([[r["metrics"]["recall"], r["metrics"]["precision"]] for r in rows if r["method"] == method])
-        ax.scatter(pts[:, 0], pts[:, 1], s=28, label=method, alpha=0.85)
+    fig, ax = plt.subplots(figsize=(6.4, 4.6))
+    for name in sorted(series):
+        pts = np.array([[r["node"]["recall"], r["node"]["precision"]] for r in series[name]])
+        ax.scatter(pts[:, 0], pts[:, 1], s=22, label=name, alpha=0.85, marker="x" if name.endswith("+noise") else "o")
     ax.set_xlim(0, 1.02)
     ax.set_ylim(0, 1.02)
-    ax.set_xlabel("recall")
-    ax.set_ylabel("precision")
+    ax.set_xlabel("node-level recall")
+    ax.set_ylabel("node-level precision")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     fig.tight_layout()
     out_png = Path(out_png)
     fig.savefig(out_png, dpi=100)

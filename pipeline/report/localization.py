@@ -663,7 +663,7 @@ def main(
 ) -> Path:
     """Write ``<out_root>/<name>/`` (README.md, index.html, report.json, belief.png); return it."""
     from pipeline.report import html as html_render
-    from pipeline.report import machine_info, opening_sections, provenance_section, world_generator
+    from pipeline.report import machine_info, opening_sections, portable, provenance_section, world_generator
     from pipeline.report import markdown as md_render
 
     if not runs:
@@ -688,6 +688,6 @@ def main(
     title = title or f"Localization report {name}"
     (out / "README.md").write_text(md_render.render(title, sections))
     (out / "index.html").write_text(html_render.render(title, sections))
-    write_json(out / "report.json", {"title": title, "records": records, "meta": meta})
+    write_json(out / "report.json", portable({"title": title, "records": records, "meta": meta}))
     log.info("localization report written to %s (%d replays)", out, len(records))
     return out

@@ -154,6 +154,37 @@ def method_key(preset: str) -> str:
     return "-".join(["ravel", *variants, *calib])
 
 
+_KEY_LABELS = {"hloc": "hloc top-20"}
+_SUFFIX_LABELS = {"factor": "factor loops", "kmeans": "k-means loops", "cnn-gem": "CNN-GeM", "nz": "tau non-zero"}
+
+
+def method_label(key: str) -> str:
+    """The name the tables give a method key (:func:`method_key`): ``no-msf`` -> ``RAVEL w/o MSF``,
+    ``ravel-factor`` -> ``RAVEL (factor loops)``, ``no-msf-nz`` -> ``RAVEL w/o MSF (tau non-zero)``;
+    a ``[variant]`` suffix is kept. Keys it does not know are returned as they are."""
+    key, _, variant = str(key).partition(" [")
+    tail = f" [{variant}" if variant else ""
+    if key in METHOD_ROWS:
+        return METHOD_ROWS[key]["label"] + tail
+    if key in _KEY_LABELS:
+        return _KEY_LABELS[key] + tail
+    for base in sorted({*METHOD_ROWS, *_KEY_LABELS}, key=len, reverse=True):
+        if key.startswith(base + "-"):
+            parts = key[len(base) + 1 :].split("-")
+            words, i = [], 0
+            while i < len(parts):  # suffixes may hold dashes themselves (cnn-gem)
+                two = "-".join(parts[i : i + 2])
+                if two in _SUFFIX_LABELS:
+                    words.append(_SUFFIX_LABELS[two])
+                    i += 2
+                else:
+                    words.append(_SUFFIX_LABELS.get(parts[i], parts[i]))
+                    i += 1
+            name = METHOD_ROWS[base]["label"] if base in METHOD_ROWS else _KEY_LABELS[base]
+            return f"{name} ({', '.join(words)})" + tail
+    return key + tail
+
+
 def category_of(world: str) -> str:
     """``home`` / ``commercial`` from a world name like ``home-0`` (else ``other``)."""
     w = str(world).lower()

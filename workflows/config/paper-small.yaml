@@ -4,6 +4,9 @@
 # (the default since 2026-12-17; the committed paper-small report ran with 32 words).
 datadir: data/paper-small
 report_name: paper-small
+# the hand-written notes on the committed run: the regenerated report keeps them under its generated
+# 'How this was produced' (update them when the numbers change)
+report_summary: reports/paper-small/summary.md
 # one Snakemake job per map instead of one per stage (same maps; 0.86x the wall time on home-1,
 # reports/bench/workflow.md)
 map_jobs: run
