@@ -379,7 +379,7 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 # residual sum): `build` and the workflow then redo that stage and, through the fingerprints of its
 # outputs, everything downstream, instead of calling the old artifacts fresh.
 ALGORITHM_VERSIONS: dict[str, int] = {
-    "features": 1,
+    "features": 2,  # 2: packed Arrow shards with float16 descriptors (1: one float32 .npz per image)
     "descriptors": 1,
     "calibration": 1,
     "retrieval": 2,  # 2: radius test, cap order and stored distance all from the exact numpy distances

@@ -13,7 +13,7 @@ from skimage import data
 
 from pipeline import artifacts
 from pipeline.config import BuildConfig, FeaturesConfig, to_dict
-from pipeline.mapping.features import FeatureStore, features_hash, load_image, main
+from pipeline.mapping.features import FeatureStore, LocalFeatures, features_hash, load_image, main
 from pipeline.mapping.features import extract as extract_mod
 from pipeline.mapping.features.extract import extract, extract_image
 
@@ -177,3 +177,56 @@ def test_keypoints_follow_the_colmap_pixel_convention(tmp_path: Path) -> None:
         for cx, cy in centres:
             err = np.linalg.norm(feats.keypoints - np.array([cx + 0.5, cy + 0.5]), axis=1).min()
             assert err < 0.25, (long_side, cx, cy, err)
+
+
+def _random_features(rng: np.random.Generator, m: int, dim: int = 128) -> LocalFeatures:
+    d = rng.normal(size=(m, dim)).astype(np.float32)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    kp = rng.uniform(0, 640, size=(m, 2)).astype(np.float32)
+    return LocalFeatures(kp, rng.uniform(size=m).astype(np.float32), d, (640, 480), (320, 240), "aliked")
+
+
+def test_packed_store_reads_back_what_was_written(tmp_path: Path) -> None:
+    """Packed shards: a batch of writes lands in few files, every image reads back alone (keypoints
+    exactly, descriptors to float16 precision), a second store instance finds them, and an image
+    with no keypoints keeps its descriptor width."""
+    rng = np.random.default_rng(0)
+    feats = {f"{k:064x}": _random_features(rng, int(rng.integers(0, 300))) for k in range(23)}
+    feats[f"{99:064x}"] = _random_features(rng, 0)
+    store = FeatureStore(tmp_path, "cfg", shard_images=10)
+    with store.batch():
+        for sha, f in feats.items():
+            store.write(sha, f)
+            assert store.has(sha)  # visible to the writer while its shard is pending
+    assert len(store.shards()) == 3  # 24 images in shards of 10, 10 and 4
+    other = FeatureStore(tmp_path, "cfg")
+    assert other.contents() == sorted(feats)
+    for sha, f in feats.items():
+        got = other.read(sha)
+        np.testing.assert_array_equal(got.keypoints, f.keypoints)
+        np.testing.assert_array_equal(got.scores, f.scores)
+        assert got.descriptors.dtype == np.float32 and got.descriptors.shape == f.descriptors.shape
+        np.testing.assert_allclose(got.descriptors, f.descriptors, atol=1e-3)
+        assert (got.image_size, got.feature_size, got.extractor) == ((640, 480), (320, 240), "aliked")
+        assert other.num_keypoints(sha) == len(f)
+    assert other.read(f"{99:064x}").descriptors.shape == (0, 128)
+    assert not other.has("f" * 64)
+    with pytest.raises(KeyError):
+        other.read("f" * 64)
+
+
+def test_packed_store_keeps_a_stopped_batch_and_sees_other_writers(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    store = FeatureStore(tmp_path, "cfg", shard_images=100)
+    reader = FeatureStore(tmp_path, "cfg")
+    assert reader.contents() == []  # the reader's index is now loaded, and empty
+    with pytest.raises(RuntimeError), store.batch():
+        store.write("a" * 64, _random_features(rng, 5))
+        store.write("b" * 64, _random_features(rng, 6))
+        raise RuntimeError("extraction stopped")
+    assert len(store.shards()) == 1  # what was extracted before the stop is kept
+    assert reader.has("b" * 64)  # a miss re-reads the shards another process wrote
+    # two writers that both stored an image: it is read from one of them, the same data
+    FeatureStore(tmp_path, "cfg").write("a" * 64, _random_features(np.random.default_rng(2), 7))
+    assert FeatureStore(tmp_path, "cfg").num_keypoints("a" * 64) in (5, 7)
+    assert not list((tmp_path / "cfg" / "shards").glob(".*.tmp"))  # no partial shard left behind

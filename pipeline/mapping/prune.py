@@ -182,12 +182,8 @@ def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolat
         s = sha.get(v)
         if s is None:
             continue
-        if not store.has(s):
+        if not store.has(s) or store.num_keypoints(s) == 0:
             out.append(v)
-            continue
-        with np.load(store.path(s), allow_pickle=False) as z:
-            if len(z["keypoints"]) == 0:
-                out.append(v)
     return out
 
 

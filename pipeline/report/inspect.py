@@ -60,7 +60,11 @@ def collect(run_dir: Path) -> dict[str, Any]:
             }
         )
     if run.features_dir.is_dir():
-        n = sum(1 for _ in run.features_dir.rglob("*.npz"))
+        from pipeline.mapping.features.store import FeatureStore
+
+        n = sum(
+            len(FeatureStore(run.features_dir, d.name).contents()) for d in run.features_dir.iterdir() if d.is_dir()
+        )
         out["artifacts"].append({"file": "features/", "kind": "feature store", "rows": n})
     if run.colmap_db.is_file():
         out["artifacts"].append({"file": "colmap/database.db", "kind": "colmap database"})

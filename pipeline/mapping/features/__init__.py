@@ -33,8 +33,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Extract the local features of every accepted image of ``run`` not stored yet; returns the store root.
 
     Reads ``run.images`` (images with ``status == 'ok'`` and no ``duplicate_of``), loads each from
-    ``run.images_root() / path`` and writes one ``.npz`` per sha256 (keypoints in original-image px,
-    COLMAP convention). Images without keypoints are stored with M = 0 and logged.
+    ``run.images_root() / path`` and packs them into the store's Arrow shards, keyed by sha256
+    (keypoints in original-image px, COLMAP convention). Images without keypoints are stored with M = 0 and logged.
     """
     from pipeline.mapping.features.extract import run_stage
 

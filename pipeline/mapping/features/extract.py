@@ -290,12 +290,13 @@ def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     empty: list[str] = []
     t0 = time.perf_counter()
-    for sha, path in progress(todo, desc="features", total=len(todo), unit="img"):
-        feats = extract_image(cfg.features, images_root / path)
-        if len(feats) == 0:
-            empty.append(path)
-            log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
-        store.write(sha, feats)
+    with store.batch():  # packed shards; a stop keeps every image extracted before it
+        for sha, path in progress(todo, desc="features", total=len(todo), unit="img"):
+            feats = extract_image(cfg.features, images_root / path)
+            if len(feats) == 0:
+                empty.append(path)
+                log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
+            store.write(sha, feats)
     elapsed = time.perf_counter() - t0
     if todo:
         log.info(
@@ -311,7 +312,10 @@ def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
 
         artifacts.write_json(
             info,
-            {"features_config": to_dict(cfg.features), "layout": "<sha256[:2]>/<sha256>.npz"},
+            {
+                "features_config": to_dict(cfg.features),
+                "layout": "shards/<uuid>.arrow (pipeline.mapping.features.store)",
+            },
             config_hash=store.config_hash,
         )
     return store.root
