@@ -272,16 +272,16 @@ def test_incremental_rebuild_reuses_pairs_by_content(tmp_path: Path, images, cap
 
 
 def test_dask_two_workers_equal_in_process(tmp_path: Path, images, monkeypatch: pytest.MonkeyPatch) -> None:
-    from pipeline.mapping import retrieve, verify
+    from pipeline.mapping import retrieve, tasks, verify
 
     used: list[object] = []
-    real = verify._executor
+    real = tasks.dask_client
 
-    def spy(cfg, n_tasks):
-        used.append(client := real(cfg, n_tasks))
+    def spy(scheduler, workers, n_tasks):
+        used.append(client := real(scheduler, workers, n_tasks))
         return client
 
-    monkeypatch.setattr(verify, "_executor", spy)
+    monkeypatch.setattr(tasks, "dask_client", spy)
 
     topk = build_config("sift", {"retrieval": {"mode": "topk", "k": 3}})
     one = mnn_cfg(chunk_size=3)

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -57,14 +56,13 @@ from pipeline.artifacts import (
 )
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, config_hash
 from pipeline.errors import UserError
-from pipeline.log import progress
+from pipeline.mapping.tasks import run_tasks
 
 __all__ = ["load_image_table", "load_matches", "main", "stage_hash", "verify_hash", "verify_pairs"]
 
 log = logging.getLogger(__name__)
 
 MODEL_UNVERIFIED = "unverified"
-_WORKER_READY: list[bool] = []
 
 
 def verify_hash(cfg: BuildConfig) -> str:
@@ -99,32 +97,12 @@ def load_image_table(run: RunLayout) -> pd.DataFrame:
 # --------------------------------------------------------------------------- worker side
 
 
-def _init_worker() -> None:
-    """One thread per worker process for torch, faiss, OpenCV (the parallelism is across processes)."""
-    if _WORKER_READY:
-        return
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import cv2
-    import faiss
-
-    cv2.setNumThreads(1)
-    faiss.omp_set_num_threads(1)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
-    _WORKER_READY.append(True)
-
-
 def _match_chunk(
     cfg: BuildConfig,
     features_dir: str,
     rows: list[tuple[int, int, str, str, float]],
     out_stem: str,
     vhash: str,
-    in_worker: bool = False,
 ) -> dict[str, Any]:
     """Verify one chunk of pairs and write its two cache files; runs on a Dask worker.
 
@@ -134,8 +112,6 @@ def _match_chunk(
     from pipeline.mapping.features.store import LocalFeatures
     from pipeline.mapping.matching import feature_store, match_pair
 
-    if in_worker:
-        _init_worker()
     t0 = time.perf_counter()
     store = feature_store(cfg, features_dir)
     feats: dict[str, LocalFeatures] = {}
@@ -199,50 +175,15 @@ def _match_chunk(
 # --------------------------------------------------------------------------- driver side
 
 
-def _executor(cfg: BuildConfig, n_tasks: int) -> Any:
-    """A dask.distributed Client, or None to run in-process (one worker, or fewer than 2 chunks per worker)."""
-    if cfg.verify.scheduler:
-        from distributed import Client
-
-        log.info("connecting to dask scheduler %s", cfg.verify.scheduler)
-        return Client(cfg.verify.scheduler)
-    if cfg.verify.workers <= 1 or n_tasks < 2 * cfg.verify.workers:
-        return None  # starting worker processes costs seconds: not worth it for a handful of chunks
-    from distributed import Client, LocalCluster
-
-    cluster = LocalCluster(
-        n_workers=int(cfg.verify.workers),
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.WARNING,
-    )
-    return Client(cluster)
-
-
 def _run_chunks(
     cfg: BuildConfig, features_dir: Path, tasks: list[tuple[list[Any], str]], vhash: str, desc: str
 ) -> Iterator[dict[str, Any]]:
-    """Run :func:`_match_chunk` for every (rows, out_stem) task; yields results as they finish."""
-    client = _executor(cfg, len(tasks))
-    if client is None:
-        for rows, stem in progress(tasks, desc=desc, total=len(tasks), unit="chunk"):
-            yield _match_chunk(cfg, str(features_dir), rows, stem, vhash)
-        return
-    from distributed import as_completed
-
-    try:
-        futures = [
-            client.submit(_match_chunk, cfg, str(features_dir), rows, stem, vhash, True, pure=False)
-            for rows, stem in tasks
-        ]
-        for fut in progress(as_completed(futures), desc=desc, total=len(futures), unit="chunk"):
-            yield fut.result()
-    finally:
-        cluster = getattr(client, "cluster", None)
-        client.close()
-        if cluster is not None and not cfg.verify.scheduler:
-            cluster.close()
+    """Run :func:`_match_chunk` for every (rows, out_stem) task (:func:`pipeline.mapping.tasks.run_tasks`);
+    yields results as they finish."""
+    calls = [(cfg, str(features_dir), rows, stem, vhash) for rows, stem in tasks]
+    yield from run_tasks(
+        _match_chunk, calls, scheduler=cfg.verify.scheduler, workers=cfg.verify.workers, desc=desc, unit="chunk"
+    )
 
 
 STALE_TEMPORARY_S = 3600.0  # a chunk's temporary file older than this was left by a killed writer, s

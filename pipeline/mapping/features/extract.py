@@ -41,7 +41,8 @@ import numpy as np
 from pipeline.config import BuildConfig, Extractor, FeaturesConfig
 from pipeline.errors import UserError
 from pipeline.mapping.features.image import load_image
-from pipeline.mapping.features.store import LocalFeatures, open_store
+from pipeline.mapping.features.store import SHARD_IMAGES, FeatureStore, LocalFeatures, features_hash, open_store
+from pipeline.mapping.tasks import run_tasks
 
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
@@ -144,6 +145,15 @@ def _sift_extractor(max_keypoints: int) -> Any:
     return pycolmap.FeatureExtractor.create(options, pycolmap.Device.cpu)
 
 
+@functools.lru_cache(maxsize=2)
+def _cv_sift(max_keypoints: int) -> Any:
+    """OpenCV's SIFT detector/descriptor keeping the ``max_keypoints`` strongest responses."""
+    import cv2
+
+    cv2.setNumThreads(threads_from_env())
+    return cv2.SIFT_create(nfeatures=max_keypoints)
+
+
 def to_grey(rgb: np.ndarray) -> np.ndarray:
     """ITU-R 601 luma of ``rgb [H x W x 3] uint8`` as ``[H x W] uint8``."""
     grey = rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
@@ -209,6 +219,26 @@ def _extract_sift(cfg: FeaturesConfig, rgb: np.ndarray) -> tuple[np.ndarray, np.
     return kpts, scales, desc
 
 
+def _extract_cv_sift(cfg: FeaturesConfig, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV SIFT with RootSIFT descriptors (Arandjelovic & Zisserman 2012: L1-normalise, square
+    root, then unit L2 norm, so that L2 distances compare Hellinger kernels)."""
+    kps, descs = _cv_sift(cfg.max_keypoints).detectAndCompute(np.ascontiguousarray(to_grey(rgb)), None)
+    m = len(kps)
+    if m == 0 or descs is None:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 128), np.float32)
+    # OpenCV puts the top-left pixel centre at (0, 0); COLMAP at (0.5, 0.5)
+    kpts = np.array([k.pt for k in kps], dtype=np.float32).reshape(m, 2) + 0.5
+    sizes = np.array([k.size for k in kps], dtype=np.float32).reshape(m)
+    if m > cfg.max_keypoints:  # one location may get several orientations: keep the strongest responses
+        order = np.argsort(-np.array([k.response for k in kps]), kind="stable")[: cfg.max_keypoints]
+        keep = np.sort(order)
+        kpts, sizes, descs = kpts[keep], sizes[keep], descs[keep]
+    d = np.asarray(descs, np.float32)
+    d = np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12))
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return kpts, sizes, d
+
+
 def extract(cfg: FeaturesConfig, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local features of an already resized image.
 
@@ -224,6 +254,8 @@ def extract(cfg: FeaturesConfig, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarra
     extractor = Extractor(cfg.extractor)
     if extractor == Extractor.SIFT:
         kpts, scores, desc = _extract_sift(cfg, rgb)
+    elif extractor == Extractor.CV_SIFT:
+        kpts, scores, desc = _extract_cv_sift(cfg, rgb)
     else:
         kpts, scores, desc = _extract_learned(cfg, rgb)
     keep = _textured(to_grey(rgb), kpts)
@@ -265,10 +297,24 @@ def features_of(cfg: FeaturesConfig, rgb: np.ndarray, original_size: tuple[int, 
     )
 
 
+def extract_chunk(cfg: BuildConfig, features_dir: str, images_root: str, items: list[tuple[str, str]]) -> dict:
+    """Extract and store (one packed shard, :meth:`FeatureStore.batch`) the images ``items``
+    ((sha256, path under ``images_root``)); runs in this process or on a Dask worker. Returns the
+    paths that gave no keypoints."""
+    store = FeatureStore(features_dir, features_hash(cfg.features))
+    empty: list[str] = []
+    with store.batch():  # what was extracted before a stop is kept
+        for sha, path in items:
+            feats = extract_image(cfg.features, Path(images_root) / path)
+            if len(feats) == 0:
+                empty.append(path)
+            store.write(sha, feats)
+    return {"empty": empty}
+
+
 def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     """Body of :func:`pipeline.mapping.features.main`: extract every distinct accepted image not yet stored."""
     from pipeline import artifacts
-    from pipeline.log import progress
 
     table = artifacts.read_table(run.images, "images").to_pydict()
     store = open_store(cfg, run)
@@ -290,13 +336,14 @@ def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     empty: list[str] = []
     t0 = time.perf_counter()
-    with store.batch():  # packed shards; a stop keeps every image extracted before it
-        for sha, path in progress(todo, desc="features", total=len(todo), unit="img"):
-            feats = extract_image(cfg.features, images_root / path)
-            if len(feats) == 0:
-                empty.append(path)
-                log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
-            store.write(sha, feats)
+    workers = 1 if cfg.verify.scheduler else max(1, int(cfg.features.workers))
+    size = min(SHARD_IMAGES, max(16, -(-len(todo) // (4 * workers)))) if todo else 1
+    calls = [(cfg, str(run.features_dir), str(images_root), todo[k : k + size]) for k in range(0, len(todo), size)]
+    tasks = {"scheduler": cfg.verify.scheduler, "workers": cfg.features.workers}
+    for res in run_tasks(extract_chunk, calls, **tasks, desc="features", unit="chunk"):
+        for path in res["empty"]:
+            empty.append(path)
+            log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
     elapsed = time.perf_counter() - t0
     if todo:
         log.info(

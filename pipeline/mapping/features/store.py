@@ -271,9 +271,10 @@ class FeatureStore:
 
 
 def features_hash(cfg: FeaturesConfig) -> str:
-    """Hash of the settings that change the features (everything but ``device``); names the store."""
+    """Hash of the settings that change the features (all but ``device`` and ``workers``); names the store."""
     values = to_dict(cfg)
     values.pop("device", None)
+    values.pop("workers", None)
     return config_hash("features", ALGORITHM_VERSIONS["features"], values)
 
 
