@@ -73,7 +73,7 @@ def stage_name(name: str) -> str:
 
 
 # Config fields that do not change the map: not in build_hash, not a different request.
-_NOT_MAP = ("verify.workers", "verify.scheduler", "verify.chunk_size", "features.device")
+_NOT_MAP = ("verify.workers", "verify.scheduler", "verify.chunk_size", "features.device", "features.workers")
 
 
 def build_hash(cfg: BuildConfig) -> str:
