@@ -133,6 +133,13 @@ class CalibrationConfig:
     cluster_space: str = "log"  # 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
     cluster_zeros: bool = True  # False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
     attempts: int = 3  # anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's one shot), count
+    sample_above: int = 5_000  # more 'ok' images than this: each anchor is matched against a sample of sample_size images, not all (reports/bench/scale.md), count
+    sample_size: int = (
+        1_000  # M: images each anchor is matched against when sampled (widened x4 while degenerate), count
+    )
+    sample_nearest: float = (
+        0.5  # share of the sample that is the anchor's nearest descriptors (the rest seeded random), fraction
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,7 +148,15 @@ class RetrievalConfig:
     k: int = 20  # neighbours per image in top-k mode, count
     max_per_image: int = 8  # cap on radius neighbours per image (nearest first), count; bounds verification
     min_per_image: int = 2  # radius mode: the nearest neighbours always kept, even beyond d_VPR (0 = paper), count
-    index: str = "flat"  # faiss index: flat | hnsw (approximate, for large collections)
+    index: str = (
+        "auto"  # faiss index: auto (flat up to exact_max_images, then `approximate`) | flat (exact) | ivf | hnsw
+    )
+    exact_max_images: int = 50_000  # index = auto: exact search up to this many images (reports/bench/scale.md), count
+    approximate: str = "ivf"  # index = auto above exact_max_images: ivf (IndexIVFFlat) | hnsw (IndexHNSWFlat)
+    ivf_nlist: int = 0  # IVF inverted lists (0 = 4 sqrt(N)), count
+    ivf_nprobe: int = 16  # IVF lists searched per query (recall vs time, reports/bench/scale.md), count
+    recall_sample: int = 1000  # approximate index: images also searched exactly to measure and log its recall, count
+    seed: int = 0  # seed of the IVF training sample / k-means and of the recall sample
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
 
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,16 @@ from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fres
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, CalibrationConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 
-__all__ = ["Thresholds", "choose_anchors", "derive_thresholds", "main", "two_means"]
+__all__ = [
+    "Thresholds",
+    "anchor_pool",
+    "choose_anchors",
+    "derive_thresholds",
+    "main",
+    "sample_targets",
+    "sampling_record",
+    "two_means",
+]
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +69,8 @@ Thresholds = dict[str, Any]
 def choose_anchors(ids: np.ndarray, x: np.ndarray, cc: CalibrationConfig) -> tuple[int, int]:
     """(q0, qf): q0 seeded random (or ``cc.anchor``), qf the farthest valid descriptor from q0.
 
-    ids: [N] image ids, x: [N x D] float32 unit descriptors. FAISS search over all N; invalid (-1)
+    ids: [N] image ids, x: [N x D] float32 unit descriptors. FAISS search over all N (``faiss.knn``,
+    without an index copy of x); invalid (-1)
     labels and q0 itself are excluded. Ties in distance go to the smaller image id.
     """
     import faiss
@@ -73,9 +84,8 @@ def choose_anchors(ids: np.ndarray, x: np.ndarray, cc: CalibrationConfig) -> tup
         r0 = int(hit[0])
     else:
         r0 = int(np.random.default_rng(cc.seed).integers(len(ids)))
-    index = faiss.IndexFlatL2(x.shape[1])
-    index.add(x)
-    d2, lab = index.search(x[r0 : r0 + 1], len(ids))
+    # faiss.knn searches x in place (no index copy of N x D): the same distances as IndexFlatL2.search
+    d2, lab = faiss.knn(np.ascontiguousarray(x[r0 : r0 + 1]), x, len(ids))
     d2, lab = d2[0], lab[0]
     ok = (lab >= 0) & (lab != r0)
     d2, lab = d2[ok], lab[ok]
@@ -177,31 +187,127 @@ def _plot(path: Path, samples: pd.DataFrame, th: Thresholds) -> None:
     plt.close(fig)
 
 
+def sample_targets(ids: np.ndarray, x: np.ndarray, anchor: int, size: int, nearest: float, seed: int = 0) -> np.ndarray:
+    """Rows of ``x`` an anchor is matched against: all others, or a sample of about ``size`` of them.
+
+    The sample is the anchor's ``round(nearest * size)`` nearest descriptors (exact FAISS k-NN, where
+    its overlaps are) plus seeded random other images up to ``size`` (the rest of the inlier
+    distribution). A larger ``size`` gives a superset of a smaller one (same seed), so a widened sample
+    only adds pairs. Sorted rows, never the anchor itself.
+    """
+    import faiss
+
+    n = len(ids)
+    r0 = int(np.nonzero(ids == anchor)[0][0])
+    if size <= 0 or size >= n - 1:
+        return np.delete(np.arange(n), r0)
+    k_near = min(n, round(float(nearest) * size) + 1)
+    near = np.zeros(0, np.int64)
+    if k_near > 1:
+        _, lab = faiss.knn(np.ascontiguousarray(x[r0 : r0 + 1]), x, k_near)
+        near = lab[0][lab[0] >= 0].astype(np.int64)
+    chosen = np.zeros(n, bool)
+    chosen[near] = True
+    chosen[r0] = False
+    order = np.random.default_rng([int(seed), int(anchor)]).permutation(n)
+    order = order[(order != r0) & ~chosen[order]]
+    chosen[order[: max(0, size - int(chosen.sum()))]] = True
+    return np.nonzero(chosen)[0]
+
+
+def _distances_to(x: np.ndarray, r0: int, rows: np.ndarray, chunk: int = 65_536) -> np.ndarray:
+    """L2 distances [len(rows)] from row r0 of x to ``rows``, in chunks (never a copy of all of x)."""
+    out = np.empty(len(rows), np.float32)
+    for s in range(0, len(rows), chunk):
+        out[s : s + chunk] = np.linalg.norm(x[rows[s : s + chunk]] - x[r0], axis=1)
+    return out
+
+
+def anchor_pool(
+    ids: np.ndarray,
+    x: np.ndarray,
+    anchors: list[int],
+    cc: CalibrationConfig,
+    match: Callable[[pd.DataFrame], pd.DataFrame],
+) -> pd.DataFrame:
+    """Each anchor matched against every other image, or (more than ``cc.sample_above`` images) a sample.
+
+    ``match(pairs)`` takes pairs (i < j, distance) and returns num_matches and inliers in the same
+    order. A sample whose own 2-means is degenerate is widened x4 (only the added pairs are matched)
+    until it clusters or covers every image; the log says so. Returns anchor, image_id, distance,
+    num_matches, inliers (one row per anchor pair).
+    """
+    n = len(ids)
+    sampled = n > cc.sample_above and 0 < cc.sample_size < n - 1
+    size = int(cc.sample_size) if sampled else n
+    done = pd.DataFrame(columns=["anchor", "image_id", "distance", "num_matches", "inliers"])
+    while True:
+        parts = []
+        for q in anchors:
+            rows = sample_targets(ids, x, q, size if sampled else 0, cc.sample_nearest, cc.seed)
+            r0 = int(np.nonzero(ids == q)[0][0])
+            dist = _distances_to(x, r0, rows)
+            parts.append(pd.DataFrame({"anchor": q, "image_id": ids[rows], "distance": dist}))
+        want = pd.concat(parts, ignore_index=True)
+        if len(done):
+            old = pd.MultiIndex.from_frame(done[["anchor", "image_id"]])
+            want = want[~pd.MultiIndex.from_frame(want[["anchor", "image_id"]]).isin(old)]
+        log.info(
+            "calibration: anchors %s; matching %d anchor pairs%s",
+            anchors,
+            len(want),
+            f" (sample of {size} per anchor, of {n} images)" if sampled else "",
+        )
+        pairs = pd.DataFrame(
+            {
+                "i": np.minimum(want["anchor"], want["image_id"]),
+                "j": np.maximum(want["anchor"], want["image_id"]),
+                "distance": want["distance"],
+            }
+        )
+        res = match(pairs) if len(pairs) else pd.DataFrame({"num_matches": [], "inliers": []})
+        want = want.assign(num_matches=res["num_matches"].to_numpy(), inliers=res["inliers"].to_numpy())
+        done = pd.concat([done, want], ignore_index=True) if len(done) else want.reset_index(drop=True)
+        if not sampled or size >= n - 1:
+            break
+        th = derive_thresholds(done["inliers"].to_numpy(), done["distance"].to_numpy(), cc)
+        if not th["fallback_used"]:
+            break
+        wider = min(n, 4 * size)
+        log.warning(
+            "calibration: the sample of %d images per anchor gave no clustering (%s); widening it to %d",
+            size,
+            th["fallback_reason"],
+            wider,
+        )
+        size = wider
+    done = done.sort_values(["anchor", "image_id"], kind="stable") if sampled else done
+    return done.reset_index(drop=True).astype({"anchor": np.int64, "image_id": np.int64, "distance": np.float32})
+
+
+def sampling_record(cc: CalibrationConfig, images: int, samples: pd.DataFrame) -> dict[str, Any]:
+    """What the anchors were matched against: all images, or a sample (its size per anchor)."""
+    per_anchor = samples.groupby("anchor").size() if len(samples) else pd.Series(dtype=int)
+    sampled = images > cc.sample_above and 0 < cc.sample_size < images - 1
+    return {
+        "sampled": bool(sampled),
+        "images": int(images),
+        "sample_size": int(cc.sample_size) if sampled else None,
+        "pairs_per_anchor": {str(k): int(v) for k, v in per_anchor.items()},
+    }
+
+
 def _anchor_samples(
     cfg: BuildConfig, run: RunLayout, ids: np.ndarray, x: np.ndarray, anchors: list[int]
 ) -> pd.DataFrame:
-    """Each anchor matched against every other image: anchor, image_id, distance, num_matches, inliers."""
+    """Each anchor matched (verification matcher + RANSAC, seeding the verification cache) against
+    every other image or a sample (:func:`anchor_pool`): anchor, image_id, distance, num_matches, inliers."""
     from pipeline.mapping.verify import verify_pairs
 
-    row = {int(v): k for k, v in enumerate(ids)}
-    parts = []
-    for q in anchors:
-        others = ids[ids != q]
-        dist = np.linalg.norm(x[[row[int(o)] for o in others]] - x[row[q]], axis=1).astype(np.float32)
-        parts.append(pd.DataFrame({"anchor": q, "image_id": others, "distance": dist}))
-    samples = pd.concat(parts, ignore_index=True)
-    log.info("calibration: anchors %s; matching %d anchor pairs", anchors, len(samples))
-    pairs = pd.DataFrame(
-        {
-            "i": np.minimum(samples["anchor"], samples["image_id"]),
-            "j": np.maximum(samples["anchor"], samples["image_id"]),
-            "distance": samples["distance"],
-        }
-    )
-    res, _ = verify_pairs(cfg, run, pairs, tag="cal-")
-    samples["num_matches"] = res["num_matches"].to_numpy()
-    samples["inliers"] = res["inliers"].to_numpy()
-    return samples
+    def match(pairs: pd.DataFrame) -> pd.DataFrame:
+        return verify_pairs(cfg, run, pairs, tag="cal-")[0]
+
+    return anchor_pool(ids, x, anchors, cfg.calibration, match)
 
 
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
@@ -290,6 +396,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         "cluster_sizes": th["cluster_sizes"],
         "centroids": th["centroids"],
         "num_samples": len(samples),
+        "sampling": sampling_record(cc, len(ids), samples),
         "attempts": tries,
         "matcher": str(cfg.verify.matcher),
         "ransac": str(cfg.verify.ransac),

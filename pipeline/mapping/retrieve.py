@@ -13,11 +13,21 @@ the nearest-first cap and the stored distance all use that exact value. FAISS on
 superset: ``range_search`` runs at a radius widened by a relative 1e-4, top-k asks for 8 more neighbours
 than it keeps. ``IndexFlatL2`` works in SQUARED L2; the exact radius test is ``d**2 <= r**2`` widened by a
 relative 1e-5 (inclusive, ``distance <= r``, despite float32 rounding) and stored distances are plain L2.
-Queries run in batches so memory stays O(batch * N) even when the radius covers everything; no N x N
-array is ever built. ``index = 'hnsw'``
-(approximate, for large collections) searches ``IndexHNSWFlat`` with k = cap + 1 and keeps the hits
-within the radius; its graph is built by several threads, so its (approximate) result may vary
-slightly between runs: use ``flat`` where tables must be bit-for-bit reproducible.
+With a cap (``max_per_image > 0``, the default) the
+capped radius search is a k-NN search with k = cap + 1 (+ the superset margin) whose hits are then
+filtered by the radius, so the output is at most N * cap directed hits whatever the radius, the
+paper's fallback 1.7 included. Without a cap (``max_per_image = 0``) it is a batched range search
+(memory O(batch * N)), which only the exact index supports. No N x N array is ever built.
+
+Index by N (:func:`choose_index`, ``retrieval.index``): ``auto`` (default) searches exactly
+(``IndexFlatL2``) up to ``exact_max_images`` images and with an approximate index
+(``retrieval.approximate``: ``ivf`` = ``IndexIVFFlat`` with ``ivf_nlist`` lists (0 = 4 sqrt(N)) and
+``ivf_nprobe`` probes, or ``hnsw`` = ``IndexHNSWFlat``) above; ``flat``, ``ivf`` and ``hnsw`` force
+one. An approximate search is checked at build time: ``recall_sample`` seeded images are searched
+exactly as well and the recall of their final (radius-filtered, capped) neighbour lists is logged
+and stored in the candidates' metadata (:func:`approximate_recall`). Approximate indexes are built
+by several threads (IVF's k-means, HNSW's graph), so their result may vary slightly between runs:
+use ``flat`` where tables must be bit-for-bit reproducible.
 
 Output ``candidates.parquet``: i < j, deduplicated, sorted by (i, j), with the L2 ``distance``.
 """
@@ -26,15 +36,25 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_table
-from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalMode, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["degree_stats", "load_descriptors", "main", "radius_pairs", "topk_pairs"]
+__all__ = [
+    "approximate_recall",
+    "choose_index",
+    "degree_stats",
+    "knn",
+    "load_descriptors",
+    "main",
+    "radius_pairs",
+    "topk_pairs",
+]
 
 log = logging.getLogger(__name__)
 
@@ -101,56 +121,176 @@ _SUPERSET_RADIUS = 1e-4  # relative widening of the squared radius FAISS searche
 _SUPERSET_K = 8  # extra neighbours top-k asks FAISS for before the exact re-ranking
 
 
+def _neighbour_lists(
+    x: np.ndarray, rows: np.ndarray, labels: np.ndarray, cap: int, r2: float | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Kept neighbours of the queries ``rows`` [B] among their FAISS hits ``labels`` [B x k] (-1 = none).
+
+    Every hit is re-scored exactly (:func:`exact_distances`); the query itself and -1 are dropped, then
+    the hits within squared radius ``r2`` (when given) are kept, nearest first (ties by index), at most
+    ``cap`` per query (0 = all). Returns (query rows, neighbour rows, L2 distances), grouped by query.
+    """
+    k = labels.shape[1] if labels.ndim == 2 else 0
+    q = np.repeat(np.asarray(rows, np.int64), k)
+    c = np.asarray(labels, np.int64).reshape(-1)
+    ok = (c >= 0) & (c != q)
+    q, c = q[ok], c[ok]
+    d = exact_distances(x, q, c)
+    if r2 is not None:
+        keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
+        q, c, d = q[keep], c[keep], d[keep]
+    order = np.lexsort((c, d, q))
+    q, c, d = q[order], c[order], d[order]
+    if cap > 0 and len(q):
+        first = np.ones(len(q), bool)
+        first[1:] = q[1:] != q[:-1]
+        start = np.maximum.accumulate(np.where(first, np.arange(len(q)), 0))
+        keep = np.arange(len(q)) - start < cap
+        q, c, d = q[keep], c[keep], d[keep]
+    return q, c, d
+
+
 def _cap_sorted(
     x: np.ndarray, q: int, idx: np.ndarray, cap: int, r2: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Neighbours of query q among FAISS hits ``idx`` and their exact L2 distances, without q itself:
     within squared radius ``r2`` when given, nearest first (ties by index), at most ``cap`` (0 = all)."""
-    idx = idx[(idx != q) & (idx >= 0)].astype(np.int64)
-    d = exact_distances(x, np.full(len(idx), q, np.int64), idx)
-    if r2 is not None:
-        keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
-        idx, d = idx[keep], d[keep]
-    order = np.lexsort((idx, d))
-    if cap > 0:
-        order = order[:cap]
-    return idx[order], d[order]
+    _, c, d = _neighbour_lists(x, np.array([q]), np.asarray(idx).reshape(1, -1), cap, r2)
+    return c, d
+
+
+_INDEXES = ("auto", "flat", "ivf", "hnsw")
+_KNN_BATCH = 16_384  # queries per FAISS search call (progress and bounded result memory)
+
+
+def choose_index(n: int, index: str = "auto", exact_max_images: int = 50_000, approximate: str = "ivf") -> str:
+    """The FAISS index retrieval uses for ``n`` images: ``flat`` (exact), ``ivf`` or ``hnsw``.
+
+    ``index = 'auto'``: exact up to ``exact_max_images`` images, ``approximate`` above; any other
+    value is returned as it is (after checking it).
+    """
+    if index not in _INDEXES:
+        raise UserError("retrieval.index", f"'{index}' is not one of: {', '.join(_INDEXES)}")
+    if approximate not in ("ivf", "hnsw"):
+        raise UserError("retrieval.approximate", f"'{approximate}' is not one of: ivf, hnsw")
+    if index != "auto":
+        return index
+    return "flat" if n <= exact_max_images else approximate
+
+
+def _build_index(x: np.ndarray, kind: str, k: int, nlist: int = 0, nprobe: int = 16, seed: int = 0):
+    """A FAISS index over ``x`` [N x D] of ``kind`` flat | ivf | hnsw, ready to search for k neighbours."""
+    import faiss
+
+    n, dim = x.shape
+    if kind == "flat":
+        index = faiss.IndexFlatL2(dim)
+    elif kind == "hnsw":
+        index = faiss.IndexHNSWFlat(dim, 32)
+        index.hnsw.efSearch = max(64, 2 * k)
+    elif kind == "ivf":
+        lists = int(nlist) if nlist > 0 else round(4 * float(np.sqrt(n)))
+        lists = max(1, min(lists, n // 39))  # faiss wants >= 39 training points per list
+        quantizer = faiss.IndexFlatL2(dim)
+        index = faiss.IndexIVFFlat(quantizer, dim, lists, faiss.METRIC_L2)
+        index.cp.seed = int(seed)
+        train = min(n, 64 * lists)
+        rows = np.sort(np.random.default_rng(seed).choice(n, size=train, replace=False)) if train < n else slice(None)
+        index.train(np.ascontiguousarray(x[rows]))
+        index.nprobe = max(1, min(int(nprobe), lists))
+    else:
+        raise UserError("retrieval.index", f"'{kind}' is not one of: flat, ivf, hnsw")
+    index.add(x)
+    return index
+
+
+def knn(
+    x: np.ndarray, k: int, kind: str = "flat", nlist: int = 0, nprobe: int = 16, seed: int = 0, queries=None
+) -> np.ndarray:
+    """FAISS neighbour labels ``[Q x k]`` (-1 = none) of the rows ``queries`` (default: all) of ``x`` among all of ``x``.
+
+    ``kind`` flat (exact), ivf or hnsw; batched so the result is the only O(N * k) array.
+    """
+    n = len(x)
+    k = max(1, min(int(k), n))
+    index = _build_index(x, kind, k, nlist, nprobe, seed)
+    q = np.arange(n) if queries is None else np.asarray(queries, np.int64)
+    out = np.empty((len(q), k), np.int64)
+    starts = range(0, len(q), _KNN_BATCH)
+    for s in progress(starts, desc=f"retrieval ({kind})", total=len(starts), unit="batch"):
+        _, out[s : s + _KNN_BATCH] = index.search(np.ascontiguousarray(x[q[s : s + _KNN_BATCH]]), k)
+    return out
+
+
+def _search_k(cap: int) -> int:
+    """FAISS neighbours asked for to keep ``cap``: the query itself and the superset margin on top."""
+    return cap + 1 + _SUPERSET_K
+
+
+def approximate_recall(
+    x: np.ndarray, labels: np.ndarray, cap: int, r2: float | None, sample: int, seed: int = 0
+) -> dict[str, float | int]:
+    """Recall of approximate neighbour lists against exact search on ``sample`` seeded query images.
+
+    ``labels`` [N x k]: the approximate FAISS hits of every row. For each sampled query the final list
+    (radius ``r2`` when given, at most ``cap``) is computed from its approximate hits and from an exact
+    flat search of the same k; recall = kept exact neighbours also kept approximately / kept exact ones.
+    """
+    n = len(x)
+    m = min(n, max(0, int(sample)))
+    if m == 0:
+        return {"sample": 0, "recall": float("nan"), "exact_neighbours": 0}
+    rows = np.sort(np.random.default_rng(seed).choice(n, size=m, replace=False))
+    exact = knn(x, labels.shape[1], "flat", queries=rows)
+    qa, ca, _ = _neighbour_lists(x, rows, labels[rows], cap, r2)
+    qe, ce, _ = _neighbour_lists(x, rows, exact, cap, r2)
+    found = np.isin(qe * n + ce, qa * n + ca)
+    total = len(qe)
+    return {"sample": m, "recall": float(found.mean()) if total else 1.0, "exact_neighbours": int(total)}
+
+
+def _pairs_from_labels(
+    x: np.ndarray, labels: np.ndarray, cap: int, r2: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undirected pairs (a < b, unique, sorted) of every row's kept neighbours among ``labels`` [N x k]."""
+    rows, cols, dists = [], [], []
+    for s in range(0, len(x), _KNN_BATCH):
+        q, c, d = _neighbour_lists(x, np.arange(s, min(s + _KNN_BATCH, len(x))), labels[s : s + _KNN_BATCH], cap, r2)
+        rows.append(q)
+        cols.append(c)
+        dists.append(d)
+    return _finish(rows, cols, dists)
+
+
+def _radius_r2(radius: float) -> float:
+    # The radius is inclusive (s_ij <= d_VPR, as in the paper) while faiss' range search is strict and
+    # works in float32: widen the squared radius by a relative 1e-5 so the pair that defined d_VPR stays in.
+    return float(radius) ** 2 * (1 + 1e-5) + 1e-7
 
 
 def radius_pairs(
-    x: np.ndarray, radius: float, max_per_image: int = 0, index: str = "flat"
+    x: np.ndarray, radius: float, max_per_image: int = 0, index: str = "flat", **index_args
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All pairs within L2 ``radius`` of each other, capped per image.
 
-    x: [N x D] float32 descriptors. Returns (a [P], b [P], distance [P]) as row indices into x with
-    a < b, unique, sorted by (a, b); distance is plain L2.
+    x: [N x D] float32 descriptors; ``index`` flat | ivf | hnsw (``index_args``: nlist, nprobe, seed
+    for :func:`knn`). Returns (a [P], b [P], distance [P]) as row indices into x with a < b, unique,
+    sorted by (a, b); distance is plain L2.
     """
     import faiss
 
     n = len(x)
     if n < 2:
         return _finish([], [], [])
-    # The radius is inclusive (s_ij <= d_VPR, as in the paper) while faiss' range search is strict and
-    # works in float32: widen the squared radius by a relative 1e-5 so the pair that defined d_VPR stays in.
-    r2 = float(radius) ** 2 * (1 + 1e-5) + 1e-7
+    r2 = _radius_r2(radius)
     cap = max(0, int(max_per_image))
+    if cap > 0:
+        return _pairs_from_labels(x, knn(x, _search_k(cap), index, **index_args), cap, r2)
+    if index != "flat":
+        raise UserError("retrieval.max_per_image", f"0 (no cap) needs the exact index 'flat', not '{index}'")
     rows: list[np.ndarray] = []
     cols: list[np.ndarray] = []
     dists: list[np.ndarray] = []
-    if index == "hnsw":
-        k = min(n, (cap if cap > 0 else 256) + 1)
-        hnsw = faiss.IndexHNSWFlat(x.shape[1], 32)
-        hnsw.hnsw.efSearch = max(64, 2 * k)
-        hnsw.add(x)
-        _, idx = hnsw.search(x, k)
-        for q in range(n):
-            nb, nd = _cap_sorted(x, q, idx[q], cap, r2)
-            rows.append(np.full(len(nb), q, np.int64))
-            cols.append(nb.astype(np.int64))
-            dists.append(nd)
-        return _finish(rows, cols, dists)
-    if index != "flat":
-        raise UserError("retrieval.index", f"'{index}' is not one of: flat, hnsw")
     flat = faiss.IndexFlatL2(x.shape[1])
     flat.add(x)
     batch = max(1, min(n, _MAX_BATCH_RESULTS // n))
@@ -166,24 +306,12 @@ def radius_pairs(
     return _finish(rows, cols, dists)
 
 
-def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def topk_pairs(x: np.ndarray, k: int, index: str = "flat", **index_args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The k nearest neighbours of every row (union of both directions): (a, b, distance), a < b."""
-    import faiss
-
     n = len(x)
     if n < 2 or k <= 0:
         return _finish([], [], [])
-    flat = faiss.IndexFlatL2(x.shape[1])
-    flat.add(x)
-    kk = min(n, k + 1 + _SUPERSET_K)
-    _, idx = flat.search(x, kk)
-    rows, cols, dists = [], [], []
-    for q in range(n):
-        nb, nd = _cap_sorted(x, q, idx[q], k)
-        rows.append(np.full(len(nb), q, np.int64))
-        cols.append(nb.astype(np.int64))
-        dists.append(nd)
-    return _finish(rows, cols, dists)
+    return _pairs_from_labels(x, knn(x, _search_k(k), index, **index_args), k, None)
 
 
 def _union(
@@ -208,6 +336,61 @@ def degree_stats(n: int, a: np.ndarray, b: np.ndarray) -> dict[str, float]:
     return {"min": int(deg.min()), "mean": float(deg.mean()), "max": int(deg.max())}
 
 
+def _retrieve(
+    x: np.ndarray, rc: RetrievalConfig, d_vpr: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, float | None, dict[str, Any]]:
+    """The stage's pairs (a, b, distance), a description, the radius and the search record (index, recall).
+
+    One FAISS k-NN search serves both the capped radius neighbours and the ``min_per_image`` nearest
+    ones; an approximate index is checked against exact search on ``rc.recall_sample`` images.
+    """
+    n = len(x)
+    kind = choose_index(n, rc.index, rc.exact_max_images, rc.approximate)
+    index_args = {"nlist": rc.ivf_nlist, "nprobe": rc.ivf_nprobe, "seed": rc.seed}
+    search: dict[str, Any] = {"index": kind, "images": n}
+    radius = None
+    if rc.mode == RetrievalMode.RADIUS:
+        assert d_vpr is not None
+        radius = d_vpr * float(rc.radius_scale)
+        cap = max(0, int(rc.max_per_image))
+        keep_near = max(0, int(rc.min_per_image))
+        if cap == 0 and kind != "flat":
+            log.warning("retrieval: max_per_image = 0 (no cap) searches exactly over all %d images", n)
+            kind = search["index"] = "flat"
+        what = f"radius {radius:.4f} (d_VPR {d_vpr:.4f} x {rc.radius_scale}), cap {cap}, index {kind}"
+        if cap == 0 or n < 2:
+            a, b, d = radius_pairs(x, radius, cap, "flat")
+            if keep_near > 0:
+                a, b, d = _union(a, b, d, *topk_pairs(x, keep_near))
+        else:
+            labels = knn(x, _search_k(max(cap, keep_near)), kind, **index_args)
+            r2 = _radius_r2(radius)
+            a, b, d = _pairs_from_labels(x, labels, cap, r2)
+            if keep_near > 0:
+                a, b, d = _union(a, b, d, *_pairs_from_labels(x, labels, keep_near, None))
+            if kind != "flat":
+                search.update(approximate_recall(x, labels, cap, r2, rc.recall_sample, rc.seed))
+        if keep_near > 0:
+            # A calibrated radius can be tight when the anchors' strong matches are all near copies;
+            # keeping each image's nearest neighbours stops that from fragmenting the map.
+            what += f", plus the {keep_near} nearest per image"
+    else:
+        labels = knn(x, _search_k(rc.k), kind, **index_args) if n >= 2 and rc.k > 0 else np.zeros((0, 0), np.int64)
+        a, b, d = _pairs_from_labels(x, labels, rc.k, None) if labels.size else _finish([], [], [])
+        what = f"top-{rc.k}, index {kind}"
+        if kind != "flat" and labels.size:
+            search.update(approximate_recall(x, labels, rc.k, None, rc.recall_sample, rc.seed))
+    if "recall" in search:
+        log.info(
+            "retrieval: approximate index %s, recall %.4f against exact search on %d sampled images (%d exact neighbours)",
+            kind,
+            search["recall"],
+            search["sample"],
+            search["exact_neighbours"],
+        )
+    return a, b, d, what, radius, search
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Write ``run.candidates`` from the run's descriptors (and calibration.json in radius mode)."""
     rc = cfg.retrieval
@@ -228,20 +411,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("candidates.parquet is up to date; skipping")
         return run.candidates
     ids, x = load_descriptors(run)
-    if radius_mode:
-        assert d_vpr is not None
-        radius = d_vpr * float(rc.radius_scale)
-        a, b, d = radius_pairs(x, radius, rc.max_per_image, rc.index)
-        what = f"radius {radius:.4f} (d_VPR {d_vpr:.4f} x {rc.radius_scale}), cap {rc.max_per_image}, index {rc.index}"
-        if rc.min_per_image > 0:
-            # A calibrated radius can be tight when the anchors' strong matches are all near copies;
-            # keeping each image's nearest neighbours stops that from fragmenting the map.
-            a, b, d = _union(a, b, d, *topk_pairs(x, rc.min_per_image))
-            what += f", plus the {rc.min_per_image} nearest per image"
-    else:
-        a, b, d = topk_pairs(x, rc.k)
-        radius = None
-        what = f"top-{rc.k}"
+    a, b, d, what, radius, search = _retrieve(x, rc, d_vpr)
     st = degree_stats(len(ids), a, b)
     log.info(
         "retrieval %s: %d candidate pairs over %d images; per image min %d / mean %.1f / max %d",
@@ -258,5 +428,5 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         {"i": ids[a].astype(np.int32), "j": ids[b].astype(np.int32), "distance": d},
         config_hash=cfg_hash,
         input_fingerprint=fp,
-        extra={"mode": str(rc.mode), "radius": radius, "per_image": st, "images": len(ids)},
+        extra={"mode": str(rc.mode), "radius": radius, "per_image": st, "images": len(ids), "search": search},
     )
