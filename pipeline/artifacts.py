@@ -172,6 +172,20 @@ TABLES: dict[str, Table] = {
             C("descriptor", FLOAT_VECTOR, "fixed_size_list<float32>[D], unit L2 norm."),
         ),
         _t(
+            "whitening",
+            1,
+            "PCA-whitening of the global descriptors (descriptors.pca_dim > 0; RUN/vocabulary.whitening.parquet): "
+            "y = matrix @ x + bias, then L2-normalised; fitted on the collection, applied to queries too.",
+            C("component", pa.int32(), "Output dimension 0..D_out-1, by decreasing variance."),
+            C(
+                "row",
+                FLOAT_VECTOR,
+                "fixed_size_list<float32>[D_in]: the component's row of the matrix (eigenvalue^-1/2 scaled).",
+            ),
+            C("bias", pa.float32(), "Offset of the component: -row . mean."),
+            C("eigenvalue", pa.float64(), "Variance of the fitted descriptors along the component, before whitening."),
+        ),
+        _t(
             "calibration_samples",
             1,
             "Anchor-vs-all matches used to calibrate tau and d_VPR.",

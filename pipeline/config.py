@@ -114,7 +114,8 @@ class DescriptorsConfig:
     vocabulary_size: int = 64  # VLAD clusters (faiss k-means), count (docs/localization.md: 64 vs 32)
     kmeans_iterations: int = 20  # faiss k-means iterations
     kmeans_max_points: int = 200_000  # local descriptors sampled to fit the vocabulary, count
-    pca_dim: int = 0  # PCA-whitened output dimension (0 = no PCA), dims
+    pca_dim: int = 0  # PCA-whitened output dimension (0 = no PCA: 8192-D VLAD), dims
+    pca_max_images: int = 20_000  # PCA-whitening is fitted on at most this many images (seeded sample above), count
     seed: int = 0  # seed for sampling and k-means
     checkpoint: str = ""  # path of a user VPR checkpoint (encoder = checkpoint)
     cnn_arch: str = "resnet18"  # torchvision architecture (encoder = cnn-gem)

@@ -37,6 +37,7 @@ from pipeline.mapping.features.image import load_image, resize_long_side
 from pipeline.mapping.features.store import FeatureStore
 
 from .vlad import Vocabulary, fit_pca, fit_vocabulary, l2_normalise, sample_indices
+from .whiten import fit_sample
 
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
@@ -61,6 +62,7 @@ def vocabulary_key(cfg: BuildConfig) -> str:
         d.kmeans_max_points,
         d.pca_dim,
         d.seed,
+        *([d.pca_max_images] if d.pca_dim > 0 else []),  # keeps the keys of runs without PCA
     )
 
 
@@ -72,8 +74,10 @@ def descriptors_hash(cfg: BuildConfig) -> str:
     if cfg.descriptors.encoder == Encoder.VLAD:
         for unused in ("checkpoint", "cnn_arch", "image_size"):
             d.pop(unused, None)
+        if not cfg.descriptors.pca_dim:
+            d.pop("pca_max_images", None)  # no PCA: the hash of runs from before the field existed
         return config_hash("descriptors", ALGORITHM_VERSIONS["descriptors"], d, features_hash(cfg.features))
-    for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points", "pca_dim"):  # VLAD only
+    for unused in ("vocabulary_size", "kmeans_iterations", "kmeans_max_points", "pca_dim", "pca_max_images"):
         d.pop(unused, None)
     return config_hash("descriptors", ALGORITHM_VERSIONS["descriptors"], d)
 
@@ -212,7 +216,8 @@ def _fit(
         },
     )
     if d.pca_dim > 0:
-        raw = np.stack([vocabulary.raw(descs[i]) for i, c in enumerate(counts) if c])
+        fit_rows = fit_sample(len(counts), d.pca_max_images, d.seed)  # a seeded sample for large collections
+        raw = np.stack([vocabulary.raw(descs[i]) for i in fit_rows if counts[i]])
         vocabulary.pca = fit_pca(raw, d.pca_dim)
         log.info("PCA-whitening %d -> %d dims fitted on %d images", raw.shape[1], d.pca_dim, len(raw))
     return vocabulary

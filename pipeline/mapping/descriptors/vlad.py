@@ -13,16 +13,17 @@ Aggregation (Jégou et al. 2010, with the normalisations of Arandjelović & Ziss
 4. intra-normalisation: each ``v_k`` is L2-normalised on its own, so that no single word dominates
    (words with no descriptor stay zero);
 5. the ``K*D`` vector is flattened and L2-normalised;
-6. optional PCA-whitening to ``pca_dim`` dims (faiss ``PCAMatrix``, eigenvalue power -0.5, fitted on
-   the collection's own VLAD vectors), then L2-normalised again.
+6. optional PCA-whitening to ``pca_dim`` dims (:mod:`pipeline.mapping.descriptors.whiten`: faiss
+   ``PCAMatrix``, eigenvalue power -0.5, fitted on the collection's own VLAD vectors), then
+   L2-normalised again.
 
 An image with no keypoint gets the fixed unit vector ``1 / sqrt(D)`` in every dimension (logged by
 the stage): it is far from no descriptor in particular and keeps every row unit-norm.
 
 Vocabulary files: ``RUN/vocabulary.npy`` (float32 ``[K x D]``), ``RUN/vocabulary.json`` (sidecar
 with the vocabulary key, the features hash and the settings it was fitted with) and, with PCA,
-``RUN/vocabulary.pca.npz`` (``mean [D_in]``, ``matrix [D_out x D_in]``, ``bias [D_out]``; apply
-as ``matrix @ (x) + bias``). No pickles.
+``RUN/vocabulary.whitening.parquet`` (table ``whitening``: ``matrix [D_out x D_in]`` row by row and
+``bias [D_out]``; apply as ``matrix @ x + bias``). No pickles.
 """
 
 from __future__ import annotations
@@ -37,7 +38,10 @@ import numpy as np
 
 from pipeline.errors import UserError
 
+from .whiten import Whitening, fit_whitening
+
 __all__ = [
+    "PCA",
     "Vocabulary",
     "assign",
     "empty_descriptor",
@@ -50,7 +54,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-_PCA_EPSILON = 1e-6  # added to PCA eigenvalues before whitening (keeps tiny variances finite)
+# PCA-whitening lives in whiten.py; the old names stay importable from here.
+PCA = Whitening
+fit_pca = fit_whitening
 
 
 def l2_normalise(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
@@ -139,46 +145,13 @@ def fit_vocabulary(points: np.ndarray, k: int, iterations: int, seed: int) -> np
 
 
 @dataclass
-class PCA:
-    """A fitted linear map ``y = matrix @ x + bias``: ``matrix [D_out x D_in]``, ``bias [D_out]``."""
-
-    matrix: np.ndarray
-    bias: np.ndarray
-    mean: np.ndarray
-
-    def apply(self, x: np.ndarray) -> np.ndarray:
-        """``x [N x D_in]`` -> ``[N x D_out]`` (not normalised)."""
-        return (np.asarray(x, np.float32) @ self.matrix.T + self.bias).astype(np.float32)
-
-
-def fit_pca(x: np.ndarray, dim: int) -> PCA:
-    """PCA-whitening of ``x [N x D_in]`` to ``dim`` dimensions (faiss PCAMatrix, eigen power -0.5)."""
-    import faiss
-
-    n, d_in = x.shape
-    if dim >= n or dim > d_in:
-        raise UserError(
-            "descriptors.pca_dim",
-            f"cannot whiten to {dim} dims from {n} images of {d_in}-D VLAD vectors "
-            f"(needs pca_dim < images and <= {d_in}); lower descriptors.pca_dim or set it to 0",
-        )
-    pca = faiss.PCAMatrix(d_in, dim, -0.5, False)
-    pca.epsilon = _PCA_EPSILON
-    pca.train(np.ascontiguousarray(x, dtype=np.float32))
-    matrix = faiss.vector_to_array(pca.A).reshape(dim, d_in).astype(np.float32)
-    bias = faiss.vector_to_array(pca.b).astype(np.float32)
-    mean = faiss.vector_to_array(pca.mean).astype(np.float32)
-    return PCA(matrix=matrix, bias=bias, mean=mean)
-
-
-@dataclass
 class Vocabulary:
     """VLAD vocabulary of a run: ``centroids [K x D]``, optional PCA, and the key it was fitted for."""
 
     centroids: np.ndarray
     key: str
     info: dict[str, Any]
-    pca: PCA | None = None
+    pca: Whitening | None = None
 
     @property
     def dim(self) -> int:
@@ -204,9 +177,9 @@ class Vocabulary:
     # -- files ------------------------------------------------------------------------------------
     @staticmethod
     def paths(npy: str | Path) -> tuple[Path, Path, Path]:
-        """(centroids .npy, sidecar .json, PCA .npz) next to each other."""
+        """(centroids .npy, sidecar .json, whitening .parquet) next to each other."""
         npy = Path(npy)
-        return npy, npy.with_suffix(".json"), npy.with_suffix(".pca.npz")
+        return npy, npy.with_suffix(".json"), npy.with_suffix(".whitening.parquet")
 
     def save(self, npy: str | Path) -> Path:
         """Write the centroids, the PCA (when fitted) and, last, the sidecar (atomic each)."""
@@ -216,8 +189,7 @@ class Vocabulary:
         with atomic_path(npy_path) as tmp:
             np.save(tmp, self.centroids.astype(np.float32))
         if self.pca is not None:
-            with atomic_path(pca_path) as tmp:
-                np.savez(tmp, matrix=self.pca.matrix, bias=self.pca.bias, mean=self.pca.mean)
+            self.pca.save(pca_path, self.key)
         else:
             pca_path.unlink(missing_ok=True)
         write_json(
@@ -242,9 +214,8 @@ class Vocabulary:
             return None
         pca = None
         if info.get("pca"):
-            if not pca_path.is_file():
+            pca = Whitening.load(pca_path, key)
+            if pca is None:
                 return None
-            with np.load(pca_path, allow_pickle=False) as z:
-                pca = PCA(matrix=z["matrix"], bias=z["bias"], mean=z["mean"])
         info.pop("_meta", None)
         return cls(centroids=centroids.astype(np.float32), key=str(key), info=info, pca=pca)
