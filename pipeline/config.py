@@ -135,12 +135,8 @@ class CalibrationConfig:
     cluster_zeros: bool = True  # False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
     attempts: int = 3  # anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's one shot), count
     sample_above: int = 5_000  # more 'ok' images than this: each anchor is matched against a sample of sample_size images, not all (reports/bench/scale.md), count
-    sample_size: int = (
-        1_000  # M: images each anchor is matched against when sampled (widened x4 while degenerate), count
-    )
-    sample_nearest: float = (
-        0.5  # share of the sample that is the anchor's nearest descriptors (the rest seeded random), fraction
-    )
+    sample_size: int = 1_000  # M: images per anchor when sampled (x4 while 2-means is degenerate), count
+    sample_nearest: float = 0.5  # share of the sample that is the anchor's nearest descriptors, fraction
 
 
 @dataclass(frozen=True, kw_only=True)

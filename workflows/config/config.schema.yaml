@@ -260,7 +260,11 @@ properties:
           pca_dim:
             type: integer
             default: 0
-            description: PCA-whitened output dimension (0 = no PCA), dims
+            description: 'PCA-whitened output dimension (0 = no PCA: 8192-D VLAD), dims'
+          pca_max_images:
+            type: integer
+            default: 20000
+            description: PCA-whitening is fitted on at most this many images (seeded sample above), count
           seed:
             type: integer
             default: 0
@@ -278,8 +282,9 @@ properties:
             default: 320
             description: input size of CNN/checkpoint encoders, px (long side)
         description: 'DescriptorsConfig(*, encoder: ''Encoder'' = <Encoder.VLAD: ''vlad''>, vocabulary_size: ''int'' = 64,
-          kmeans_iterations: ''int'' = 20, kmeans_max_points: ''int'' = 200000, pca_dim: ''int'' = 0, seed: ''int'' = 0, checkpoint:
-          ''str'' = '''', cnn_arch: ''str'' = ''resnet18'', image_size: ''int'' = 320)'
+          kmeans_iterations: ''int'' = 20, kmeans_max_points: ''int'' = 200000, pca_dim: ''int'' = 0, pca_max_images: ''int''
+          = 20000, seed: ''int'' = 0, checkpoint: ''str'' = '''', cnn_arch: ''str'' = ''resnet18'', image_size: ''int'' =
+          320)'
       calibration:
         type: object
         additionalProperties: false
@@ -325,9 +330,23 @@ properties:
             default: 3
             description: anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's
               one shot), count
+          sample_above:
+            type: integer
+            default: 5000
+            description: 'more ''ok'' images than this: each anchor is matched against a sample of sample_size images, not
+              all (reports/bench/scale.md), count'
+          sample_size:
+            type: integer
+            default: 1000
+            description: 'M: images per anchor when sampled (x4 while 2-means is degenerate), count'
+          sample_nearest:
+            type: number
+            default: 0.5
+            description: share of the sample that is the anchor's nearest descriptors, fraction
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
           ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
-          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3)'
+          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3, sample_above: ''int'' =
+          5000, sample_size: ''int'' = 1000, sample_nearest: ''float'' = 0.5)'
       retrieval:
         type: object
         additionalProperties: false
@@ -353,14 +372,39 @@ properties:
             description: 'radius mode: the nearest neighbours always kept, even beyond d_VPR (0 = paper), count'
           index:
             type: string
-            default: flat
-            description: 'faiss index: flat | hnsw (approximate, for large collections)'
+            default: auto
+          exact_max_images:
+            type: integer
+            default: 50000
+            description: 'index = auto: exact search up to this many images (reports/bench/scale.md), count'
+          approximate:
+            type: string
+            default: ivf
+            description: 'index = auto above exact_max_images: ivf (IndexIVFFlat) | hnsw (IndexHNSWFlat)'
+          ivf_nlist:
+            type: integer
+            default: 0
+            description: IVF inverted lists (0 = 4 sqrt(N)), count
+          ivf_nprobe:
+            type: integer
+            default: 16
+            description: IVF lists searched per query (recall vs time, reports/bench/scale.md), count
+          recall_sample:
+            type: integer
+            default: 1000
+            description: 'approximate index: images also searched exactly to measure and log its recall, count'
+          seed:
+            type: integer
+            default: 0
+            description: seed of the IVF training sample / k-means and of the recall sample
           radius_scale:
             type: number
             default: 1.0
             description: multiplies the calibrated d_VPR (sensitivity studies)
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
-          ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
+          ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''auto'', exact_max_images: ''int'' = 50000, approximate:
+          ''str'' = ''ivf'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
+          = 0, radius_scale: ''float'' = 1.0)'
       verify:
         type: object
         additionalProperties: false
