@@ -53,18 +53,17 @@ def _node(run: Path) -> dict[str, Any]:
     return {k: data.get("node", {}).get(k) for k in ("precision", "recall", "f1")}
 
 
-def world(data: Path, name: str, dims: list[int], samples: list[int], log: Path) -> dict[str, Any]:
-    from dataclasses import replace
+def world(
+    data: Path, name: str, dims: list[int], samples: list[int], log: Path, out: dict[str, Any], save: Any
+) -> dict[str, Any]:
+    """Fill ``out`` for one world; ``save()`` after every run so a stopped benchmark keeps what it measured."""
 
     import pyarrow.parquet as pq
 
     from pipeline.artifacts import RunLayout, read_json
-    from pipeline.config import build_config
-    from pipeline.mapping import calibrate
-    from pipeline.mapping.retrieve import load_descriptors
 
     gt = data / "worlds" / name
-    out: dict[str, Any] = {"world": name, "runs": {}}
+    out.update({"world": name, "runs": {}})
     common = ["--config", "workflows/config/paper.yaml", "--preset", "fast", "-q"]
     caches = ["--feature-cache", str(data / "cache" / name / "features")]
     caches += ["--verify-cache", str(data / "cache" / name / "verify")]
@@ -86,31 +85,43 @@ def world(data: Path, name: str, dims: list[int], samples: list[int], log: Path)
             "d_vpr": cal["d_vpr"],
             "candidates": len(_pairs(run / "candidates.parquet")),
         }
-    if 0 in dims:
-        base = _pairs(data / "runs" / name / "pca0" / "candidates.parquet")
-        for dim in dims:
-            got = _pairs(data / "runs" / name / f"pca{dim}" / "candidates.parquet")
+        base_path = data / "runs" / name / "pca0" / "candidates.parquet"
+        if base_path.is_file():
+            base, got = _pairs(base_path), _pairs(run / "candidates.parquet")
             out["runs"][dim]["candidate_recall_vs_8192"] = round(len(base & got) / max(1, len(base)), 4)
-        # sampled calibration vs the full one, on the 8192-D run (its anchor pairs are all cached)
-        run = RunLayout(data / "runs" / name / "pca0")
-        full = read_json(run.calibration)
-        cfg0 = build_config("fast", {"export": {"enabled": False}})
-        ids, x = load_descriptors(run)
-        out["calibration_full"] = {"tau": full["tau"], "d_vpr": full["d_vpr"], "pairs": full["num_samples"]}
-        out["calibration_sampled"] = {}
-        anchors = [int(a) for a in full["anchors"][:2]]
-        for m in samples:
-            cc = replace(cfg0.calibration, sample_above=0, sample_size=m)
-            cfg = replace(cfg0, calibration=cc)
-            pool = calibrate._anchor_samples(cfg, run, ids, x, anchors)
-            th = calibrate.derive_thresholds(pool["inliers"].to_numpy(), pool["distance"].to_numpy(), cc)
-            out["calibration_sampled"][m] = {
-                "tau": th["tau"],
-                "d_vpr": th["d_vpr"],
-                "pairs": len(pool),
-                "fallback_used": th["fallback_used"],
-            }
+        if dim == 0:
+            _sampled_calibration(data, name, samples, out)
+        save()
     return out
+
+
+def _sampled_calibration(data: Path, name: str, samples: list[int], out: dict[str, Any]) -> None:
+    """Sampled calibration vs the full one, on the 8192-D run (its anchor pairs are all cached)."""
+    from dataclasses import replace
+
+    from pipeline.artifacts import RunLayout, read_json
+    from pipeline.config import build_config
+    from pipeline.mapping import calibrate
+    from pipeline.mapping.retrieve import load_descriptors
+
+    run = RunLayout(data / "runs" / name / "pca0")
+    full = read_json(run.calibration)
+    cfg0 = build_config("fast", {"export": {"enabled": False}})
+    ids, x = load_descriptors(run)
+    out["calibration_full"] = {"tau": full["tau"], "d_vpr": full["d_vpr"], "pairs": full["num_samples"]}
+    out["calibration_sampled"] = {}
+    anchors = [int(a) for a in full["anchors"][:2]]
+    for m in samples:
+        cc = replace(cfg0.calibration, sample_above=0, sample_size=m)
+        cfg = replace(cfg0, calibration=cc)
+        pool = calibrate._anchor_samples(cfg, run, ids, x, anchors)
+        th = calibrate.derive_thresholds(pool["inliers"].to_numpy(), pool["distance"].to_numpy(), cc)
+        out["calibration_sampled"][m] = {
+            "tau": th["tau"],
+            "d_vpr": th["d_vpr"],
+            "pairs": len(pool),
+            "fallback_used": th["fallback_used"],
+        }
 
 
 def _markdown(res: dict[str, Any]) -> str:
@@ -187,12 +198,16 @@ def main(argv: list[str] | None = None) -> int:
     }
     dims = [int(d) for d in args.dims.split(",")]
     samples = [int(m) for m in args.samples.split(",")]
-    for name in args.worlds.split(","):
-        res["worlds"].append(world(data, name, dims, samples, log))
+
+    def save() -> None:
         res["wall_s"] = time.perf_counter() - t0
         res["load_end"] = " ".join(f"{v:.2f}" for v in os.getloadavg())
         (out_dir / "scale-worlds.json").write_text(json.dumps(res, indent=2) + "\n")
         (out_dir / "scale-worlds.md").write_text(_markdown(res))
+
+    for name in args.worlds.split(","):
+        res["worlds"].append({})
+        world(data, name, dims, samples, log, res["worlds"][-1], save)
     return 0
 
 
