@@ -190,3 +190,24 @@ def test_stage_and_query_encoder_apply_the_stored_projection(tmp_path: Path) -> 
     rgb, _ = load_image(tmp_path / "images" / "1.png", 0)
     assert enc.dim == 3
     np.testing.assert_allclose(enc.encode(rgb), desc[1], atol=1e-5)
+
+
+def test_calibration_stage_records_its_sample(tmp_path: Path) -> None:
+    """The stage matches each anchor against the sample only and says so in calibration.json."""
+    import json
+
+    from pipeline.mapping.calibrate import main as calibrate_main
+    from tests.test_verify import mnn_cfg, table, warped_images, write_run
+
+    imgs = warped_images(per_group=4)  # 12 images
+    base = mnn_cfg()
+    cfg = replace(base, calibration=replace(base.calibration, sample_above=5, sample_size=6, attempts=1))
+    run = write_run(tmp_path, cfg, imgs)
+    calibrate_main(cfg, run)
+    c = json.loads(run.calibration.read_text())
+    s = table(run.calibration_samples, "calibration_samples")
+    assert c["sampling"]["sampled"] and c["sampling"]["sample_size"] == 6 and c["sampling"]["images"] == 12
+    per_anchor = s.groupby("anchor").size()
+    assert per_anchor.to_dict() == {int(k): v for k, v in c["sampling"]["pairs_per_anchor"].items()}
+    assert not c["fallback_used"] and (per_anchor == 6).all()  # 6 of the 11 other images per anchor, not all
+    assert len(s) == c["num_samples"]
