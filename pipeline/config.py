@@ -33,6 +33,7 @@ __all__ = [
     "Encoder",
     "EvaluateConfig",
     "ExportConfig",
+    "ExportPairs",
     "Extractor",
     "FeaturesConfig",
     "GraphConfig",
@@ -92,6 +93,12 @@ class RetrievalMode(enum.StrEnum):
     TOPK = "topk"  # baselines: the k nearest descriptors
 
 
+class ExportPairs(enum.StrEnum):
+    EDGES = "edges"  # the map's edges only (edges.parquet: spanning forest + loops)
+    ABOVE_TAU = "above_tau"  # every verified pair with more than tau inliers
+    VERIFIED = "verified"  # every verified pair with a two-view model and >= export.min_inliers inliers
+
+
 @dataclass(frozen=True, kw_only=True)
 class IngestConfig:
     max_pixels: int = 100_000_000  # images with more pixels are rejected (decompression-bomb guard), px
@@ -143,6 +150,7 @@ class RetrievalConfig:
     min_per_image: int = 2  # radius mode: the nearest neighbours always kept, even beyond d_VPR (0 = paper), count
     index: str = "flat"  # faiss index: flat | hnsw (approximate, for large collections)
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
+    exhaustive_below: int = 20  # radius mode: fewer ok images than this verify every pair (0 = never), count
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,6 +183,9 @@ class GraphConfig:
 class ExportConfig:
     enabled: bool = True  # write RUN/colmap/database.db for SfM
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model for images without known intrinsics
+    pairs: ExportPairs = ExportPairs.VERIFIED  # pairs given to SfM: edges | above_tau | verified (docs/real.md)
+    min_inliers: int = 15  # pairs = verified: fewer inliers are left out (COLMAP's own min_num_inliers), count
+    exif_focal: bool = True  # focal from EXIF (35 mm equivalent or focal plane) as COLMAP's prior when present
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -29,10 +29,19 @@ def rot_y(a: float) -> np.ndarray:
     return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
 
 
-def scene_run(root: Path, n_cams: int = 6, known_camera: bool = True, seed: int = 0) -> tuple[RunLayout, object]:
+def scene_run(
+    root: Path,
+    n_cams: int = 6,
+    known_camera: bool = True,
+    seed: int = 0,
+    graph: dict | None = None,
+    exif_35mm: float | None = None,
+) -> tuple[RunLayout, object]:
+    """A run directory holding the scene's features; ``exif_35mm`` writes JPEGs with that EXIF focal."""
     from PIL import Image
 
-    cfg = build_config("sift", {"verify": {"workers": 1, "chunk_size": 8}, "graph": {"fixed_tau": 15, "msf": False}})
+    g = {"fixed_tau": 15, "msf": False, **(graph or {})}
+    cfg = build_config("sift", {"verify": {"workers": 1, "chunk_size": 8}, "graph": g})
     rng = np.random.default_rng(seed)
     pts = np.c_[rng.uniform(-2, 2, 400), rng.uniform(-1.5, 1.5, 400), rng.uniform(5, 8, 400)]
     desc = rng.normal(size=(400, 32))
@@ -67,8 +76,15 @@ def scene_run(root: Path, n_cams: int = 6, known_camera: bool = True, seed: int 
         order = rng.permutation(len(kp))
         kp, d = kp[order].astype(np.float32), d[order]
         d = (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
-        name = f"cam_{k:02d}.png"
-        Image.fromarray(np.full((H, W, 3), 40 * k % 255, np.uint8)).save(img_dir / name)
+        picture = Image.fromarray(np.full((H, W, 3), 40 * k % 255, np.uint8))
+        if exif_35mm is None:
+            name = f"cam_{k:02d}.png"
+            picture.save(img_dir / name)
+        else:
+            name = f"cam_{k:02d}.jpg"
+            exif = Image.Exif()
+            exif.get_ifd(0x8769)[0xA405] = int(exif_35mm)  # FocalLengthIn35mmFilm
+            picture.save(img_dir / name, exif=exif)
         sha = hashlib.sha256((img_dir / name).read_bytes()).hexdigest()
         store.write(sha, LocalFeatures(kp, np.ones(len(kp), np.float32), d, (W, H), (W, H), "sift"))
         for key, v in zip(rows, (k, name, sha, W, H, "ok", None, None)):

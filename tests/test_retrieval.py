@@ -101,7 +101,7 @@ def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
     from pipeline.mapping import retrieve
     from tests.test_verify import table, warped_images, write_run
 
-    cfg = build_config("sift", {"retrieval": {"max_per_image": 1}})
+    cfg = build_config("sift", {"retrieval": {"max_per_image": 1, "exhaustive_below": 0}})
     run = write_run(tmp_path, cfg, warped_images(per_group=3))
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 0.2})
     retrieve.main(cfg, run)
@@ -109,7 +109,7 @@ def test_stage_uses_calibrated_radius(tmp_path: Path) -> None:
     assert len(c) > 0 and (c["i"] < c["j"]).all() and (c["distance"] <= 0.2 + 1e-6).all()
     assert (c["j"] // 3 == c["i"] // 3).all()  # only images of the same picture are within the radius
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 2.0})
-    wide = build_config("sift", {"retrieval": {"max_per_image": 0}})
+    wide = build_config("sift", {"retrieval": {"max_per_image": 0, "exhaustive_below": 0}})
     retrieve.main(wide, run)
     assert len(table(run.candidates, "candidates")) == 9 * 8 // 2
     meta = json.loads(__import__("pyarrow.parquet", fromlist=["x"]).read_schema(run.candidates).metadata[b"ulvn"])
@@ -121,13 +121,13 @@ def test_min_per_image_keeps_nearest_beyond_a_tight_radius(tmp_path: Path) -> No
     from pipeline.mapping import retrieve
     from tests.test_verify import table, warped_images, write_run
 
-    cfg = build_config("sift", {"retrieval": {"min_per_image": 2}})
+    cfg = build_config("sift", {"retrieval": {"min_per_image": 2, "exhaustive_below": 0}})
     run = write_run(tmp_path, cfg, warped_images(per_group=3))
     write_json(run.calibration, {"tau": 20.0, "d_vpr": 1e-6})  # a radius that holds nothing
     retrieve.main(cfg, run)
     c = table(run.candidates, "candidates")
     deg = np.bincount(np.concatenate([c["i"], c["j"]]), minlength=9)
     assert (deg >= 2).all() and len(c) <= 9 * 2
-    paper = build_config("sift", {"retrieval": {"min_per_image": 0}})
+    paper = build_config("sift", {"retrieval": {"min_per_image": 0, "exhaustive_below": 0}})
     retrieve.main(paper, run)
     assert len(table(run.candidates, "candidates")) == 0

@@ -4,14 +4,22 @@
 
 * cameras: one per image; when the dataset has a ``camera.json`` (a known single camera) one per image
   size, with its focal as a prior (``has_prior_focal_length = True``, so COLMAP uses the calibrated
-  path). Without it the focal is guessed as 1.2 * max(w, h) with no prior, model ``cfg.export.camera_model``;
+  path). Otherwise, with ``export.exif_focal``, the focal from the photo's EXIF
+  (:mod:`pipeline.mapping.exif`) is the prior, model ``cfg.export.camera_model``; without EXIF the
+  focal is guessed as 1.2 * max(w, h) with no prior (COLMAP's own guess);
 * a rig per camera (the camera is its reference sensor) and a frame per image: pycolmap 4.x registers
   nothing in ``incremental_mapping`` without these records;
 * keypoints (original-image pixels, centre of the top-left pixel at (0.5, 0.5) as COLMAP wants);
-* for every edge of ``edges.parquet``: the inlier matches of its verification as matches, and a two-view
+* for every exported pair: the inlier matches of its verification as matches, and a two-view
   geometry re-estimated on those inliers with ``pycolmap.estimate_two_view_geometry`` (config, F/E/H,
   inlier matches). The matches come from the verification cache (the ``.npz`` beside each chunk, see
   :mod:`pipeline.mapping.verify`); pairs without stored matches are matched again from the feature store.
+
+Which pairs are exported is ``export.pairs`` (:func:`export_pairs`): ``edges`` = the map's edges
+(edges.parquet, the spanning forest and strong loops: a tree-like subset), ``above_tau`` = every
+verified pair with more than tau inliers, ``verified`` (default, from docs/real.md's measurements) =
+every verified pair with a two-view model and at least ``export.min_inliers`` inliers. The map
+(edges.parquet) is not changed by this: only what SfM is given.
 
 :func:`reconstruct` runs ``pycolmap.incremental_mapping`` on it and writes a short summary.
 Image ids in the database are COLMAP's (1-based); image names are the ``path`` of images.parquet.
@@ -36,11 +44,11 @@ from pipeline.artifacts import (
     read_table,
     write_json,
 )
-from pipeline.config import BuildConfig, config_hash
+from pipeline.config import BuildConfig, ExportPairs, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["known_camera", "main", "reconstruct"]
+__all__ = ["export_pairs", "known_camera", "main", "reconstruct"]
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +84,8 @@ def known_camera(run: RunLayout) -> dict[str, float] | None:
     return out
 
 
-def _make_camera(cfg: BuildConfig, w: int, h: int, known: dict[str, float] | None) -> Any:
+def _make_camera(cfg: BuildConfig, w: int, h: int, known: dict[str, float] | None, focal: float | None = None) -> Any:
+    """A COLMAP camera for a w x h image: the known intrinsics, else ``focal`` (EXIF) as a prior, else a guess."""
     import pycolmap
 
     if known is not None:
@@ -89,9 +98,40 @@ def _make_camera(cfg: BuildConfig, w: int, h: int, known: dict[str, float] | Non
         cam.params = [fx, fy, cx, cy]
         cam.has_prior_focal_length = True
         return cam
-    cam = pycolmap.Camera.create_from_model_name(0, cfg.export.camera_model, 1.2 * max(w, h), w, h)
-    cam.has_prior_focal_length = False
+    cam = pycolmap.Camera.create_from_model_name(0, cfg.export.camera_model, focal or 1.2 * max(w, h), w, h)
+    cam.has_prior_focal_length = focal is not None
     return cam
+
+
+def export_pairs(cfg: BuildConfig, run: RunLayout) -> tuple[Any, list[Any]]:
+    """The pairs (DataFrame i, j) given to SfM under ``cfg.export.pairs``, and the inputs they depend on.
+
+    ``edges``: edges.parquet. ``above_tau``: verified pairs with inliers > tau (the tau of
+    graph_stats.json, the one the map was pruned at). ``verified``: verified pairs with a model and at
+    least ``min_inliers`` inliers. Unverified runs (no inlier counts) export their edges in every mode.
+    """
+    import pandas as pd
+
+    mode = ExportPairs(cfg.export.pairs)
+    edges = read_table(run.edges, "edges").to_pandas()
+    parts: list[Any] = [file_fingerprint(run.edges)]
+    if mode == ExportPairs.EDGES:
+        return edges[["i", "j"]].reset_index(drop=True), parts
+    ver = read_table(run.verified, "verified", columns=["i", "j", "inliers", "model"]).to_pandas()
+    if not cfg.verify.enabled or (len(ver) and bool((ver["model"] == "unverified").all())):
+        log.warning("export.pairs = %s needs verified pairs; verification is off, exporting the edges", mode)
+        return edges[["i", "j"]].reset_index(drop=True), parts
+    parts.append(file_fingerprint(run.verified))
+    if mode == ExportPairs.ABOVE_TAU:
+        if not run.graph_stats.is_file() or read_json(run.graph_stats).get("tau") is None:
+            raise UserError(run.graph_stats, "has no 'tau'; run the prune stage before export.pairs = above_tau")
+        tau = float(read_json(run.graph_stats)["tau"])
+        parts.append(tau)
+        keep = ver["inliers"] > tau
+    else:
+        keep = (ver["model"] != "none") & (ver["inliers"] >= max(1, int(cfg.export.min_inliers)))
+    out = pd.concat([ver.loc[keep, ["i", "j"]], edges[["i", "j"]]]).drop_duplicates()
+    return out.sort_values(["i", "j"], kind="stable").reset_index(drop=True), parts
 
 
 def _geometry(cam_a: Any, kp_a: np.ndarray, cam_b: Any, kp_b: np.ndarray, inl: np.ndarray) -> Any:
@@ -117,10 +157,11 @@ def _geometry(cam_a: Any, kp_a: np.ndarray, cam_b: Any, kp_b: np.ndarray, inl: n
 
 
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
-    """Write run.colmap_db for the edges of edges.parquet; returns its path."""
+    """Write run.colmap_db for the pairs of :func:`export_pairs`; returns its path."""
     import pandas as pd
     import pycolmap
 
+    from pipeline.mapping.exif import exif_focal
     from pipeline.mapping.matching import feature_store, match_pair
     from pipeline.mapping.verify import load_image_table, load_matches, verify_hash
 
@@ -129,9 +170,9 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         return run.colmap_db
     images = load_image_table(run)
     images = images[images["status"] == "ok"].sort_values("image_id").reset_index(drop=True)
-    edges = read_table(run.edges, "edges").to_pandas()
+    edges, parts = export_pairs(cfg, run)
     cfg_hash = config_hash("colmap-export", cfg.export, verify_hash(cfg))
-    fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.edges))
+    fp = fingerprint(file_fingerprint(run.images), *parts)
     stamp = run.colmap_dir / "export.json"
     if run.colmap_db.is_file() and stamp.is_file():
         meta = read_json(stamp).get("_meta", {})
@@ -140,6 +181,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             return run.colmap_db
     store = feature_store(cfg, run.features_dir)
     known = known_camera(run)
+    image_root = run.images_root()
     run.colmap_dir.mkdir(parents=True, exist_ok=True)
     tmp_db = run.colmap_dir / ".database.db.tmp"
     tmp_db.unlink(missing_ok=True)
@@ -149,6 +191,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     keypoints: dict[int, np.ndarray] = {}
     shared: dict[tuple[int, int], tuple[Any, int]] = {}
     feats_cache: dict[int, Any] = {}
+    priors: dict[str, int] = {"known": 0, "35mm": 0, "focal_plane": 0, "guessed": 0}
     try:
         for row in progress(images.itertuples(index=False), desc="colmap images", total=len(images)):
             iid = int(row.image_id)
@@ -162,13 +205,22 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             if known is not None and key in shared:
                 cam, rig_id = shared[key]
             else:
-                cam = _make_camera(cfg, w, h, known)
+                focal = None
+                if known is None and cfg.export.exif_focal:
+                    ex = exif_focal(image_root / str(row.path), w, h)
+                    focal = ex.focal_px if ex is not None else None
+                    priors[ex.source if ex is not None else "guessed"] += 1
+                cam = _make_camera(cfg, w, h, known, focal)
                 cam.camera_id = db.write_camera(cam)
                 rig = pycolmap.Rig()
                 rig.add_ref_sensor(cam.sensor_id)
                 rig_id = db.write_rig(rig)
                 if known is not None:
                     shared[key] = (cam, rig_id)
+            if known is not None:
+                priors["known"] += 1
+            elif not cfg.export.exif_focal:
+                priors["guessed"] += 1
             image_id = db.write_image(pycolmap.Image(name=str(row.path), camera_id=cam.camera_id))
             frame = pycolmap.Frame()
             frame.rig_id = rig_id
@@ -206,9 +258,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         db.close()
     tmp_db.replace(run.colmap_db)
     log.info(
-        "COLMAP database: %d images, %d verified pairs (%d re-matched, the rest from the verification cache)",
+        "COLMAP database: %d images (focal: %s), %d verified pairs (export.pairs = %s; %d re-matched, "
+        "the rest from the verification cache)",
         n_images,
+        ", ".join(f"{v} {k}" for k, v in priors.items() if v),
         written,
+        cfg.export.pairs,
         rematched,
     )
     write_json(
@@ -216,8 +271,10 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         {
             "images": n_images,
             "pairs": written,
+            "pairs_mode": str(cfg.export.pairs),
             "rematched_pairs": rematched,
             "known_camera": known is not None,
+            "focal_priors": priors,
             "image_ids": pd.Series(db_id).to_dict(),
         },
         config_hash=cfg_hash,

@@ -19,6 +19,11 @@ array is ever built. ``index = 'hnsw'``
 within the radius; its graph is built by several threads, so its (approximate) result may vary
 slightly between runs: use ``flat`` where tables must be bit-for-bit reproducible.
 
+Small collections (radius mode, fewer than ``retrieval.exhaustive_below`` images): every pair is a
+candidate (:func:`exhaustive_pairs`), as COLMAP and hloc advise for small sets: N(N-1)/2 pairs cost
+about as much as the radius search's capped N * max_per_image there, and no true overlap is lost to a
+radius calibrated on few samples or to a vocabulary fitted on few images (docs/real.md).
+
 Output ``candidates.parquet``: i < j, deduplicated, sorted by (i, j), with the L2 ``distance``.
 """
 
@@ -34,7 +39,7 @@ from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalMode, conf
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["degree_stats", "load_descriptors", "main", "radius_pairs", "topk_pairs"]
+__all__ = ["degree_stats", "exhaustive_pairs", "load_descriptors", "main", "radius_pairs", "topk_pairs"]
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +191,13 @@ def topk_pairs(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return _finish(rows, cols, dists)
 
 
+def exhaustive_pairs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair of rows of ``x`` [N x D]: (a, b, distance), a < b, sorted by (a, b). For small N only."""
+    a, b = np.triu_indices(len(x), 1)
+    a, b = a.astype(np.int64), b.astype(np.int64)
+    return a, b, exact_distances(x, a, b)
+
+
 def _union(
     a1: np.ndarray, b1: np.ndarray, d1: np.ndarray, a2: np.ndarray, b2: np.ndarray, d2: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -228,7 +240,13 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("candidates.parquet is up to date; skipping")
         return run.candidates
     ids, x = load_descriptors(run)
-    if radius_mode:
+    mode_name = str(rc.mode)
+    if radius_mode and len(ids) < rc.exhaustive_below:
+        mode_name = "exhaustive"
+        a, b, d = exhaustive_pairs(x)
+        radius = None
+        what = f"exhaustive ({len(ids)} images < retrieval.exhaustive_below = {rc.exhaustive_below})"
+    elif radius_mode:
         assert d_vpr is not None
         radius = d_vpr * float(rc.radius_scale)
         a, b, d = radius_pairs(x, radius, rc.max_per_image, rc.index)
@@ -258,5 +276,5 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         {"i": ids[a].astype(np.int32), "j": ids[b].astype(np.int32), "distance": d},
         config_hash=cfg_hash,
         input_fingerprint=fp,
-        extra={"mode": str(rc.mode), "radius": radius, "per_image": st, "images": len(ids)},
+        extra={"mode": mode_name, "radius": radius, "per_image": st, "images": len(ids)},
     )

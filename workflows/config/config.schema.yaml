@@ -359,8 +359,13 @@ properties:
             type: number
             default: 1.0
             description: multiplies the calibrated d_VPR (sensitivity studies)
+          exhaustive_below:
+            type: integer
+            default: 20
+            description: 'radius mode: fewer ok images than this verify every pair (0 = never), count'
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
-          ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0)'
+          ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''flat'', radius_scale: ''float'' = 1.0, exhaustive_below:
+          ''int'' = 20)'
       verify:
         type: object
         additionalProperties: false
@@ -469,7 +474,24 @@ properties:
             type: string
             default: SIMPLE_RADIAL
             description: COLMAP camera model for images without known intrinsics
-        description: 'ExportConfig(*, enabled: ''bool'' = True, camera_model: ''str'' = ''SIMPLE_RADIAL'')'
+          pairs:
+            type: string
+            enum:
+            - edges
+            - above_tau
+            - verified
+            default: verified
+            description: 'pairs given to SfM: edges | above_tau | verified (docs/real.md)'
+          min_inliers:
+            type: integer
+            default: 15
+            description: 'pairs = verified: fewer inliers are left out (COLMAP''s own min_num_inliers), count'
+          exif_focal:
+            type: boolean
+            default: true
+            description: focal from EXIF (35 mm equivalent or focal plane) as COLMAP's prior when present
+        description: 'ExportConfig(*, enabled: ''bool'' = True, camera_model: ''str'' = ''SIMPLE_RADIAL'', pairs: ''ExportPairs''
+          = <ExportPairs.VERIFIED: ''verified''>, min_inliers: ''int'' = 15, exif_focal: ''bool'' = True)'
     description: 'Mapping (RAVEL) settings: fields of pipeline.config.BuildConfig, on top of the preset.'
   sim:
     type: object
