@@ -187,7 +187,7 @@ def ours(
     images: Path, run_dir: Path, preset: str, sets: list[str], cache: Path, modes: tuple[str, ...], threads: int
 ) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
     """Build, then export + reconstruct once per export mode; returns numbers and centres per mode."""
-    from pipeline.artifacts import RunLayout, read_json
+    from pipeline.artifacts import RunLayout, read_json, read_table
     from pipeline.config import BuildConfig, from_dict
     from pipeline.mapping import export
 
@@ -195,6 +195,11 @@ def ours(
     out = collect_run(run_dir)
     out["build_wall_s"] = wall
     run = RunLayout(run_dir)
+    if run.calibration_samples.is_file():  # an anchor pair of the two anchors is listed once per anchor
+        cal = read_table(run.calibration_samples, "calibration_samples", columns=["anchor", "image_id"]).to_pandas()
+        lo, hi = cal.min(axis=1), cal.max(axis=1)
+        out["calibration_pairs"] = len(set(zip(lo, hi)))
+        out["matched_pairs_total"] = out["calibration_pairs"] + int(out.get("verify_computed_pairs") or 0)
     info = read_json(run.run_json)
     cfg = from_dict(BuildConfig, info["config"])
     out["retrieval_mode"] = _candidates_mode(run)
@@ -373,6 +378,12 @@ def render_markdown(report: dict[str, Any]) -> str:
             st = ", ".join(f"{k} {v:.1f}" for k, v in run["stages_s"].items())
             rec = run["modes"][MODES[-1]]["reconstruct_s"]
             lines.append(f"| {label} | {st}, reconstruct {rec:.1f} | {_ours_total(run, MODES[-1]):.1f} |")
+        lines.append("")
+        lines.append(
+            "(The second run of ours reads the first one's features from the shared cache: its `features` time "
+            "is a cache look-up, so its total is not a from-scratch time.)"
+        )
+        lines.append("")
         st = ", ".join(f"{k} {v:.1f}" for k, v in col["stages_s"].items())
         lines.append(f"| COLMAP exhaustive | {st} | {col['total_s']:.1f} |")
     lines += ["", report.get("note", ""), ""]
