@@ -54,9 +54,11 @@ __all__ = ["centre_errors", "colmap_exhaustive", "main", "model_stats", "umeyama
 
 MODES = ("edges", "above_tau", "verified")  # the last is the default (ExportConfig.pairs)
 SETS: dict[str, dict[str, str]] = {
-    "sacre_coeur": {"images": ".", "poses": ""},
-    "kitti_seq1": {"images": "image_l", "poses": "poses.txt"},
-    "corridor": {"images": "ref", "poses": ""},
+    "sacre_coeur": {"dir": "sacre_coeur", "images": ".", "poses": "", "calib": ""},
+    "kitti_seq1": {"dir": "kitti_seq1", "images": "image_l", "poses": "poses.txt", "calib": ""},
+    "corridor": {"dir": "corridor", "images": "ref", "poses": "", "calib": ""},
+    # the same KITTI frames with the intrinsics of calib.txt (P0) given to both methods
+    "kitti_seq1_calib": {"dir": "kitti_seq1", "images": "image_l", "poses": "poses.txt", "calib": "calib.txt"},
 }
 TARGET_CENTRE_RATIO = 1.5
 TARGET_PAIRS_RATIO = 1 / 3
@@ -129,8 +131,22 @@ def _load_models(sparse: Path) -> dict[int, Any]:
 # ------------------------------------------------------------------------------------------ COLMAP
 
 
-def colmap_exhaustive(images: Path, work: Path, threads: int) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """COLMAP's own pipeline on ``images``: SIFT extraction, exhaustive matching, incremental mapping."""
+def kitti_intrinsics(calib: Path) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of the left grey camera: the P0 line of a KITTI calib.txt."""
+    for line in calib.read_text().splitlines():
+        if line.startswith("P0:"):
+            p = [float(v) for v in line.split()[1:]]
+            return p[0], p[5], p[2], p[6]
+    raise SystemExit(f"error: {calib}: no P0 line")
+
+
+def colmap_exhaustive(
+    images: Path, work: Path, threads: int, intrinsics: tuple[float, float, float, float] | None = None
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """COLMAP's own pipeline on ``images``: SIFT extraction, exhaustive matching, incremental mapping.
+
+    ``intrinsics`` (fx, fy, cx, cy): one shared PINHOLE camera with these parameters (a prior focal).
+    """
     import pycolmap
 
     if work.exists():
@@ -139,7 +155,15 @@ def colmap_exhaustive(images: Path, work: Path, threads: int) -> tuple[dict[str,
     db_path = work / "database.db"
     t: dict[str, float] = {}
     t0 = time.perf_counter()
-    pycolmap.extract_features(str(db_path), str(images), device=pycolmap.Device.cpu)
+    reader = pycolmap.ImageReaderOptions()
+    mode = pycolmap.CameraMode.AUTO
+    if intrinsics is not None:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(f"{v:.6f}" for v in intrinsics)
+        mode = pycolmap.CameraMode.SINGLE
+    pycolmap.extract_features(
+        str(db_path), str(images), camera_mode=mode, reader_options=reader, device=pycolmap.Device.cpu
+    )
     t["extract"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pycolmap.match_exhaustive(str(db_path), device=pycolmap.Device.cpu)
@@ -234,29 +258,55 @@ def _candidates_mode(run: Any) -> str | None:
 # ------------------------------------------------------------------------------------------ driver
 
 
-def bench_set(name: str, root: Path, work: Path, preset: str, threads: int) -> dict[str, Any]:
+def _dataset_with_camera(src: Path, images: Path, work: Path, intrinsics: tuple[float, ...]) -> Path:
+    """A dataset directory (``pipeline posegt kitti``) with a camera.json of the known intrinsics."""
+    from PIL import Image
+
+    ds = work / "dataset"
+    if ds.exists():
+        shutil.rmtree(ds)
+    cmd = [sys.executable, "-m", "pipeline", "posegt", "kitti", str(src), "--out", str(ds), "-q"]
+    subprocess.run(cmd, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, check=True, capture_output=True)
+    first = sorted(p for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))[0]
+    with Image.open(first) as im:
+        w, h = im.size
+    fx, fy, cx, cy = intrinsics
+    cam = {"width": w, "height": h, "fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    (ds / "camera.json").write_text(json.dumps(cam) + "\n")
+    return ds
+
+
+def bench_set(name: str, data: Path, work: Path, preset: str, threads: int, alt: bool = True) -> dict[str, Any]:
     from pipeline.config import RetrievalConfig
 
     spec = SETS[name]
+    root = data / spec["dir"]
     images = (root / spec["images"]).resolve()
     files = sorted(p.name for p in images.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
     n = len(files)
     poses = root / spec["poses"] if spec["poses"] else None
     gt = kitti_centres(poses, files) if poses is not None and poses.is_file() else None
+    intrinsics = kitti_intrinsics(root / spec["calib"]) if spec["calib"] else None
     threshold = RetrievalConfig().exhaustive_below
-    cache = work / name / "features"
+    wdir = work / name
+    cache = wdir / "features"
+    source = images if intrinsics is None else _dataset_with_camera(root, images, wdir, intrinsics)
     print(f"[{name}] {n} images; ours ({preset}) ...", flush=True)
-    main_run, main_centres = ours(images, work / name / "ours", preset, [], cache, MODES, threads)
-    other_value = 0 if n < threshold else n + 1
-    other_set = f"build.retrieval.exhaustive_below={other_value}"
-    print(f"[{name}] ours with {other_set} ...", flush=True)
-    alt_run, alt_centres = ours(images, work / name / "ours-alt", preset, [other_set], cache, (MODES[-1],), threads)
-    alt_run["set"] = other_set
+    main_run, main_centres = ours(source, wdir / "ours", preset, [], cache, MODES, threads)
+    res: dict[str, Any] = {"images": n, "poses": gt is not None, "intrinsics": intrinsics, "ours": main_run}
+    runs = [(main_run, main_centres)]
+    if alt:
+        other_set = f"build.retrieval.exhaustive_below={0 if n < threshold else n + 1}"
+        print(f"[{name}] ours with {other_set} ...", flush=True)
+        alt_run, alt_centres = ours(source, wdir / "ours-alt", preset, [other_set], cache, (MODES[-1],), threads)
+        alt_run["set"] = other_set
+        res["ours_alt"] = alt_run
+        runs.append((alt_run, alt_centres))
     print(f"[{name}] COLMAP exhaustive ...", flush=True)
-    col, col_centres = colmap_exhaustive(images, work / name / "colmap", threads)
-    res: dict[str, Any] = {"images": n, "poses": gt is not None, "ours": main_run, "ours_alt": alt_run, "colmap": col}
+    col, col_centres = colmap_exhaustive(images, wdir / "colmap", threads, intrinsics)
+    res["colmap"] = col
     col_names = set(col_centres)
-    for label, run, cen in (("ours", main_run, main_centres), ("ours_alt", alt_run, alt_centres)):
+    for run, cen in runs:
         for mode, c in cen.items():
             m = run["modes"][mode]
             m["missing_colmap_registered"] = sorted(col_names - set(c))
@@ -264,7 +314,6 @@ def bench_set(name: str, root: Path, work: Path, preset: str, threads: int) -> d
                 m["centre_error"] = centre_errors(c, gt)
                 m["centre_error_common"] = centre_errors(c, gt, sorted(col_names & set(c)))
                 m["colmap_centre_error_common"] = centre_errors(col_centres, gt, sorted(col_names & set(c)))
-        del label
     if gt is not None:
         col["centre_error"] = centre_errors(col_centres, gt)
     return res
@@ -288,7 +337,12 @@ def targets(name: str, d: dict[str, Any]) -> list[str]:
         f"{name}: COLMAP registers {col['registered']} of {d['images']}, we register {m['registered']}; "
         + ("every image COLMAP registers, we register (met)." if not missing else f"we miss {missing} (not met).")
     )
-    if d["poses"] and m.get("centre_error_common", {}).get("mean") is not None:
+    if d["poses"] and m.get("centre_error_common", {}).get("mean") is None:
+        out.append(
+            f"{name}: centre error not comparable (fewer than 3 images registered by both: COLMAP "
+            f"{col['registered']}, ours {m['registered']})."
+        )
+    elif d["poses"]:
         ours_e, col_e = m["centre_error_common"]["mean"], m["colmap_centre_error_common"]["mean"]
         r = _ratio(ours_e, col_e)
         out.append(
@@ -321,13 +375,13 @@ def render_markdown(report: dict[str, Any]) -> str:
     lines = [
         "# Real photos: this pipeline beside COLMAP exhaustive (issue 33)",
         "",
-        f"- command: `{report['command']}`",
-        f"- git commit: `{report['git_commit']}`",
+        f"- last command: `{report['command']}` (each set below names the invocation that measured it)",
+        f"- git commit of the last invocation: `{report['git_commit']}`",
         f"- machine: {m.get('nproc')} CPUs ({m.get('cpu_model', '?')}), {m.get('ram_gib', '?')} GiB RAM; "
         f"load average at start {' / '.join(f'{x:.2f}' for x in report['load_average_start'])}, at end "
         f"{' / '.join(f'{x:.2f}' for x in report['load_average_end'])}. The machine was shared with other "
         "jobs, so wall times are noisy; compare them only within this run.",
-        f"- wall time of the whole benchmark: {report['wall_s']:.0f} s; preset `{report['preset']}`, mapper "
+        f"- wall time of the last invocation: {report['wall_s']:.0f} s; preset `{report['preset']}`, mapper "
         f"threads {report['mapper_threads']} (both), COLMAP SIFT on CPU with its defaults",
         "",
         "## Targets",
@@ -336,23 +390,33 @@ def render_markdown(report: dict[str, Any]) -> str:
     for name, d in report["sets"].items():
         lines += [f"- {s}" for s in targets(name, d)]
     for name, d in report["sets"].items():
-        o, a, col = d["ours"], d["ours_alt"], d["colmap"]
+        o, a, col = d["ours"], d.get("ours_alt"), d["colmap"]
+        inv = d.get("invocation", {})
+        other = (
+            f" Other retrieval (`{a['set']}`): `{a['retrieval_mode']}`, pairs matched {a.get('matched_pairs_total')}."
+            if a
+            else ""
+        )
+        cam = "known intrinsics (calib.txt) for both" if d.get("intrinsics") else "focal from EXIF or guessed"
         lines += [
             "",
-            f"## {name} ({d['images']} images{', poses' if d['poses'] else ''})",
+            f"## {name} ({d['images']} images{', poses' if d['poses'] else ''}; {cam})",
+            "",
+            f"Run by `{inv.get('command', '?')}` at commit `{inv.get('git_commit', '?')}`, {_f(inv.get('wall_s'), 0)} s, "
+            f"load average {' / '.join(f'{x:.1f}' for x in inv.get('load_average_start', []))} at its start.",
             "",
             f"Ours: retrieval `{o['retrieval_mode']}`, τ = {_f((o.get('calibration') or {}).get('tau'), 1)}, "
             f"{o.get('candidates')} candidates, pairs matched {o.get('matched_pairs_total')} (calibration "
             f"{o.get('calibration_pairs')}), {o.get('edges')} map edges, "
-            f"{(o.get('graph') or {}).get('components')} component(s). Other retrieval (`{a['set']}`): "
-            f"`{a['retrieval_mode']}`, pairs matched {a.get('matched_pairs_total')}. COLMAP: "
+            f"{(o.get('graph') or {}).get('components')} component(s).{other} COLMAP: "
             f"{col['pairs_matched']} pairs matched, {col['pairs_verified']} verified, {col['cameras']} camera(s).",
             "",
             "| method | pairs to SfM | registered (largest / all models) | points | reproj. px | centre err. mean / median"
             " (own images) | centre err. mean, images both register (ours / COLMAP) |",
             "|---|---|---|---|---|---|---|",
         ]
-        rows = [(f"ours, export.pairs = {k}", o, k) for k in MODES] + [(f"ours ({a['set']})", a, MODES[-1])]
+        rows = [(f"ours, export.pairs = {k}", o, k) for k in MODES]
+        rows += [(f"ours ({a['set']})", a, MODES[-1])] if a else []
         for label, run, mode in rows:
             mm = run["modes"][mode]
             ce, cc, kc = mm.get("centre_error") or {}, mm.get("centre_error_common") or {}, {}
@@ -374,18 +438,18 @@ def render_markdown(report: dict[str, Any]) -> str:
             "| method | stages | total |",
             "|---|---|---|",
         ]
-        for label, run in (("ours", o), (f"ours ({a['set']})", a)):
+        for label, run in [("ours", o)] + ([(f"ours ({a['set']})", a)] if a else []):
             st = ", ".join(f"{k} {v:.1f}" for k, v in run["stages_s"].items())
             rec = run["modes"][MODES[-1]]["reconstruct_s"]
             lines.append(f"| {label} | {st}, reconstruct {rec:.1f} | {_ours_total(run, MODES[-1]):.1f} |")
-        lines.append("")
-        lines.append(
-            "(The second run of ours reads the first one's features from the shared cache: its `features` time "
-            "is a cache look-up, so its total is not a from-scratch time.)"
-        )
-        lines.append("")
         st = ", ".join(f"{k} {v:.1f}" for k, v in col["stages_s"].items())
         lines.append(f"| COLMAP exhaustive | {st} | {col['total_s']:.1f} |")
+        if a:
+            lines += [
+                "",
+                "(The second run of ours reads the first one's features from the shared cache: its `features` "
+                "time is a cache look-up, so its total is not a from-scratch time.)",
+            ]
     lines += ["", report.get("note", ""), ""]
     return "\n".join(lines)
 
@@ -398,6 +462,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mapper-threads", type=int, default=1)
     p.add_argument("--out", default=str(ROOT / "reports" / "bench"))
     p.add_argument("--work", default=str(ROOT / "data" / "bench" / "real"))
+    p.add_argument("--no-alt", action="store_true", help="skip the run with the other side of exhaustive_below")
+    p.add_argument("--merge", action="store_true", help="keep the other sets of an existing OUT/real.json")
     return p
 
 
@@ -407,16 +473,34 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     start_load = list(os.getloadavg())
     root, work = Path(args.data), Path(args.work)
+    out = Path(args.out)
+    command = "python -m benchmarks.bench_real " + " ".join(argv if argv is not None else sys.argv[1:])
     sets: dict[str, Any] = {}
+    if args.merge and (out / "real.json").is_file():
+        old = json.loads((out / "real.json").read_text())
+        sets = old.get("sets", {})
+        for d in sets.values():  # a report written before sets recorded their own invocation
+            d.setdefault(
+                "invocation",
+                {k: old.get(k) for k in ("command", "git_commit", "wall_s", "load_average_start", "load_average_end")},
+            )
     for name in [s for s in args.sets.split(",") if s]:
         if name not in SETS:
             raise SystemExit(f"error: --sets: unknown set '{name}' (known: {', '.join(SETS)})")
-        if not (root / name).is_dir():
+        if not (root / SETS[name]["dir"]).is_dir():
             print(f"[{name}] not found under {root}; skipped", flush=True)
             continue
-        sets[name] = bench_set(name, root / name, work, args.preset, args.mapper_threads)
+        t_set, load = time.perf_counter(), list(os.getloadavg())
+        sets[name] = bench_set(name, root, work, args.preset, args.mapper_threads, alt=not args.no_alt)
+        sets[name]["invocation"] = {
+            "command": command,
+            "git_commit": _git("rev-parse", "--short", "HEAD"),
+            "wall_s": time.perf_counter() - t_set,
+            "load_average_start": load,
+            "load_average_end": list(os.getloadavg()),
+        }
     report = {
-        "command": "python -m benchmarks.bench_real " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": command,
         "git_commit": _git("rev-parse", "--short", "HEAD"),
         "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "created_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
@@ -429,7 +513,6 @@ def main(argv: list[str] | None = None) -> int:
         "sets": sets,
         "wall_s": time.perf_counter() - t0,
     }
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "real.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
     (out / "real.md").write_text(render_markdown(report))
