@@ -7,13 +7,14 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
-.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-verify paper-all paper-small sensitivity clean
+.PHONY: help setup demo test lint fmt docs bench bench-real paper paper-localization paper-verify paper-all paper-small sensitivity clean
 
 help:
 	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
 	@echo "make test         set up .venv and run lint + the test suite"
 	@echo "make lint         ruff, snakefmt --check, snakemake --lint"
 	@echo "make bench        benchmarks (results in reports/bench/)"
+	@echo "make bench-real   this pipeline beside COLMAP exhaustive on ../shared/data (reports/bench/real.md)"
 	@echo "make paper-small  reduced paper benchmark (about 20 min); make paper: the full mapping benchmark"
 	@echo "make paper-localization  the localization benchmark; make paper-all: both"
 	@echo "make paper-verify the verified likelihood on the ten worlds' node paths (about 2 h)"
@@ -48,6 +49,9 @@ docs: $(STAMP)
 
 bench: $(STAMP)
 	bash scripts/bench.sh
+
+bench-real: $(STAMP)
+	$(PY) -m benchmarks.bench_real
 
 # --forcerun: the reports are committed, so without it Snakemake would call them up to date and
 # build none of the runs behind them; forcing the report rules makes it build (or reuse) every run.
