@@ -132,12 +132,18 @@ def _load_models(sparse: Path) -> dict[int, Any]:
 
 
 def kitti_intrinsics(calib: Path) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of the left grey camera: the P0 line of a KITTI calib.txt."""
+    """(fx, fy, cx, cy) of the left grey camera: P0 of a KITTI calib.txt (the ``P0:`` line, or the first line
+    of 12 numbers when the lines carry no names)."""
     for line in calib.read_text().splitlines():
-        if line.startswith("P0:"):
-            p = [float(v) for v in line.split()[1:]]
+        words = line.split()
+        if words and words[0] == "P0:":
+            words = words[1:]
+        elif words and words[0].endswith(":"):
+            continue
+        if len(words) == 12:
+            p = [float(v) for v in words]
             return p[0], p[5], p[2], p[6]
-    raise SystemExit(f"error: {calib}: no P0 line")
+    raise SystemExit(f"error: {calib}: no P0 projection matrix")
 
 
 def colmap_exhaustive(
