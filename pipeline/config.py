@@ -33,6 +33,7 @@ __all__ = [
     "Encoder",
     "EvaluateConfig",
     "ExportConfig",
+    "ExportPairs",
     "Extractor",
     "FeaturesConfig",
     "GraphConfig",
@@ -91,6 +92,12 @@ class LoopRule(enum.StrEnum):
 class RetrievalMode(enum.StrEnum):
     RADIUS = "radius"  # RAVEL: all neighbours within d_VPR (capped per image)
     TOPK = "topk"  # baselines: the k nearest descriptors
+
+
+class ExportPairs(enum.StrEnum):
+    EDGES = "edges"  # the map's edges only (edges.parquet: spanning forest + loops)
+    ABOVE_TAU = "above_tau"  # every verified pair with more than tau inliers
+    VERIFIED = "verified"  # every verified pair with a two-view model and >= export.min_inliers inliers
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -157,6 +164,7 @@ class RetrievalConfig:
     recall_sample: int = 1000  # approximate index: images also searched exactly to measure and log its recall, count
     seed: int = 0  # seed of the IVF training sample / k-means and of the recall sample
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
+    exhaustive_below: int = 20  # radius mode: fewer ok images than this verify every pair (0 = never), count
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -189,6 +197,9 @@ class GraphConfig:
 class ExportConfig:
     enabled: bool = True  # write RUN/colmap/database.db for SfM
     camera_model: str = "SIMPLE_RADIAL"  # COLMAP camera model for images without known intrinsics
+    pairs: ExportPairs = ExportPairs.VERIFIED  # pairs given to SfM: edges | above_tau | verified (docs/real.md)
+    min_inliers: int = 15  # pairs = verified: fewer inliers are left out (COLMAP's own min_num_inliers), count
+    exif_focal: bool = True  # focal from EXIF (35 mm equivalent or focal plane) as COLMAP's prior when present
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -29,6 +29,11 @@ and stored in the candidates' metadata (:func:`approximate_recall`). Approximate
 by several threads (IVF's k-means, HNSW's graph), so their result may vary slightly between runs:
 use ``flat`` where tables must be bit-for-bit reproducible.
 
+Small collections (radius mode, fewer than ``retrieval.exhaustive_below`` images): every pair is a
+candidate (:func:`exhaustive_pairs`), as COLMAP and hloc advise for small sets: N(N-1)/2 pairs cost
+about as much as the radius search's capped N * max_per_image there, and no true overlap is lost to a
+radius calibrated on few samples or to a vocabulary fitted on few images (docs/real.md).
+
 Output ``candidates.parquet``: i < j, deduplicated, sorted by (i, j), with the L2 ``distance``.
 """
 
@@ -49,6 +54,7 @@ __all__ = [
     "approximate_recall",
     "choose_index",
     "degree_stats",
+    "exhaustive_pairs",
     "knn",
     "load_descriptors",
     "main",
@@ -314,6 +320,13 @@ def topk_pairs(x: np.ndarray, k: int, index: str = "flat", **index_args) -> tupl
     return _pairs_from_labels(x, knn(x, _search_k(k), index, **index_args), k, None)
 
 
+def exhaustive_pairs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pair of rows of ``x`` [N x D]: (a, b, distance), a < b, sorted by (a, b). For small N only."""
+    a, b = np.triu_indices(len(x), 1)
+    a, b = a.astype(np.int64), b.astype(np.int64)
+    return a, b, exact_distances(x, a, b)
+
+
 def _union(
     a1: np.ndarray, b1: np.ndarray, d1: np.ndarray, a2: np.ndarray, b2: np.ndarray, d2: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -411,7 +424,14 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("candidates.parquet is up to date; skipping")
         return run.candidates
     ids, x = load_descriptors(run)
-    a, b, d, what, radius, search = _retrieve(x, rc, d_vpr)
+    mode_name = str(rc.mode)
+    if radius_mode and len(ids) < rc.exhaustive_below:
+        mode_name = "exhaustive"
+        a, b, d = exhaustive_pairs(x)
+        radius, search = None, {"index": "exhaustive", "images": len(ids)}
+        what = f"exhaustive ({len(ids)} images < retrieval.exhaustive_below = {rc.exhaustive_below})"
+    else:
+        a, b, d, what, radius, search = _retrieve(x, rc, d_vpr)
     st = degree_stats(len(ids), a, b)
     log.info(
         "retrieval %s: %d candidate pairs over %d images; per image min %d / mean %.1f / max %d",
@@ -428,5 +448,5 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         {"i": ids[a].astype(np.int32), "j": ids[b].astype(np.int32), "distance": d},
         config_hash=cfg_hash,
         input_fingerprint=fp,
-        extra={"mode": str(rc.mode), "radius": radius, "per_image": st, "images": len(ids), "search": search},
+        extra={"mode": mode_name, "radius": radius, "per_image": st, "images": len(ids), "search": search},
     )

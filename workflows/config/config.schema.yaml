@@ -213,6 +213,7 @@ properties:
             - aliked
             - disk
             - sift
+            - cv-sift
             default: aliked
             description: local feature type
           max_keypoints:
@@ -231,8 +232,14 @@ properties:
             type: string
             default: cpu
             description: torch device for the learned extractors
+          workers:
+            type: integer
+            default: 1
+            description: extraction processes on a local Dask cluster (1 = this process); build --scheduler uses that cluster's
+              workers instead
         description: 'FeaturesConfig(*, extractor: ''Extractor'' = <Extractor.ALIKED: ''aliked''>, max_keypoints: ''int''
-          = 1024, resize_long_side: ''int'' = 640, detection_threshold: ''float'' = 0.0, device: ''str'' = ''cpu'')'
+          = 1024, resize_long_side: ''int'' = 640, detection_threshold: ''float'' = 0.0, device: ''str'' = ''cpu'', workers:
+          ''int'' = 1)'
       descriptors:
         type: object
         additionalProperties: false
@@ -401,10 +408,14 @@ properties:
             type: number
             default: 1.0
             description: multiplies the calibrated d_VPR (sensitivity studies)
+          exhaustive_below:
+            type: integer
+            default: 20
+            description: 'radius mode: fewer ok images than this verify every pair (0 = never), count'
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
           ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''auto'', exact_max_images: ''int'' = 50000, approximate:
           ''str'' = ''ivf'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
-          = 0, radius_scale: ''float'' = 1.0)'
+          = 0, radius_scale: ''float'' = 1.0, exhaustive_below: ''int'' = 20)'
       verify:
         type: object
         additionalProperties: false
@@ -513,7 +524,24 @@ properties:
             type: string
             default: SIMPLE_RADIAL
             description: COLMAP camera model for images without known intrinsics
-        description: 'ExportConfig(*, enabled: ''bool'' = True, camera_model: ''str'' = ''SIMPLE_RADIAL'')'
+          pairs:
+            type: string
+            enum:
+            - edges
+            - above_tau
+            - verified
+            default: verified
+            description: 'pairs given to SfM: edges | above_tau | verified (docs/real.md)'
+          min_inliers:
+            type: integer
+            default: 15
+            description: 'pairs = verified: fewer inliers are left out (COLMAP''s own min_num_inliers), count'
+          exif_focal:
+            type: boolean
+            default: true
+            description: focal from EXIF (35 mm equivalent or focal plane) as COLMAP's prior when present
+        description: 'ExportConfig(*, enabled: ''bool'' = True, camera_model: ''str'' = ''SIMPLE_RADIAL'', pairs: ''ExportPairs''
+          = <ExportPairs.VERIFIED: ''verified''>, min_inliers: ''int'' = 15, exif_focal: ''bool'' = True)'
     description: 'Mapping (RAVEL) settings: fields of pipeline.config.BuildConfig, on top of the preset.'
   sim:
     type: object
