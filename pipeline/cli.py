@@ -170,8 +170,10 @@ def cmd_navigate(args: argparse.Namespace) -> int:
 
     cfg = _section_config(args, "navigate", NavigateConfig)
     loc = _section_config(args, "localize", LocalizeConfig)
-    fn = _stage("pipeline.replay.plan", "main", "navigate")
-    out = fn(cfg, loc, _existing_run(args.run), DatasetLayout(Path(args.world)), args.episodes)
+    fn = _stage("pipeline.replay.navigation", "main", "navigate")
+    out_dir = Path(args.out) if args.out else None
+    goal = Path(args.goal_image) if args.goal_image else None
+    out = fn(cfg, loc, _existing_run(args.run), DatasetLayout(Path(args.world)), args.episodes, out_dir, goal)
     print(f"navigation episodes written to {out}")
     return 0
 
@@ -392,6 +394,8 @@ def make_parser() -> argparse.ArgumentParser:
     n.add_argument("run", metavar="RUN_DIR")
     n.add_argument("--world", required=True, metavar="DATASET_DIR", help="simulated world the map was built from")
     n.add_argument("--episodes", type=int, default=10, help="number of episodes")
+    n.add_argument("--out", metavar="DIR", help="output folder (default RUN/navigation)")
+    n.add_argument("--goal-image", metavar="FILE", help="use this image as every episode's goal")
     n.set_defaults(func=cmd_navigate)
 
     rp = sub.add_parser("report", parents=[common], help="write reports/<name>/ (Markdown + HTML) from runs")

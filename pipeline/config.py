@@ -258,11 +258,27 @@ class NavigateConfig:
     success_prob: float = 0.5  # success when the belief on the goal node exceeds this
     success_radius_m: float = 1.0  # ... and the robot is within this geodesic distance of the goal image, m
     dt_s: float = 0.5  # control period: one observation + belief update per step, s
-    max_speed_mps: float = 0.5  # oracle controller top speed, m/s
+    max_speed_mps: float = 0.5  # local controller top speed, m/s
+    max_turn_radps: float = 1.5  # local controller top turn rate, rad/s
     min_start_goal_m: float = 2.0  # sampled episodes start at least this geodesic distance from the goal, m
-    max_steps: int = 400  # episode step budget
+    max_start_goal_m: float = 8.0  # ... and at most this far, m
+    max_steps: int = 400  # hard cap on an episode's steps
+    step_factor: float = 3.0  # step limit = step_factor x geodesic / (max_speed_mps x dt_s) + step_slack
+    step_slack: int = 40  # extra steps of the limit (turning in place, aligning), steps
     robot_radius_m: float = 0.2  # collision radius, m
     seed: int = 0  # episode sampling seed
+    path_mode: str = "widest"  # global plan: widest (max-min W), hops (fewest edges) or inverse (min sum 1/W)
+    replan: bool = True  # replan on a deviation (False: ablation, keep the first plan)
+    controller: str = "image"  # local controller: image (feature matches) or privileged (true pose + geodesic)
+    localizer: str = "bpl"  # belief inside the loop: bpl or vpr (single-frame, ablation)
+    condition: str = "clean"  # robot camera frames: clean or noise (the mapping +noise perturbation)
+    novel_goal_fraction: float = 0.5  # share of episodes whose goal is a novel render at a free pose, not a map image
+    kidnap_every: int = 4  # every k-th episode teleports the robot mid-run (0 = never)
+    kidnap_after: float = 0.3  # ... after this fraction of its nominal steps
+    control_noise_v: float = 0.05  # privileged controller: std of the noise on v, m/s
+    control_noise_w: float = 0.15  # privileged controller: std of the noise on omega, rad/s
+    min_matches: int = 15  # image controller: fewer inlier matches with the subgoal image = no overlap
+    no_path_patience: int = 10  # end the episode as 'unreachable' after this many steps without a path, steps
 
 
 @dataclass(frozen=True, kw_only=True)

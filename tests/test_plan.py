@@ -11,13 +11,15 @@ import pytest
 
 from pipeline.config import LocalizeConfig, NavigateConfig
 from pipeline.replay.bpl import BPLFilter
+from pipeline.replay.control import Observation, PrivilegedController, Target
+from pipeline.replay.navigation import EpisodeSpec, run_episode
 from pipeline.replay.plan import (
     BASSPlanner,
-    OracleController,
     bottleneck,
     build_adjacency,
+    cheapest_path,
+    components,
     hop_distance,
-    run_episode,
     widest_path,
 )
 from pipeline.replay.transition import TransitionModel
@@ -139,20 +141,61 @@ def test_closed_loop_rollout_reaches_the_goal() -> None:
     g.edge_weight = np.full(n - 1, 40.0)
     loc = LocalizeConfig(lambda_mode="fixed")
     planner = BASSPlanner(g, BPLFilter(TransitionModel.from_edges(n, g.edge_i, g.edge_j, 3), z, loc), NavigateConfig())
-    ctrl = OracleController(agent, max_speed_mps=0.5)
+    ctrl = PrivilegedController(agent, max_speed_mps=0.5)
 
-    def observe() -> np.ndarray:
+    def sense():
         x, y, _ = agent.pose
         v = int(np.argmin(np.hypot(pts[:, 0] - x, pts[:, 1] - y)))
         q = z[v] + 0.05 * rng.normal(size=32).astype(np.float32)
-        return q / np.linalg.norm(q)
+        empty = np.zeros((0, 2))
+        return q / np.linalg.norm(q), Observation(empty, empty, pose=agent.pose)
 
     poses = np.column_stack([pts, np.zeros(n)])
+    poses[-1, 2] = -math.pi / 2
+    targets = [Target(np.zeros((0, 2)), np.zeros((0, 2)), tuple(p), k) for k, p in enumerate(poses)]
+    goal = tuple(poses[-1])
+    geo = ctrl.distance(0.5, 3.3, goal[0], goal[1])
+    spec = EpisodeSpec(0, (0.5, 3.3, 0.0), goal, "map", n - 1, geo, 200)
     agent.reset(0.5, 3.3, 0.0)
-    goal = (float(pts[-1, 0]), float(pts[-1, 1]), -math.pi / 2)
-    ep, rows = run_episode(planner, agent, ctrl, observe, z[-1], goal, poses, NavigateConfig(max_steps=200))
+    cfg = NavigateConfig(controller="privileged")
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[-1], z[-1], spec, ctrl.distance, cfg
+    )
     assert ep["success"], ep
     assert ep["goal_vertex"] == n - 1
     assert 0.5 < ep["spl"] <= 1.0
     assert ep["collisions"] == 0
     assert len(rows) == ep["steps"]
+
+
+def test_path_modes_and_the_widest_bottleneck() -> None:
+    # 0-1-2 direct but weak (1, 1); the strong detour 0-3-4-2 (9, 9, 9); 1/w prefers the detour too
+    edges = [(0, 1, 1.0), (1, 2, 1.0), (0, 3, 9.0), (3, 4, 9.0), (4, 2, 9.0)]
+    adj = build_adjacency(5, *(np.array(c) for c in zip(*edges)))
+    assert cheapest_path(adj, 0, 2, "hops") == [0, 1, 2]
+    assert cheapest_path(adj, 0, 2, "inverse") == [0, 3, 4, 2]  # 3 x 1/9 < 2 x 1
+    assert widest_path(adj, 0, 2) == [0, 3, 4, 2]
+    rng = np.random.default_rng(3)
+    for seed in range(20):  # the widest path's bottleneck is never below the shortest-hop path's
+        g = nx.gnp_random_graph(12, 0.3, seed=seed)
+        e = np.array([(a, b, rng.uniform(1, 50)) for a, b in g.edges()]).reshape(-1, 3)
+        if len(e) == 0:
+            continue
+        adj = build_adjacency(12, e[:, 0].astype(int), e[:, 1].astype(int), e[:, 2])
+        for t in range(1, 12):
+            w, h = widest_path(adj, 0, t), cheapest_path(adj, 0, t, "hops")
+            assert bool(w) == bool(h)
+            if w:
+                assert bottleneck(adj, w) >= bottleneck(adj, h)
+    label = components(build_adjacency(5, np.array([0, 3]), np.array([1, 4]), np.ones(2)))
+    assert label.tolist() == [0, 0, 1, 2, 2]
+
+
+def test_no_replanning_ablation_keeps_the_first_plan() -> None:
+    planner, g = _planner(NavigateConfig(replan=False))
+    planner.set_goal(g.descriptors[9])
+    d = planner.start(g.descriptors[0])
+    for v in (10, 11, 12, 12):
+        d = planner.step(g.descriptors[v])
+        assert not d.replanned
+    assert d.path == list(range(10)) and planner.replans == 0

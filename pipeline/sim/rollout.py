@@ -136,6 +136,26 @@ class Agent:
         x, y, yaw = self._pose
         return self.renderer.render(x, y, yaw)  # type: ignore[attr-defined]
 
+    def ranges(self, beam_rad: np.ndarray, max_range_m: float = 3.0) -> np.ndarray:
+        """Forward range scan: distance (m) from the robot centre along each beam (robot frame,
+        0 = ahead, counter-clockwise positive) to the first blocked occupancy cell, capped at
+        ``max_range_m``; a planar depth scan, the horizon row a depth camera would see."""
+        x, y, yaw = self._pose
+        step = 0.5 * self.resolution_m
+        d = np.arange(step, max_range_m + step, step)
+        out = np.full(len(beam_rad), float(max_range_m))
+        for k, a in enumerate(np.asarray(beam_rad, dtype=np.float64)):
+            px = x + d * math.cos(yaw + a)
+            py = y + d * math.sin(yaw + a)
+            c = np.floor((px - self.origin_m[0]) / self.resolution_m).astype(np.int64)
+            r = np.floor((py - self.origin_m[1]) / self.resolution_m).astype(np.int64)
+            inside = (r >= 0) & (r < self.occupancy.shape[0]) & (c >= 0) & (c < self.occupancy.shape[1])
+            hit = ~inside
+            hit[inside] = self.occupancy[r[inside], c[inside]]
+            if hit.any():
+                out[k] = float(d[int(np.argmax(hit))])
+        return out
+
     def geodesic_to(self, x_m: float, y_m: float) -> float:
         """Free-space shortest-path distance (m) from the current position to (x, y) for the robot
         disc (8-connected grid geodesic, skimage MCP); ``inf`` when unreachable. The distance field

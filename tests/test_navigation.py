@@ -1,0 +1,214 @@
+"""Closed-loop navigation: the image controller's signs and stop, short episodes with each
+controller in a tiny rendered world, an unreachable goal, bad input."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from pipeline.artifacts import DatasetLayout, read_table
+from pipeline.config import BuildConfig, LocalizeConfig, NavigateConfig, SimConfig
+from pipeline.errors import UserError
+from pipeline.mapping.descriptors.encode import encode_collection
+from pipeline.mapping.features.extract import extract
+from pipeline.replay.bpl import BPLFilter
+from pipeline.replay.control import ImageController, Observation, PrivilegedController, Target
+from pipeline.replay.navigation import EpisodeSpec, beams, intrinsics, run_episode, step_limit
+from pipeline.replay.plan import BASSPlanner
+from pipeline.replay.transition import TransitionModel
+from pipeline.sim import dataset
+from pipeline.sim.rollout import Agent
+
+SIM = SimConfig(width=320, height=240, scale=0.3, streams=1, stream_frames=4, seed=3, figures=False)
+FEATURES = BuildConfig().features
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> DatasetLayout:
+    return DatasetLayout(dataset.main(SIM, "home-1", tmp_path_factory.mktemp("nav") / "ds"))
+
+
+@pytest.fixture(scope="module")
+def agent(world) -> Agent:
+    return Agent.from_dataset(world, robot_radius_m=0.15)
+
+
+def _features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    kp, _, desc = extract(FEATURES, rgb)
+    return kp, desc
+
+
+def _route(world: DatasetLayout, agent: Agent, hops: int = 3) -> list[tuple[float, float, float]]:
+    """Poses along a GT-graph path of ``hops`` edges whose straight segments are collision free,
+    each facing the next node."""
+    nodes = read_table(world.nodes, "nodes").to_pydict()
+    edges = read_table(world.gt_edges, "gt_edges").to_pydict()
+    xy = {n: (x, y) for n, x, y in zip(nodes["node_id"], nodes["x_m"], nodes["y_m"])}
+    g = nx.Graph()
+    for a, b in zip(edges["node_a"], edges["node_b"]):
+        pa, pb = np.array(xy[a]), np.array(xy[b])
+        if all(not agent.collides(*(pa + s * (pb - pa))) for s in np.linspace(0, 1, 20)):
+            g.add_edge(a, b)
+    for src in sorted(g.nodes):
+        lengths = nx.single_source_shortest_path(g, src, cutoff=hops)
+        far = [p for p in lengths.values() if len(p) == hops + 1]
+        if far:
+            path = far[0]
+            break
+    else:
+        pytest.skip("no collision-free GT path in this tiny world")
+    out = []
+    for k, n in enumerate(path):
+        a = xy[path[min(k, len(path) - 2)]]
+        b = xy[path[min(k + 1, len(path) - 1)]]
+        out.append((xy[n][0], xy[n][1], math.atan2(b[1] - a[1], b[0] - a[0])))
+    return out
+
+
+def _obs(agent: Agent, pose: tuple[float, float, float]) -> Observation:
+    agent.reset(*pose)
+    kp, desc = _features(agent.observe())
+    return Observation(kp, desc, agent.ranges(beams()), beams(), agent.pose)
+
+
+def _target(agent: Agent, pose: tuple[float, float, float]) -> Target:
+    agent.reset(*pose)
+    kp, desc = _features(agent.observe())
+    return Target(kp, desc, pose)
+
+
+def test_image_controller_turns_towards_the_subgoal_and_stops_there(world, agent) -> None:
+    ctrl = ImageController(intrinsics(world), robot_radius_m=0.15)
+    x, y, yaw = _route(world, agent)[0]
+    here = _obs(agent, (x, y, yaw))
+    left = ctrl.act(here, _target(agent, (x, y, yaw + 0.5)))
+    right = ctrl.act(here, _target(agent, (x, y, yaw - 0.5)))
+    assert left.matches >= ctrl.min_matches and right.matches >= ctrl.min_matches
+    assert left.omega > 0.1, left  # subgoal view turned to the left: turn left (counter-clockwise)
+    assert right.omega < -0.1, right
+    assert left.status == right.status == "align"  # same place: turn in place, no driving
+    assert left.v == right.v == 0.0
+    same = ctrl.act(here, _target(agent, (x, y, yaw)))
+    assert same.status == "arrived" and same.v == 0.0 and same.omega == 0.0
+
+
+def test_image_controller_steers_to_a_subgoal_ahead_left_or_right(world, agent) -> None:
+    ctrl = ImageController(intrinsics(world), robot_radius_m=0.15)
+    route = _route(world, agent)
+    (x0, y0, yaw), (x1, y1, _) = route[0], route[1]
+    d = math.hypot(x1 - x0, y1 - y0)
+    here = _obs(agent, (x0, y0, yaw))
+    ahead = ctrl.act(here, _target(agent, (x1, y1, yaw)))
+    assert ahead.status == "drive" and ahead.v > 0.0
+    assert abs(ahead.bearing_rad) < 0.35, ahead  # the next node is straight ahead
+    # the robot turned away from the route: it steers back towards the subgoal, with the right sign
+    for turn, sign in ((0.6, -1.0), (-0.6, 1.0)):
+        cmd = ctrl.act(_obs(agent, (x0, y0, yaw + turn)), _target(agent, (x1, y1, yaw)))
+        assert cmd.matches >= ctrl.min_matches and d > 0.3
+        assert sign * cmd.bearing_rad > 0.2, (turn, cmd)
+        assert sign * cmd.omega > 0.0, (turn, cmd)
+
+
+def test_no_overlap_turns_in_place(world, agent) -> None:
+    ctrl = ImageController(intrinsics(world), robot_radius_m=0.15)
+    x, y, yaw = _route(world, agent)[0]
+    cmd = ctrl.act(_obs(agent, (x, y, yaw)), Target(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)))
+    assert cmd.status == "search" and cmd.v == 0.0 and cmd.omega != 0.0
+
+
+class _Graph:
+    def __init__(self, descriptors: np.ndarray, edges: list[tuple[int, int]]) -> None:
+        self.n = len(descriptors)
+        self.descriptors = descriptors
+        self.edge_i = np.array([a for a, _ in edges], dtype=np.int64)
+        self.edge_j = np.array([b for _, b in edges], dtype=np.int64)
+        self.edge_weight = np.full(len(edges), 40.0)
+
+
+@pytest.mark.parametrize("which", ["image", "privileged"])
+def test_short_episode_succeeds_with_each_controller(world, agent, which) -> None:
+    route = _route(world, agent, hops=3)
+    # map: one image per route pose (facing along the route), chain graph, VLAD fitted on them
+    rgbs = []
+    for p in route:
+        agent.reset(*p)
+        rgbs.append(agent.observe())
+    z, vocab = encode_collection(BuildConfig(), rgbs)
+    feats = [_features(r) for r in rgbs]
+    g = _Graph(z.astype(np.float32), [(k, k + 1) for k in range(len(route) - 1)])
+    loc = LocalizeConfig(lambda_mode="fixed")
+    cfg = NavigateConfig(max_steps=120, controller=which, success_radius_m=0.6)
+    bpl = BPLFilter(TransitionModel.from_edges(g.n, g.edge_i, g.edge_j, loc.hops), g.descriptors, loc)
+    planner = BASSPlanner(g, bpl, cfg)
+    priv = PrivilegedController(agent, noise_v=0.05, noise_w=0.15, seed=1)
+    ctrl = ImageController(intrinsics(world), robot_radius_m=0.15) if which == "image" else priv
+
+    def sense():
+        rgb = agent.observe()
+        kp, desc = _features(rgb)
+        return vocab.encode(desc), Observation(kp, desc, agent.ranges(beams()), beams(), agent.pose)
+
+    targets = [Target(kp, d, p, k) for k, ((kp, d), p) in enumerate(zip(feats, route))]
+    start, goal = route[0], route[-1]
+    geo = priv.distance(start[0], start[1], goal[0], goal[1])
+    spec = EpisodeSpec(0, start, goal, "map", len(route) - 1, geo, min(120, step_limit(geo, cfg)))
+    agent.reset(*start)
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[-1], z[-1], spec, priv.distance, cfg
+    )
+    assert ep["success"], (ep, [(r["status"], r["map_vertex"], round(r["goal_distance_m"], 2)) for r in rows])
+    assert ep["reason"] == "success" and 0.3 < ep["spl"] <= 1.0
+    assert ep["goal_vertex"] == len(route) - 1
+    assert len(rows) == ep["steps"] and all(r["step_s"] > 0 for r in rows)
+    if which == "image":
+        assert any(r["matches"] >= ctrl.min_matches for r in rows)
+
+
+def test_unreachable_goal_ends_the_episode_with_a_reason() -> None:
+    # two map components (0-1-2 and 3-4); the goal is in the other one: no path, no exception
+    occ = np.zeros((30, 60), np.uint8)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
+    pts = np.array([(0.5 + 1.0 * k, 1.5) for k in range(5)])
+    agent = Agent(None, occ, (0.0, 0.0), 0.1, pts, robot_radius_m=0.15)
+    z = np.eye(5, dtype=np.float32)
+    g = _Graph(z, [(0, 1), (1, 2), (3, 4)])
+    loc = LocalizeConfig(lambda_mode="fixed")
+    cfg = NavigateConfig(controller="privileged", no_path_patience=5)
+    planner = BASSPlanner(g, BPLFilter(TransitionModel.from_edges(5, g.edge_i, g.edge_j, 3), z, loc), cfg)
+    ctrl = PrivilegedController(agent)
+
+    def sense():
+        x, _, _ = agent.pose
+        v = int(np.argmin(np.abs(pts[:, 0] - x)))
+        return z[v], Observation(np.zeros((0, 2)), np.zeros((0, 128)), agent.ranges(beams()), beams(), agent.pose)
+
+    poses = np.column_stack([pts, np.zeros(5)])
+    targets = [Target(np.zeros((0, 2)), np.zeros((0, 128)), tuple(p), k) for k, p in enumerate(poses)]
+    goal = tuple(poses[4])
+    spec = EpisodeSpec(0, tuple(poses[0]), goal, "map", 4, 4.0, 60)
+    agent.reset(*poses[0])
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[4], z[4], spec, ctrl.distance, cfg
+    )
+    assert not ep["success"] and ep["reason"] == "unreachable"
+    assert ep["steps"] == cfg.no_path_patience and ep["spl"] == 0.0
+    assert all(r["path_hops"] == 0 for r in rows)
+
+
+def test_missing_goal_image_is_a_user_error(tmp_path: Path) -> None:
+    from pipeline.artifacts import RunLayout
+    from pipeline.replay.navigation import main
+
+    with pytest.raises(UserError, match="goal image not found"):
+        main(
+            NavigateConfig(),
+            LocalizeConfig(),
+            RunLayout(tmp_path / "run"),
+            DatasetLayout(tmp_path / "w"),
+            1,
+            goal_image=tmp_path / "nope.jpg",
+        )
