@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 export OMP_NUM_THREADS ?= 2
 export PIPELINE_NO_PROGRESS ?= $(if $(CI),1,0)
 
-.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-verify paper-all paper-small sensitivity clean
+.PHONY: help setup demo test lint fmt docs bench paper paper-localization paper-verify paper-all paper-small paper-navigation sensitivity clean
 
 help:
 	@echo "make demo         set up .venv, generate a small world, build its map, evaluate, localize"
@@ -18,6 +18,7 @@ help:
 	@echo "make paper-localization  the localization benchmark; make paper-all: both"
 	@echo "make paper-verify the verified likelihood on the ten worlds' node paths (about 2 h)"
 	@echo "make sensitivity  hyperparameter sensitivity on the paper-small worlds"
+	@echo "make paper-navigation  BASS closed-loop navigation on the ten worlds (reports/navigation)"
 
 setup: $(STAMP)
 
@@ -64,6 +65,11 @@ paper: $(STAMP)
 
 paper-localization: $(STAMP)
 	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/paper.yaml --cores 2 --forcerun localization_report -- localization_report
+
+# make paper-navigation: BASS rollouts on the ten worlds' RAVEL maps (data/paper, built or reused) ->
+# reports/navigation/results.md; workflows/config/navigation-small.yaml is the reduced run shown there.
+paper-navigation: $(STAMP)
+	$(VENV)/bin/snakemake -s Snakefile --configfile workflows/config/navigation.yaml --cores 2 --forcerun navigation_report -- navigation_report
 
 # make paper-verify: the verified likelihood on the ten worlds' node paths
 # (reports/localization/verify-ten-w100, on the maps of make paper, built or reused; ~2 h once they exist).

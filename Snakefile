@@ -13,6 +13,7 @@ include: "workflows/map.smk"
 include: "workflows/evaluate.smk"
 include: "workflows/real.smk"
 include: "workflows/replay.smk"
+include: "workflows/navigation.smk"
 include: "workflows/paper.smk"
 
 

@@ -170,11 +170,28 @@ def cmd_navigate(args: argparse.Namespace) -> int:
 
     cfg = _section_config(args, "navigate", NavigateConfig)
     loc = _section_config(args, "localize", LocalizeConfig)
+    goal = Path(args.goal_image) if args.goal_image else None
+    if args.stream:
+        if goal is None:
+            raise UserError("--stream", "a replay on a recorded stream needs --goal-image")
+        fn = _stage("pipeline.replay.navigation", "replay_stream", "navigate")
+        out = fn(cfg, loc, _existing_run(args.run), Path(args.stream), goal, Path(args.out) if args.out else None)
+        print(f"BASS replay written to {out}")
+        return 0
+    if not args.world:
+        raise UserError("--world", "needed for simulated rollouts (or --stream + --goal-image for a replay)")
     fn = _stage("pipeline.replay.navigation", "main", "navigate")
     out_dir = Path(args.out) if args.out else None
-    goal = Path(args.goal_image) if args.goal_image else None
     out = fn(cfg, loc, _existing_run(args.run), DatasetLayout(Path(args.world)), args.episodes, out_dir, goal)
     print(f"navigation episodes written to {out}")
+    return 0
+
+
+def cmd_navreport(args: argparse.Namespace) -> int:
+    fn = _stage("pipeline.report.navigation", "main", "navreport")
+    worlds = [Path(w) for w in args.world or []]
+    out = fn([Path(d) for d in args.dirs], Path(args.out), worlds, not args.no_figures)
+    print(f"navigation report written to {out}")
     return 0
 
 
@@ -392,11 +409,25 @@ def make_parser() -> argparse.ArgumentParser:
 
     n = sub.add_parser("navigate", parents=[common, cfg], help="simulated BASS navigation rollouts")
     n.add_argument("run", metavar="RUN_DIR")
-    n.add_argument("--world", required=True, metavar="DATASET_DIR", help="simulated world the map was built from")
+    n.add_argument("--world", metavar="DATASET_DIR", help="simulated world the map was built from (rollouts)")
+    n.add_argument(
+        "--stream", metavar="STREAM_DIR", help="replay BASS on this recorded stream instead (needs --goal-image)"
+    )
     n.add_argument("--episodes", type=int, default=10, help="number of episodes")
-    n.add_argument("--out", metavar="DIR", help="output folder (default RUN/navigation)")
+    n.add_argument(
+        "--out", metavar="PATH", help="output folder (rollouts) or Parquet file (replay); default under RUN/navigation"
+    )
     n.add_argument("--goal-image", metavar="FILE", help="use this image as every episode's goal")
     n.set_defaults(func=cmd_navigate)
+
+    nr = sub.add_parser(
+        "navreport", parents=[common], help="BASS navigation tables and figures from navigate --out folders"
+    )
+    nr.add_argument("dirs", nargs="+", metavar="NAV_DIR", help="folders .../<world>/<variant>/ of `navigate --out`")
+    nr.add_argument("--out", required=True, metavar="DIR", help="report folder")
+    nr.add_argument("--world", action="append", metavar="DATASET_DIR", help="world folders for the floor plans")
+    nr.add_argument("--no-figures", action="store_true", help="tables only")
+    nr.set_defaults(func=cmd_navreport)
 
     rp = sub.add_parser("report", parents=[common], help="write reports/<name>/ (Markdown + HTML) from runs")
     rp.add_argument("name", help="report name (folder under --out-root)")

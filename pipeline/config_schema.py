@@ -204,6 +204,39 @@ def schema() -> dict[str, Any]:
             "minimum": 1,
             "description": "Snakemake `navigate_all`: BASS episodes per map.",
         },
+        "navigation": {
+            "type": "object",
+            "additionalProperties": False,
+            "description": "Snakemake `navigation_report` (workflows/navigation.smk): the BASS navigation benchmark.",
+            "properties": {
+                "episodes": {"type": "integer", "minimum": 1, "default": 20, "description": "Episodes per job."},
+                "worlds": {
+                    "type": "array",
+                    "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
+                    "description": "Worlds of the main variants (default: worlds).",
+                },
+                "ablation_worlds": {
+                    "type": "array",
+                    "items": {"type": "string", "pattern": "^(home|commercial)-[0-9]+$"},
+                    "description": "Worlds of the ablations (default: the first world).",
+                },
+                "variants": {
+                    "type": "object",
+                    "additionalProperties": {"type": "object"},
+                    "description": "Main variants: name -> navigate.* fields (e.g. {controller: privileged}).",
+                },
+                "ablations": {
+                    "type": "object",
+                    "additionalProperties": {"type": "object"},
+                    "description": "Ablations: name -> navigate.* fields (e.g. {path_mode: hops}).",
+                },
+                "report": {
+                    "type": "string",
+                    "default": "navigation",
+                    "description": "Report folder under reports_dir.",
+                },
+            },
+        },
         "report_name": {
             "type": "string",
             "default": "paper",

@@ -55,7 +55,7 @@ from pipeline.log import progress
 from pipeline.replay.control import Command, ImageController, LocalController, Observation, PrivilegedController, Target
 from pipeline.replay.plan import BASSPlanner, components
 
-__all__ = ["EpisodeSpec", "beams", "main", "run_episode", "sample_episodes", "step_limit"]
+__all__ = ["EpisodeSpec", "beams", "main", "replay_stream", "run_episode", "sample_episodes", "step_limit"]
 
 log = logging.getLogger(__name__)
 
@@ -134,6 +134,7 @@ def run_episode(
             goal_prob=decision.goal_prob,
             goal_distance_m=d_goal,
             path_hops=len(decision.path) - 1,
+            path=list(decision.path) if decision.replanned else [],
         )
         if vertex_pose is not None and np.isfinite(vertex_pose[decision.map_vertex]).all():
             p = vertex_pose[decision.map_vertex]
@@ -503,6 +504,8 @@ def main(
                 val = r[c]
                 if c in ("map_vertex", "subgoal", "target"):
                     val = int(md.vertex_ids[val])
+                elif c == "path":
+                    val = [int(md.vertex_ids[v]) for v in val]
                 traj[c].append(val)
         log.info(
             "episode %d (%s goal%s): %s, SPL %.2f, %d steps, %d replans, %d collisions",
@@ -553,3 +556,54 @@ def summarize(ep: dict[str, list], traj: dict[str, list]) -> dict[str, Any]:
         "step_s_mean": float(np.mean(traj["step_s"])) if traj["step_s"] else math.nan,
         "reasons": {r: int(sum(1 for x in ep["reason"] if x == r)) for r in sorted(set(ep["reason"]))},
     }
+
+
+def replay_stream(
+    cfg: NavigateConfig, loc_cfg: LocalizeConfig, run: RunLayout, stream_dir: Path, goal_image: Path, out: Path | None
+) -> Path:
+    """BASS on a recorded stream (no control): at every frame, the MAP vertex, the subgoal BASS
+    would drive to, whether (and why) it would replan, the belief on the goal and the plan's length,
+    written as table ``bass_replay`` (default RUN/navigation/<stream>-bass.parquet)."""
+    from pipeline.mapping.descriptors import QueryEncoder
+    from pipeline.replay.baselines import make_localizer, method_config
+    from pipeline.replay.driver import read_stream
+    from pipeline.replay.mapdata import load_map
+    from pipeline.replay.queries import query_descriptors, read_rgb
+
+    if not Path(goal_image).is_file():
+        raise UserError(goal_image, "goal image not found")
+    md = load_map(run)
+    frames = read_stream(Path(stream_dir))
+    files = frames["file"]
+    q = query_descriptors(md, Path(stream_dir), len(files), files, "clean", 0)
+    loc = method_config(cfg.localizer, loc_cfg)
+    planner = BASSPlanner(md, make_localizer(cfg.localizer, loc, md), cfg)
+    planner.set_goal(QueryEncoder(run).encode(read_rgb(Path(goal_image))))
+    cols: dict[str, list] = {c: [] for c in TABLES["bass_replay"].names}
+    d = None
+    for k in progress(range(len(files)), desc="bass replay", total=len(files), unit="frame"):
+        d = planner.start(q[k]) if d is None else planner.step(q[k])
+        row = {
+            "frame": k,
+            "map_vertex": int(md.vertex_ids[d.map_vertex]),
+            "subgoal": int(md.vertex_ids[d.subgoal]),
+            "replanned": d.replanned,
+            "reason": d.reason,
+            "goal_prob": d.goal_prob,
+            "on_path_mass": d.on_path_mass,
+            "path_hops": len(d.path) - 1,
+            "done": d.done,
+        }
+        for c in cols:
+            cols[c].append(row[c])
+    out = out or run.navigation_dir / f"{Path(stream_dir).name}-bass.parquet"
+    write_table(
+        out,
+        "bass_replay",
+        cols,
+        config_hash=config_hash(cfg, loc_cfg),
+        input_fingerprint=fingerprint(md.edges_fp, md.descriptors_fp, str(stream_dir), str(goal_image)),
+        extra={"goal_image": str(goal_image), "goal_vertex": int(md.vertex_ids[planner.goal])},
+    )
+    log.info("bass replay: %d frames, %d replans -> %s", len(files), planner.replans, out)
+    return out

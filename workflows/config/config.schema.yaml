@@ -160,6 +160,42 @@ properties:
     default: 10
     minimum: 1
     description: 'Snakemake `navigate_all`: BASS episodes per map.'
+  navigation:
+    type: object
+    additionalProperties: false
+    description: 'Snakemake `navigation_report` (workflows/navigation.smk): the BASS navigation benchmark.'
+    properties:
+      episodes:
+        type: integer
+        minimum: 1
+        default: 20
+        description: Episodes per job.
+      worlds:
+        type: array
+        items:
+          type: string
+          pattern: ^(home|commercial)-[0-9]+$
+        description: 'Worlds of the main variants (default: worlds).'
+      ablation_worlds:
+        type: array
+        items:
+          type: string
+          pattern: ^(home|commercial)-[0-9]+$
+        description: 'Worlds of the ablations (default: the first world).'
+      variants:
+        type: object
+        additionalProperties:
+          type: object
+        description: 'Main variants: name -> navigate.* fields (e.g. {controller: privileged}).'
+      ablations:
+        type: object
+        additionalProperties:
+          type: object
+        description: 'Ablations: name -> navigate.* fields (e.g. {path_mode: hops}).'
+      report:
+        type: string
+        default: navigation
+        description: Report folder under reports_dir.
   report_name:
     type: string
     default: paper
@@ -703,15 +739,31 @@ properties:
       max_speed_mps:
         type: number
         default: 0.5
-        description: oracle controller top speed, m/s
+        description: local controller top speed, m/s
+      max_turn_radps:
+        type: number
+        default: 1.5
+        description: local controller top turn rate, rad/s
       min_start_goal_m:
         type: number
         default: 2.0
         description: sampled episodes start at least this geodesic distance from the goal, m
+      max_start_goal_m:
+        type: number
+        default: 8.0
+        description: '... and at most this far, m'
       max_steps:
         type: integer
         default: 400
-        description: episode step budget
+        description: hard cap on an episode's steps
+      step_factor:
+        type: number
+        default: 3.0
+        description: step limit = step_factor x geodesic / (max_speed_mps x dt_s) + step_slack
+      step_slack:
+        type: integer
+        default: 40
+        description: extra steps of the limit (turning in place, aligning), steps
       robot_radius_m:
         type: number
         default: 0.2
@@ -720,6 +772,54 @@ properties:
         type: integer
         default: 0
         description: episode sampling seed
+      path_mode:
+        type: string
+        default: widest
+        description: 'global plan: widest (max-min W), hops (fewest edges) or inverse (min sum 1/W)'
+      replan:
+        type: boolean
+        default: true
+        description: 'replan on a deviation (False: ablation, keep the first plan)'
+      controller:
+        type: string
+        default: image
+        description: 'local controller: image (feature matches) or privileged (true pose + geodesic)'
+      localizer:
+        type: string
+        default: bpl
+        description: 'belief inside the loop: bpl or vpr (single-frame, ablation)'
+      condition:
+        type: string
+        default: clean
+        description: 'robot camera frames: clean or noise (the mapping +noise perturbation)'
+      novel_goal_fraction:
+        type: number
+        default: 0.5
+        description: share of episodes whose goal is a novel render at a free pose, not a map image
+      kidnap_every:
+        type: integer
+        default: 4
+        description: every k-th episode teleports the robot mid-run (0 = never)
+      kidnap_after:
+        type: number
+        default: 0.3
+        description: '... after this fraction of its nominal steps'
+      control_noise_v:
+        type: number
+        default: 0.05
+        description: 'privileged controller: std of the noise on v, m/s'
+      control_noise_w:
+        type: number
+        default: 0.15
+        description: 'privileged controller: std of the noise on omega, rad/s'
+      min_matches:
+        type: integer
+        default: 15
+        description: 'image controller: fewer inlier matches with the subgoal image = no overlap'
+      no_path_patience:
+        type: integer
+        default: 10
+        description: end the episode as 'unreachable' after this many steps without a path, steps
     description: BASS navigation (pipeline.config.NavigateConfig).
   evaluate:
     type: object
