@@ -212,3 +212,12 @@ def test_missing_goal_image_is_a_user_error(tmp_path: Path) -> None:
             1,
             goal_image=tmp_path / "nope.jpg",
         )
+
+
+def test_cli_bad_navigation_input_is_one_line(tmp_path: Path) -> None:
+    from tests.conftest import run_cli
+
+    r = run_cli("navigate", str(tmp_path), "--stream", str(tmp_path))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --stream: ") and "--goal-image" in lines[0]
