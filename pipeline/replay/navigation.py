@@ -475,6 +475,7 @@ def main(
     ep_rows: dict[str, list] = {c: [] for c in TABLES["episodes"].names}
     traj: dict[str, list] = {c: [] for c in TABLES["trajectories"].names}
     t_all = time.perf_counter()
+    out = (out_dir or run.navigation_dir) / "episodes.parquet"
     for spec in progress(specs, desc=f"navigate {cfg.controller}", total=len(specs), unit="episode"):
         agent.reset(*spec.goal)
         goal_rgb = fixed_goal if fixed_goal is not None else agent.observe()
@@ -518,28 +519,42 @@ def main(
             result["replans"],
             result["collisions"],
         )
-    wall = time.perf_counter() - t_all
-    out_dir = out_dir or run.navigation_dir
+        # written after every episode: a run stopped early keeps the episodes it finished
+        wall = time.perf_counter() - t_all
+        out = _write(out_dir or run.navigation_dir, ep_rows, traj, cfg, loc_cfg, episodes, md, world)
+        summary = summarize(ep_rows, traj)
+        summary.update(
+            {
+                "world": str(world.root),
+                "run": str(run.root),
+                "rejected_pairs": rejected,
+                "accepted_pairs": len(specs),
+                "map_components": int(label.max() + 1) if label.size else 0,
+                "wall_s": wall,
+                "controller": cfg.controller,
+                "navigate": to_dict(cfg),
+                "localize": to_dict(loc),
+            }
+        )
+        write_json(out.parent / "summary.json", summary, config_hash=config_hash(cfg, loc_cfg, episodes))
+    return out
+
+
+def _write(
+    out_dir: Path,
+    ep_rows: dict[str, list],
+    traj: dict[str, list],
+    cfg: NavigateConfig,
+    loc_cfg: LocalizeConfig,
+    episodes: int,
+    md: Any,
+    world: DatasetLayout,
+) -> Path:
     chash = config_hash(cfg, loc_cfg, episodes)
     fp = fingerprint(md.edges_fp, md.descriptors_fp, str(world.root))
     out = out_dir / "episodes.parquet"
     write_table(out, "episodes", ep_rows, config_hash=chash, input_fingerprint=fp)
     write_table(out_dir / "trajectories.parquet", "trajectories", traj, config_hash=chash, input_fingerprint=fp)
-    summary = summarize(ep_rows, traj)
-    summary.update(
-        {
-            "world": str(world.root),
-            "run": str(run.root),
-            "rejected_pairs": rejected,
-            "accepted_pairs": len(specs),
-            "map_components": int(label.max() + 1) if label.size else 0,
-            "wall_s": wall,
-            "controller": cfg.controller,
-            "navigate": to_dict(cfg),
-            "localize": to_dict(loc),
-        }
-    )
-    write_json(out_dir / "summary.json", summary, config_hash=chash, input_fingerprint=fp)
     return out
 
 

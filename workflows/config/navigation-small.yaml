@@ -1,6 +1,7 @@
 # The reduced BASS navigation run that reports/navigation/ shows (what a 2-core VM shared with other
-# jobs finishes in about an hour): one paper world at full scale (home-1, the smallest home), its
-# RAVEL `fast` map, 100-frame stream; 8 episodes per variant; the ablations with 6 episodes.
+# jobs finished in about an hour on 2026-12-22): one paper world at full scale (home-1, the smallest
+# home), its RAVEL `fast` map; 5 episodes per variant (the runs were stopped at the deadline, see
+# reports/navigation/README.md for how many finished).
 # `make paper-navigation` runs workflows/config/navigation.yaml (ten worlds, 20 episodes).
 datadir: data/nav
 map_jobs: run
@@ -18,13 +19,17 @@ build:
   export:
     enabled: false
 navigation:
-  episodes: 8
+  episodes: 5
   variants:
     image: {}
-    image-noise: {condition: noise}
     privileged: {controller: privileged}
   ablations:
+    image-noise: {condition: noise}
     hops: {path_mode: hops}
-    no-replan: {replan: false}
-    vpr: {localizer: vpr}
   ablation_worlds: [home-1]
+# Shorter episodes and a 1 s control period (half the steps per metre of the 0.5 s default): one
+# step cost ~23 s of wall time on the loaded VM (1.4 s of CPU: one ALIKED extraction).
+navigate:
+  dt_s: 1.0
+  step_slack: 20
+  max_start_goal_m: 5.0
