@@ -16,13 +16,19 @@ def nav_jobs():
     """(scene, variant) of every navigation job."""
     worlds = NAV.get("worlds", config["worlds"])
     jobs = [(scene, v) for scene in worlds for v in NAV_VARIANTS]
-    jobs += [(scene, v) for scene in NAV.get("ablation_worlds", worlds[:1]) for v in NAV_ABLATIONS]
+    jobs += [
+        (scene, v)
+        for scene in NAV.get("ablation_worlds", worlds[:1])
+        for v in NAV_ABLATIONS
+    ]
     return jobs
 
 
 def nav_sets(wildcards):
     spec = {**NAV_VARIANTS, **NAV_ABLATIONS}[wildcards.variant]
-    return " ".join(f"--set navigate.{k}={json.dumps(v)}" for k, v in sorted(spec.items()))
+    return " ".join(
+        f"--set navigate.{k}={json.dumps(v)}" for k, v in sorted(spec.items())
+    )
 
 
 rule navigate_variant:
@@ -63,7 +69,10 @@ rule navigation_report:
     params:
         pipeline=PIPELINE,
         out=f"{config.get('reports_dir', 'reports')}/{NAV.get('report', 'navigation')}",
-        worlds=lambda wildcards: " ".join(f"--world {DATADIR}/worlds/{s}" for s in NAV.get("worlds", config["worlds"])),
+        worlds=lambda wildcards: " ".join(
+            f"--world {DATADIR}/worlds/{s}"
+            for s in NAV.get("worlds", config["worlds"])
+        ),
         dirs=" ".join(f"{NAV_DIR}/{scene}/{v}" for scene, v in nav_jobs()),
     shell:
         "{params.pipeline} navreport {params.dirs} --out {params.out} {params.worlds} > {log} 2>&1"
