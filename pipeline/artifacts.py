@@ -106,7 +106,12 @@ TABLES: dict[str, Table] = {
             "images",
             1,
             "Every file found under the input folder, accepted or rejected, in sorted path order.",
-            C("image_id", pa.int32(), "Dense id 0..N-1 in sorted path order; the key every other table joins on."),
+            C(
+                "image_id",
+                pa.int32(),
+                "Stable id: kept across builds of one RUN (new files get new ids, ids of removed files are "
+                "retired); 0..N-1 in sorted path order on a fresh RUN. The key the RUN's other tables join on.",
+            ),
             C("path", pa.string(), "Path relative to the input images folder (POSIX separators)."),
             C("sha256", pa.string(), "SHA-256 of the file bytes (hex); caches of features are keyed on it."),
             C("width", pa.int32(), "Width after EXIF orientation, px (0 when unreadable)."),
@@ -114,6 +119,36 @@ TABLES: dict[str, Table] = {
             C("status", pa.string(), "'ok' or 'rejected'."),
             C("reason", pa.string(), "Why the file was rejected (null when ok).", nullable=True),
             C("duplicate_of", pa.int32(), "image_id of the first identical file (null when unique).", nullable=True),
+        ),
+        _t(
+            "ingest_state",
+            1,
+            "Ingest's cheap change test (RUN/ingest_state.parquet): size and mtime of every file at the last "
+            "build; a file whose stat still matches is not read again.",
+            C("path", pa.string(), "Path relative to the input images folder (as in images.parquet)."),
+            C("size_bytes", pa.int64(), "File size at the last build, bytes (-1 when it could not be read)."),
+            C("mtime_ns", pa.int64(), "Modification time at the last build, ns since the epoch (-1 when unknown)."),
+            C("sha256", pa.string(), "SHA-256 of the bytes that stat belonged to (empty when not hashed)."),
+        ),
+        _t(
+            "history",
+            1,
+            "One row per finished build of a RUN (RUN/history.parquet), oldest first.",
+            C("build", pa.int32(), "Build number in this RUN, from 1."),
+            C("started_at", pa.string(), "UTC start, ISO 8601."),
+            C("finished_at", pa.string(), "UTC end, ISO 8601."),
+            C("images", pa.int32(), "Accepted images after the build."),
+            C("added", pa.int32(), "New files (new path, content not seen under a removed path)."),
+            C("changed", pa.int32(), "Files whose content changed under the same path (they keep their id)."),
+            C("renamed", pa.int32(), "Files moved or renamed (same content, new path; they keep their id)."),
+            C("removed", pa.int32(), "Files gone since the last build (their ids are retired)."),
+            C("touched", pa.int32(), "Files whose stat changed but not their content (one hash each, nothing else)."),
+            C("pairs_verified", pa.int32(), "Pairs matched by this build (calibration anchors included)."),
+            C("pairs_reused", pa.int32(), "Candidate pairs whose verification was reused from earlier builds."),
+            C("calibration", pa.string(), "'computed', 'kept' or 'pinned' (from --calibration FILE)."),
+            C("calibration_reason", pa.string(), "Why calibration was computed or kept."),
+            C("stage_seconds", pa.string(), "JSON object stage -> wall time of this build, s (0 when up to date)."),
+            C("wall_time_s", pa.float64(), "Wall time of the whole build, s."),
         ),
         _t(
             "dataset_images",
@@ -563,6 +598,9 @@ class RunLayout:
     run_json = property(lambda s: s.root / "run.json")  # build config, preset, source, hashes
     lock = property(lambda s: s.root / ".lock")
     images = property(lambda s: s.root / "images.parquet")
+    ingest_state = property(lambda s: s.root / "ingest_state.parquet")  # stat of every file at the last ingest
+    history = property(lambda s: s.root / "history.parquet")  # one row per finished build
+    calibration_pin = property(lambda s: s.root / "calibration_pin")  # build --calibration FILE: what is reused
     features_dir = property(lambda s: s.root / "features")  # per-image local features (see features/store.py)
     vocabulary = property(lambda s: s.root / "vocabulary.npy")  # VLAD centroids [K x D] float32
     descriptors = property(lambda s: s.root / "descriptors.parquet")

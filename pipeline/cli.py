@@ -104,6 +104,8 @@ def cmd_build(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         feature_cache=Path(args.feature_cache) if args.feature_cache else None,
         verify_cache=Path(args.verify_cache) if args.verify_cache else None,
+        recalibrate=args.recalibrate,
+        calibration_file=Path(args.calibration) if args.calibration else None,
     )
     if args.only is None and args.until is None:
         build.print_summary(layout)
@@ -112,8 +114,12 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
 
+    from pipeline.mapping.build import run_lock
+
     fn = _stage("pipeline.mapping.export", "reconstruct", "reconstruct")
-    out = fn(_existing_run(args.run), threads=args.threads)
+    run = _existing_run(args.run)
+    with run_lock(run):
+        out = fn(run, threads=args.threads)
     print(f"reconstruction written to {out}")
     return 0
 
@@ -127,8 +133,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     gt = Path(args.gt)
     if not (gt / "images.parquet").is_file():
         raise UserError(gt / "images.parquet", "ground-truth dataset has no images.parquet")
-    out = fn(cfg, _existing_run(args.run), DatasetLayout(gt))
+    from pipeline.mapping.build import run_lock
+
+    run = _existing_run(args.run)
+    with run_lock(run):
+        out = fn(cfg, run, DatasetLayout(gt))
     _print_json_summary(out)
+    return 0
+
+
+def cmd_gc(args: argparse.Namespace) -> int:
+    from pipeline.mapping import gc
+
+    report = gc.main(_existing_run(args.run), dry_run=args.dry_run)
+    print(gc.format_report(report))
     return 0
 
 
@@ -340,7 +358,26 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="share verification results with other runs: RUN/verify_chunks links to DIR",
     )
+    b.add_argument(
+        "--recalibrate",
+        action="store_true",
+        help="compute tau, d_VPR and the VLAD vocabulary again instead of keeping the RUN's (drops a pin)",
+    )
+    b.add_argument(
+        "--calibration",
+        metavar="FILE",
+        help="use this recorded calibration.json (and the vocabulary beside it) for this and later builds of RUN",
+    )
     b.set_defaults(func=cmd_build)
+
+    g = sub.add_parser(
+        "gc",
+        parents=[common],
+        help="delete the features and verification results of images no longer in the RUN; reports bytes freed",
+    )
+    g.add_argument("run", metavar="RUN_DIR")
+    g.add_argument("--dry-run", action="store_true", help="only report what would be deleted")
+    g.set_defaults(func=cmd_gc)
 
     r = sub.add_parser("reconstruct", parents=[common], help="SfM with pycolmap on RUN/colmap/database.db")
     r.add_argument("run", metavar="RUN_DIR")

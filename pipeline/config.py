@@ -133,6 +133,7 @@ class CalibrationConfig:
     cluster_space: str = "log"  # 2-means on 'linear' inlier counts (paper) or on 'log' = log(1 + inliers)
     cluster_zeros: bool = True  # False = 2-means only on anchor pairs with >= 1 inlier (0-inlier pairs go to S_l)
     attempts: int = 3  # anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's one shot), count
+    recompute_growth: float = 2.0  # a RUN's kept calibration (and VLAD vocabulary) is recomputed once the accepted images reach this multiple of those it was computed on (0 = never), ratio
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -167,6 +167,8 @@ def main(
     scheduler: str | None = None,
     feature_cache: Path | None = None,
     verify_cache: Path | None = None,
+    recalibrate: bool = False,
+    calibration_file: Path | None = None,
 ) -> RunLayout:
     """Build (or bring up to date) the map of ``source`` in ``run_dir``.
 
@@ -176,8 +178,15 @@ def main(
     ``RUN/verify_chunks`` (verification results keyed on image content and matcher config), so
     methods that verify the same pairs (calibration anchors, RAVEL and its ablations) match each
     pair once.
+
+    ``recalibrate``: compute tau, d_VPR (and the VLAD vocabulary) again instead of keeping the
+    RUN's; ``calibration_file``: use this recorded calibration.json (and its vocabulary) for this
+    and every later build of the RUN (:mod:`pipeline.mapping.pinning`). Each finished build adds a
+    row to ``RUN/history.parquet``.
     """
     import dataclasses
+
+    from pipeline.mapping import pinning
 
     only = None if only is None else stage_name(only)
     until = None if until is None else stage_name(until)
@@ -185,8 +194,15 @@ def main(
         cfg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, scheduler=scheduler))
     images_root, dataset_root = resolve_source(source)
     run = RunLayout(Path(run_dir))
+    if recalibrate and calibration_file is not None:
+        raise UserError(calibration_file, "--calibration and --recalibrate contradict each other: give one")
     with run_lock(run):
+        started_at = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
         previous = _check_run_json(run, cfg, images_root, force)
+        if calibration_file is not None:
+            pinning.install_pin(run, Path(calibration_file))
+        if recalibrate:
+            pinning.request_recalibration(run)
         info: dict[str, Any] = {
             "pipeline_version": __version__,
             "git_commit": git_commit(),
@@ -207,6 +223,9 @@ def main(
             _link_cache(run.verify_chunks, Path(verify_cache))
         selected = _select(only, until, cfg)
         t_all = time.perf_counter()
+        build_start_ns = time.time_ns()
+        this_build: dict[str, float] = {}
+        decision = None
         for name, module, attr in STAGES:
             if name not in selected:
                 continue
@@ -224,6 +243,10 @@ def main(
             t0 = time.perf_counter()
             out = fn(cfg, run)
             dt = time.perf_counter() - t0
+            if name == "calibrate":
+                from pipeline.mapping.calibrate import last_decision
+
+                decision = last_decision[0] if last_decision else None
             now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
             prev = info["stages"].get(name) or {}
             # A stage that found its output up to date left the file as it was: keep the time of the
@@ -237,11 +260,79 @@ def main(
             else:
                 info["stages"][name] = {"wall_time_s": round(dt, 3), "finished_at": now}
                 log.info("stage %s done in %.1f s", name, dt)
+            this_build[name] = round(dt, 3)
             write_json(run.run_json, info, config_hash=info["build_hash"])
         info["wall_time_s"] = round(sum(s["wall_time_s"] for s in info["stages"].values()), 3)
         info["last_build_wall_time_s"] = round(time.perf_counter() - t_all, 3)
         write_json(run.run_json, info, config_hash=info["build_hash"])
+        _record_history(run, started_at, build_start_ns, this_build, decision, info["last_build_wall_time_s"])
     return run
+
+
+def _record_history(
+    run: RunLayout,
+    started_at: str,
+    start_ns: int,
+    stage_seconds: dict[str, float],
+    decision: Any,
+    wall: float,
+) -> None:
+    """Append this build's row to RUN/history.parquet (:mod:`pipeline.mapping.history`)."""
+    from pipeline.artifacts import read_meta, read_table
+    from pipeline.mapping import history
+    from pipeline.mapping.verify import verify_hash
+
+    changes: dict[str, Any] = {}
+    if run.ingest_state.is_file() and run.ingest_state.stat().st_mtime_ns >= start_ns:
+        changes = read_meta(run.ingest_state).get("extra", {}).get("changes", {})
+    images = 0
+    if run.images.is_file():
+        images = sum(
+            s == "ok" for s in read_table(run.images, "images", columns=["status"]).column("status").to_pylist()
+        )
+    matched = 0
+    info = run.run_info()
+    try:
+        from pipeline.config import BuildConfig, from_dict
+
+        folder = run.verify_chunks / verify_hash(from_dict(BuildConfig, info["config"], "run.json config"))
+        for chunk in folder.glob("chunk-*.parquet") if folder.is_dir() else []:
+            if chunk.stat().st_mtime_ns >= start_ns:
+                matched += int(read_meta(chunk).get("rows", 0))
+    except (UserError, KeyError, OSError):
+        pass
+    reused = 0
+    if run.verified.is_file() and run.verified.stat().st_mtime_ns >= start_ns:
+        reused = int(read_meta(run.verified).get("extra", {}).get("reused_pairs", 0) or 0)
+    row = history.append(
+        run,
+        {
+            "started_at": started_at,
+            "finished_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "images": images,
+            **{k: int(changes.get(k, 0)) for k in ("added", "changed", "renamed", "removed", "touched")},
+            "pairs_verified": matched,
+            "pairs_reused": reused,
+            "calibration": decision.action if decision is not None else "not run",
+            "calibration_reason": decision.reason if decision is not None else "",
+            "stage_seconds": stage_seconds,
+            "wall_time_s": wall,
+        },
+    )
+    log.info(
+        "build %d: %d images (+%d added, %d changed, %d renamed, -%d removed, %d touched), %d pairs matched, "
+        "calibration %s, %.1f s",
+        row["build"],
+        images,
+        row["added"],
+        row["changed"],
+        row["renamed"],
+        row["removed"],
+        row["touched"],
+        matched,
+        row["calibration"],
+        wall,
+    )
 
 
 def _link_cache(link: Path, cache: Path) -> None:

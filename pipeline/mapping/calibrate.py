@@ -46,10 +46,11 @@ import numpy as np
 import pandas as pd
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, write_json, write_table
-from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, CalibrationConfig, RetrievalMode, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, CalibrationConfig, Encoder, RetrievalMode, config_hash
 from pipeline.errors import UserError
+from pipeline.mapping import pinning
 
-__all__ = ["Thresholds", "choose_anchors", "derive_thresholds", "main", "two_means"]
+__all__ = ["Thresholds", "calibration_hash", "choose_anchors", "derive_thresholds", "main", "two_means"]
 
 log = logging.getLogger(__name__)
 
@@ -204,23 +205,77 @@ def _anchor_samples(
     return samples
 
 
-def main(cfg: BuildConfig, run: RunLayout) -> Path:
-    """Calibrate tau and d_VPR; writes run.calibration, run.calibration_samples and run.calibration_png."""
-    from pipeline.mapping.retrieve import load_descriptors
+def calibration_hash(cfg: BuildConfig) -> str:
+    """Config hash of calibration.json: the calibration settings (not ``recompute_growth``, which
+    only says when to recompute), the verifier's hash and the retrieval mode."""
+    from pipeline.config import to_dict
     from pipeline.mapping.verify import verify_hash
 
     cc = cfg.calibration
-    cfg_hash = config_hash(
+    settings = to_dict(cc)
+    settings.pop("recompute_growth", None)
+    return config_hash(
         "calibration",
         ALGORITHM_VERSIONS["calibration"],
-        cc,
+        settings,
         verify_hash(cfg) if cc.enabled else "",
         cfg.verify.enabled,
         str(cfg.retrieval.mode),
     )
+
+
+last_decision: list[pinning.Decision] = []  # the decision of the latest main() in this process (for the history)
+
+
+def _use_pin(cfg_hash: str, run: RunLayout, decision: pinning.Decision) -> Path:
+    """Write the installed pin as this run's calibration (its samples and figure too, when recorded)."""
+    import shutil
+
+    data = pinning.pinned(run)
+    assert data is not None
+    fp = fingerprint("pinned", file_fingerprint(run.calibration_pin / "calibration.json"))
+    if is_fresh(run.calibration, cfg_hash, fp):
+        log.info("calibration: %s", decision.reason)
+        return run.calibration
+    if data.get("pinned_config_hash") not in (None, cfg_hash):
+        log.warning("calibration: the pinned calibration was computed with other settings; using it as asked")
+    for name, dst in (
+        ("calibration_samples.parquet", run.calibration_samples),
+        ("calibration.png", run.calibration_png),
+    ):
+        src = run.calibration_pin / name
+        if src.is_file():
+            shutil.copyfile(src, dst)
+        else:
+            dst.unlink(missing_ok=True)
+    log.info("calibration: tau = %.2f, d_VPR = %.4f %s", data["tau"], data["d_vpr"], decision.reason)
+    payload = {**data, "status": pinning.PINNED, "decision": decision.reason}
+    return write_json(run.calibration, payload, config_hash=cfg_hash, input_fingerprint=fp)
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Calibrate tau and d_VPR; writes run.calibration, run.calibration_samples and run.calibration_png.
+
+    Whether to compute at all is :func:`pipeline.mapping.pinning.decide`: a RUN keeps its
+    calibration across builds (``kept``), uses an installed pin (``pinned``), or computes it
+    (``computed``: first build, ``--recalibrate``, growth past ``recompute_growth``, settings changed).
+    """
+    from pipeline.mapping.retrieve import load_descriptors
+
+    cc = cfg.calibration
+    cfg_hash = calibration_hash(cfg)
+    decision = pinning.decide(cfg, run, cfg_hash)
+    last_decision[:] = [decision]
+    if decision.action == pinning.PINNED:
+        return _use_pin(cfg_hash, run, decision)
+    if decision.action == pinning.KEEP:
+        log.info("calibration kept: %s", decision.reason)
+        return run.calibration
+    log.info("calibration: computing (%s)", decision.reason)
     fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.descriptors))
     if is_fresh(run.calibration, cfg_hash, fp) and run.calibration_samples.exists():
         log.info("calibration.json is up to date; skipping")
+        pinning.clear_request(run)
         return run.calibration
     t0 = time.perf_counter()
     ids, x = load_descriptors(run)
@@ -295,5 +350,13 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         "ransac": str(cfg.verify.ransac),
         "seconds": round(seconds, 3),
         "note": "d_vpr is a plain L2 distance between L2-normalised descriptors (range [0, 2])",
+        "status": pinning.COMPUTED,
+        "decision": decision.reason,
+        "computed_on": {"images": len(ids), "image_ids": [int(i) for i in ids]},
+        "vocabulary_sha256": pinning.vocabulary_digest(run.vocabulary)
+        if cfg.descriptors.encoder == Encoder.VLAD
+        else None,
     }
-    return write_json(run.calibration, payload, config_hash=cfg_hash, input_fingerprint=fp)
+    out = write_json(run.calibration, payload, config_hash=cfg_hash, input_fingerprint=fp)
+    pinning.clear_request(run)
+    return out

@@ -35,13 +35,15 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from pipeline.artifacts import RunLayout, fingerprint, is_fresh, read_table, write_table
+from pipeline.artifacts import RunLayout, fingerprint, read_meta, read_table, write_table
 from pipeline.config import BuildConfig, IngestConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
+from pipeline.mapping.faults import fault_point
 
-__all__ = ["Probe", "main", "probe", "scan", "walk_files"]
+__all__ = ["Probe", "assign_ids", "main", "mark_rejected", "path_rank", "probe", "scan", "walk_files"]
 
 log = logging.getLogger(__name__)
 
@@ -166,27 +168,165 @@ def scan(images_dir: Path, cfg: IngestConfig) -> list[Probe]:
     return rows
 
 
+# --------------------------------------------------------------------------- stable identity
+def _base(row: dict[str, Any]) -> Probe | None:
+    """The probe result an earlier build stored for a row, before duplicate marking; None when the
+    row must be probed again (a file that was unreadable or vanished may be readable now)."""
+    reason = row.get("reason") or ""
+    if reason.startswith(("unreadable", "vanished")):
+        return None
+    if row.get("duplicate_of") is not None:  # a duplicate was an accepted image before marking
+        return Probe(row["path"], row["sha256"], row["width"], row["height"], "ok", None)
+    return Probe(row["path"], row["sha256"], row["width"], row["height"], row["status"], row["reason"])
+
+
+def _previous(run: RunLayout, chash: str) -> tuple[list[dict[str, Any]], dict[str, tuple[int, int, str]], int]:
+    """(rows of the last images.parquet, stat state path -> (size, mtime_ns, sha256) when it was
+    written with the same ingest settings, next unused image_id)."""
+    rows: list[dict[str, Any]] = []
+    next_id = 0
+    if run.images.is_file():
+        try:
+            rows = read_table(run.images, "images").to_pylist()
+            meta = read_meta(run.images)
+        except UserError:
+            log.warning("ingest: %s is unreadable; every image gets a new id", run.images)
+            rows, meta = [], {}
+        ids = [int(r["image_id"]) for r in rows]
+        next_id = int(meta.get("extra", {}).get("next_image_id", max(ids, default=-1) + 1))
+        next_id = max(next_id, max(ids, default=-1) + 1)
+    state: dict[str, tuple[int, int, str]] = {}
+    if rows and run.ingest_state.is_file():
+        try:
+            if read_meta(run.ingest_state).get("config_hash") == chash:
+                t = read_table(run.ingest_state, "ingest_state").to_pydict()
+                state = {
+                    p: (int(s), int(m), h) for p, s, m, h in zip(t["path"], t["size_bytes"], t["mtime_ns"], t["sha256"])
+                }
+        except UserError:
+            state = {}
+    return rows, state, next_id
+
+
+def assign_ids(
+    previous: list[dict[str, Any]], probes: list[Probe], next_id: int
+) -> tuple[list[int], int, dict[str, list[int]]]:
+    """Stable image ids for ``probes`` (sorted by path) given the rows of the previous build.
+
+    A path seen before keeps its id (also when its content changed); a new path whose content
+    equals that of a path that is gone (a moved or renamed file) takes over that id; any other new
+    path gets the next unused id, in path order. Ids of removed files are retired, never reused.
+    Returns (ids, next unused id, {'renamed': [...], 'removed': [...]}).
+    """
+    by_path = {r["path"]: int(r["image_id"]) for r in previous}
+    present = {p.path for p in probes}
+    gone: dict[str, list[int]] = {}
+    for r in sorted(previous, key=lambda r: int(r["image_id"])):
+        if r["path"] not in present and r["sha256"]:
+            gone.setdefault(r["sha256"], []).append(int(r["image_id"]))
+    ids: list[int] = []
+    renamed: list[int] = []
+    for pr in probes:
+        if pr.path in by_path:
+            ids.append(by_path[pr.path])
+        elif pr.sha256 and gone.get(pr.sha256):
+            ids.append(gone[pr.sha256].pop(0))
+            renamed.append(ids[-1])
+        else:
+            ids.append(next_id)
+            next_id += 1
+    taken = set(ids)
+    removed = sorted(int(r["image_id"]) for r in previous if int(r["image_id"]) not in taken)
+    return ids, next_id, {"renamed": renamed, "removed": removed}
+
+
+def path_rank(images: Any) -> dict[int, int]:
+    """image_id -> position in sorted path order (``images``: a pandas/pyarrow table or dict of
+    columns with image_id and path). Stages that break ties by image order use this rank, so a
+    run whose ids grew over many builds decides ties exactly as a fresh build of the same images
+    (where image_id == rank)."""
+    if hasattr(images, "to_pydict"):
+        images = images.to_pydict()
+    elif hasattr(images, "to_dict"):
+        images = {c: images[c].tolist() for c in ("image_id", "path")}
+    order = sorted(zip(images["path"], images["image_id"]))
+    return {int(i): k for k, (_, i) in enumerate(order)}
+
+
+def _stat(path: Path) -> tuple[int, int]:
+    try:
+        st = path.stat()
+        return int(st.st_size), int(st.st_mtime_ns)
+    except OSError:
+        return -1, -1
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
-    """Write ``run.images`` for the folder recorded in run.json; raise when nothing is usable."""
+    """Write ``run.images`` for the folder recorded in run.json; raise when nothing is usable.
+
+    Incremental: a file whose size and mtime match the stat state of the last build
+    (``RUN/ingest_state.parquet``) is neither read nor decoded; any other file is hashed, and only
+    content never seen before is decoded. images.parquet is rewritten only when its content
+    changes, so a touched but unchanged file costs one hash and nothing downstream.
+    """
     images_dir = run.images_root()
     if not images_dir.is_dir():
         raise UserError(images_dir, "image folder not found")
     chash = config_hash(cfg.ingest)
     files = walk_files(images_dir, cfg.ingest.follow_symlinks)
-    listing = []
-    for p in files:
-        try:
-            st = p.stat()
-            listing.append((p.relative_to(images_dir).as_posix(), st.st_size, st.st_mtime_ns))
-        except OSError:
-            listing.append((p.relative_to(images_dir).as_posix(), -1, -1))
-    fp = fingerprint(str(images_dir.resolve()), listing)
-    if is_fresh(run.images, chash, fp):
+    listing = [(p.relative_to(images_dir).as_posix(), *_stat(p)) for p in files]
+    previous, state, next_id = _previous(run, chash)
+    if (
+        previous
+        and state
+        and len(state) == len(listing)
+        and all(state.get(r, (0, 0))[:2] == (s, m) for r, s, m in listing)
+    ):
         log.info("ingest: %s is up to date (%d files)", run.images, len(files))
         _check_usable(run.images, images_dir)
         return run.images
 
-    probes = scan(images_dir, cfg.ingest)
+    old_by_path = {r["path"]: r for r in previous}
+    base_by_sha: dict[str, Probe] = {}
+    for r in previous:
+        b = _base(r)
+        if b is not None and r["sha256"]:
+            base_by_sha.setdefault(r["sha256"], b)
+    counts = {"hashed": 0, "decoded": 0, "unchanged": 0, "touched": 0, "changed": 0, "added": 0}
+    probes: list[Probe] = []
+    stats: list[tuple[int, int]] = []
+    for p, (rel, size, mtime) in progress(list(zip(files, listing)), desc="ingest", total=len(files), unit="file"):
+        fault_point("ingest")
+        old = old_by_path.get(rel)
+        st = state.get(rel)
+        base = _base(old) if old is not None else None
+        if base is not None and st is not None and st[:2] == (size, mtime) and st[2] == old["sha256"] and size >= 0:
+            probes.append(Probe(rel, base.sha256, base.width, base.height, base.status, base.reason))
+            stats.append((size, mtime))
+            counts["unchanged"] += 1
+            continue
+        sha = ""
+        if size > 0 and p.is_file():
+            try:
+                sha = _sha256(p)
+                counts["hashed"] += 1
+            except OSError:
+                sha = ""
+        known = base_by_sha.get(sha) if sha else None
+        if known is not None:
+            probes.append(Probe(rel, sha, known.width, known.height, known.status, known.reason))
+        else:
+            probes.append(probe(p, rel, cfg.ingest))
+            counts["decoded"] += 1
+        stats.append((size, mtime))
+        if old is None:
+            counts["added"] += 1
+        elif old["sha256"] == probes[-1].sha256:
+            counts["touched"] += 1
+        else:
+            counts["changed"] += 1
+
+    ids, next_id, moves = assign_ids(previous, probes, next_id)
     first_by_sha: dict[str, int] = {}
     duplicate_of: list[int | None] = []
     for idx, pr in enumerate(probes):
@@ -198,22 +338,43 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             else:
                 first_by_sha[pr.sha256] = idx
         duplicate_of.append(dup)
+    data = {
+        "image_id": ids,
+        "path": [p.path for p in probes],
+        "sha256": [p.sha256 for p in probes],
+        "width": [p.width for p in probes],
+        "height": [p.height for p in probes],
+        "status": [p.status for p in probes],
+        "reason": [p.reason for p in probes],
+        "duplicate_of": [None if d is None else ids[d] for d in duplicate_of],
+    }
+    # A renamed file is counted as removed + added above; report it as what it is.
+    counts["renamed"] = len(moves["renamed"])
+    counts["added"] -= counts["renamed"]
+    counts["removed"] = len(moves["removed"])
+    changes = {**counts, "removed_ids": moves["removed"], "renamed_ids": moves["renamed"]}
+    same = previous and _same_rows(previous, data) and read_meta(run.images).get("config_hash") == chash
+    if not same:
+        write_table(
+            run.images,
+            "images",
+            data,
+            config_hash=chash,
+            input_fingerprint=fingerprint(str(images_dir.resolve())),
+            extra={"images_root": str(images_dir), "next_image_id": next_id},
+        )
+    # the stat state is written after images.parquet: a kill in between only costs hashes next time
     write_table(
-        run.images,
-        "images",
+        run.ingest_state,
+        "ingest_state",
         {
-            "image_id": list(range(len(probes))),
             "path": [p.path for p in probes],
+            "size_bytes": [s for s, _ in stats],
+            "mtime_ns": [m for _, m in stats],
             "sha256": [p.sha256 for p in probes],
-            "width": [p.width for p in probes],
-            "height": [p.height for p in probes],
-            "status": [p.status for p in probes],
-            "reason": [p.reason for p in probes],
-            "duplicate_of": duplicate_of,
         },
         config_hash=chash,
-        input_fingerprint=fp,
-        extra={"images_root": str(images_dir)},
+        extra={"changes": changes},
     )
     ok = sum(p.status == "ok" for p in probes)
     reasons: dict[str, int] = {}
@@ -229,8 +390,55 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         dict(sorted(reasons.items())) if reasons else "",
         run.images,
     )
+    log.info(
+        "ingest: %d added, %d changed, %d renamed, %d removed, %d touched (hash only), %d unchanged; "
+        "%d files hashed, %d decoded%s",
+        counts["added"],
+        counts["changed"],
+        counts["renamed"],
+        counts["removed"],
+        counts["touched"],
+        counts["unchanged"],
+        counts["hashed"],
+        counts["decoded"],
+        "" if not same else "; images.parquet unchanged",
+    )
     _check_usable(run.images, images_dir)
     return run.images
+
+
+def _same_rows(previous: list[dict[str, Any]], data: dict[str, list[Any]]) -> bool:
+    """True when ``data`` (columns) holds exactly the rows of ``previous``."""
+    if len(previous) != len(data["path"]):
+        return False
+    keys = list(data)
+    rows = [dict(zip(keys, vals)) for vals in zip(*(data[k] for k in keys))]
+    return [{k: r[k] for k in keys} for r in previous] == rows
+
+
+def mark_rejected(run: RunLayout, reasons: dict[str, str]) -> int:
+    """Mark the accepted images whose ``path`` is a key of ``reasons`` as rejected with that reason
+    (a file that vanished or became unreadable after ingest); returns how many rows changed. Later
+    stages leave them out; the next ingest probes the path again (it may be back)."""
+    if not reasons:
+        return 0
+    meta = read_meta(run.images)
+    t = read_table(run.images, "images").to_pydict()
+    changed = 0
+    for k, (path, status) in enumerate(zip(t["path"], t["status"])):
+        if status == "ok" and path in reasons:
+            t["status"][k], t["reason"][k] = "rejected", reasons[path]
+            changed += 1
+    if changed:
+        write_table(
+            run.images,
+            "images",
+            t,
+            config_hash=meta.get("config_hash", ""),
+            input_fingerprint=meta.get("input_fingerprint", ""),
+            extra=meta.get("extra", {}),
+        )
+    return changed
 
 
 def _check_usable(images_parquet: Path, images_dir: Path) -> None:

@@ -40,6 +40,7 @@ from pipeline.artifacts import (
 )
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, GraphConfig, LoopRule, config_hash
 from pipeline.errors import UserError
+from pipeline.mapping.faults import fault_point
 
 __all__ = ["graph_stats", "kmeans_1d", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
 
@@ -49,14 +50,16 @@ _EXACT_PATHS_MAX = 2000  # above this many vertices, path statistics are estimat
 _PATH_SAMPLES = 256
 
 
-def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray) -> np.ndarray:
+def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
     """Boolean mask [E] of the edges in the maximum spanning forest (Kruskal, ties by (i, j)).
 
-    i, j: [E] vertex ids with i < j, unique pairs; w: [E] weights.
+    i, j: [E] vertex ids with i < j, unique pairs; w: [E] weights; ``order``: the edge order that
+    breaks ties (default: by (i, j)).
     """
     import networkx as nx
 
-    order = np.lexsort((j, i))
+    if order is None:
+        order = np.lexsort((j, i))
     g = nx.Graph()
     g.add_nodes_from(sorted(set(i.tolist()) | set(j.tolist())))
     g.add_weighted_edges_from((int(i[k]), int(j[k]), float(w[k])) for k in order)
@@ -103,21 +106,36 @@ def kmeans_tau_add(w: np.ndarray, k: int, top: int, seed: int = 0) -> float | No
 
 
 def prune(
-    i: np.ndarray, j: np.ndarray, inliers: np.ndarray, tau: float, gc: GraphConfig
+    i: np.ndarray,
+    j: np.ndarray,
+    inliers: np.ndarray,
+    tau: float,
+    gc: GraphConfig,
+    rank: dict[int, int] | None = None,
 ) -> tuple[pd.DataFrame, float | None]:
-    """Threshold, forest and loop reinsertion on verified pairs; returns (edges i, j, weight, kind, tau_add)."""
+    """Threshold, forest and loop reinsertion on verified pairs; returns (edges i, j, weight, kind, tau_add).
+
+    ``rank``: image_id -> path rank (:func:`pipeline.mapping.ingest.path_rank`); ties between equal
+    weights, and the order the k-means rule sees the weights in, follow the pairs' ranks instead of
+    their ids, so a RUN grown over many builds prunes exactly as a fresh build of its images.
+    """
     keep = inliers > tau
     i, j, w = i[keep], j[keep], inliers[keep].astype(np.float64)
     order = np.lexsort((j, i))
     i, j, w = i[order], j[order], w[order]
     if not gc.msf:
         return pd.DataFrame({"i": i, "j": j, "weight": w, "kind": "raw"}), None
-    in_forest = maximum_spanning_forest(i, j, w)
+    tie = None
+    if rank is not None:
+        ri = np.array([rank[int(v)] for v in i], np.int64)
+        rj = np.array([rank[int(v)] for v in j], np.int64)
+        tie = np.lexsort((np.maximum(ri, rj), np.minimum(ri, rj)))
+    in_forest = maximum_spanning_forest(i, j, w, tie)
     tau_add: float | None = None
     if gc.loop_rule == LoopRule.FACTOR:
         tau_add = float(gc.tau_add_factor) * float(tau)
     elif gc.loop_rule == LoopRule.KMEANS:
-        tau_add = kmeans_tau_add(w, gc.kmeans_k, gc.kmeans_top, gc.seed)
+        tau_add = kmeans_tau_add(w if tie is None else w[tie], gc.kmeans_k, gc.kmeans_top, gc.seed)
     loop = ~in_forest & (w > tau_add) if tau_add is not None else np.zeros(len(w), bool)
     kind = np.where(in_forest, "msf", "loop")
     sel = in_forest | loop
@@ -227,8 +245,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         rule = "none (unverified: weight = 2 - distance)"
     else:
         assert tau is not None
-        edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc)
+        from pipeline.mapping.ingest import path_rank
+
+        rank = path_rank(images)
+        edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc, rank)
         rule = str(gc.loop_rule) if gc.msf else "none (msf disabled)"
+    fault_point("prune")
     stats = graph_stats(vertices, edges, gc.seed)
     stats.update(
         msf_edges=int((edges["kind"] == "msf").sum()),

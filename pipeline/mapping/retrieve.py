@@ -85,6 +85,15 @@ def _finish(
     return a[first], b[first], d[first]
 
 
+def _in_path_order(run: RunLayout, ids: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows reordered by the images' path rank (== image_id order on a fresh RUN)."""
+    from pipeline.mapping.ingest import path_rank
+
+    rank = path_rank(read_table(run.images, "images", columns=["image_id", "path"]))
+    order = np.argsort(np.array([rank[int(i)] for i in ids], np.int64), kind="stable")
+    return ids[order], np.ascontiguousarray(x[order])
+
+
 def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """L2 distances [P] of the pairs (a, b) of rows of ``x`` [N x D], in chunks of ``chunk`` pairs.
 
@@ -228,6 +237,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("candidates.parquet is up to date; skipping")
         return run.candidates
     ids, x = load_descriptors(run)
+    ids, x = _in_path_order(run, ids, x)  # ties by row then fall as in a fresh build of the same images
     if radius_mode:
         assert d_vpr is not None
         radius = d_vpr * float(rc.radius_scale)
@@ -252,10 +262,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         st["mean"],
         st["max"],
     )
+    i, j = np.minimum(ids[a], ids[b]), np.maximum(ids[a], ids[b])
+    order = np.lexsort((j, i))
     return write_table(
         run.candidates,
         "candidates",
-        {"i": ids[a].astype(np.int32), "j": ids[b].astype(np.int32), "distance": d},
+        {"i": i[order].astype(np.int32), "j": j[order].astype(np.int32), "distance": d[order]},
         config_hash=cfg_hash,
         input_fingerprint=fp,
         extra={"mode": str(rc.mode), "radius": radius, "per_image": st, "images": len(ids)},

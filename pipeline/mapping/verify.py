@@ -58,6 +58,7 @@ from pipeline.artifacts import (
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
+from pipeline.mapping.faults import fault_point
 
 __all__ = ["load_image_table", "load_matches", "main", "stage_hash", "verify_hash", "verify_pairs"]
 
@@ -374,6 +375,7 @@ def verify_pairs(
     fresh: list[pd.DataFrame] = []
     if tasks:
         for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify {tag.rstrip('-')}".rstrip()):
+            fault_point("verify")
             busy += float(res["seconds"][0])
             fresh.append(pd.DataFrame({k: res[k] for k in ("i", "j", "num_matches", "inliers", "model")}))
     wall = time.perf_counter() - t0

@@ -70,8 +70,31 @@ def collect(run_dir: Path) -> dict[str, Any]:
         out["graph"] = stats
     if run.calibration.is_file():
         cal = read_json(run.calibration)
-        out["calibration"] = {k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "anchors")}
+        out["calibration"] = {
+            k: cal.get(k) for k in ("tau", "d_vpr", "fallback_used", "anchors", "status", "decision", "pinned_from")
+        }
+    from pipeline.mapping import history
+
+    out["history"] = history.read(run)[-LAST_BUILDS:]
     return out
+
+
+LAST_BUILDS = 10  # builds of RUN/history.parquet that inspect shows, count
+
+
+def _history_lines(rows: list[dict[str, Any]]) -> list[str]:
+    head = f"{'build':>5s} {'finished':20s} {'images':>6s} {'+new':>5s} {'~chg':>5s} {'mv':>4s} {'-del':>5s}"
+    head += f" {'touch':>5s} {'matched':>7s} {'calibration':11s} {'wall_s':>8s}  slowest stage"
+    lines = [head]
+    for r in rows:
+        st = r.get("stage_seconds") or {}
+        slow = max(st.items(), key=lambda kv: kv[1]) if st else ("", 0.0)
+        lines.append(
+            f"{r['build']:5d} {r['finished_at']:20s} {r['images']:6d} {r['added']:5d} {r['changed']:5d} "
+            f"{r['renamed']:4d} {r['removed']:5d} {r['touched']:5d} {r['pairs_verified']:7d} "
+            f"{r['calibration']:11s} {r['wall_time_s']:8.1f}  {slow[0]} {slow[1]:.1f} s"
+        )
+    return lines
 
 
 def main(run_dir: Path, as_json: bool = False) -> int:
@@ -92,6 +115,12 @@ def main(run_dir: Path, as_json: bool = False) -> int:
     if "calibration" in data:
         c = data["calibration"]
         print(f"calibration: tau={c['tau']} d_vpr={c['d_vpr']} fallback_used={c['fallback_used']}")
+        if c.get("status"):
+            print(f"calibration {c['status']}: {c.get('decision') or ''}")
     if "graph" in data:
         print("graph: " + ", ".join(f"{k}={v}" for k, v in sorted(data["graph"].items())))
+    if data.get("history"):
+        print(f"last {len(data['history'])} builds (RUN/history.parquet):")
+        for line in _history_lines(data["history"]):
+            print("  " + line)
     return 0

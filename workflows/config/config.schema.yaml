@@ -325,9 +325,15 @@ properties:
             default: 3
             description: anchor pairs tried while 2-means is degenerate, each adding its samples to the pool (1 = the paper's
               one shot), count
+          recompute_growth:
+            type: number
+            default: 2.0
+            description: a RUN's kept calibration (and VLAD vocabulary) is recomputed once the accepted images reach this
+              multiple of those it was computed on (0 = never), ratio
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
           ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
-          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3)'
+          cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3, recompute_growth: ''float''
+          = 2.0)'
       retrieval:
         type: object
         additionalProperties: false

@@ -247,12 +247,85 @@ def _vocabulary_fingerprint(run: RunLayout) -> str:
     return ",".join(file_fingerprint(p) if p.is_file() else "-" for p in (npy, pca))
 
 
+def _select_vocabulary(cfg: BuildConfig, run: RunLayout, store: FeatureStore, unique: list[str]) -> Vocabulary:
+    """The vocabulary this build encodes with (:mod:`pipeline.mapping.pinning`): the pinned one,
+    the RUN's kept one, or a new fit on ``unique`` (distinct contents in path order) when
+    calibration is recomputed. A fit is recorded with the digest of the contents it saw, so a
+    rerun of a killed recalibrating build reuses it instead of fitting again."""
+    import shutil
+
+    from pipeline.artifacts import fingerprint
+    from pipeline.mapping import pinning
+    from pipeline.mapping.calibrate import calibration_hash
+
+    key = vocabulary_key(cfg)
+    decision = pinning.decide(cfg, run, calibration_hash(cfg))
+    if decision.action == pinning.PINNED and (run.calibration_pin / "vocabulary.npy").is_file():
+        src = run.calibration_pin / "vocabulary.npy"
+        if pinning.vocabulary_digest(src) != pinning.vocabulary_digest(run.vocabulary):
+            for f in Vocabulary.paths(run.vocabulary):
+                f.unlink(missing_ok=True)
+            for f in pinning.vocabulary_files(src):
+                shutil.copyfile(f, run.root / f.name)
+        vocabulary = Vocabulary.load(run.vocabulary, key)
+        if vocabulary is None:
+            raise UserError(src, "the pinned vocabulary was fitted for other feature or descriptor settings")
+        log.info("VLAD vocabulary: the pinned one (%s)", decision.reason)
+        return vocabulary
+    vocabulary = Vocabulary.load(run.vocabulary, key)
+    if decision.action == pinning.KEEP and vocabulary is not None:
+        log.info("VLAD vocabulary kept (%s, key %s): %s", run.vocabulary, key, decision.reason)
+        return vocabulary
+    seen = fingerprint(sorted(unique))
+    if vocabulary is not None and vocabulary.info.get("fitted_on_contents") == seen:
+        log.info("VLAD vocabulary reused: fitted on exactly these %d images", len(unique))
+        return vocabulary
+    log.info("VLAD vocabulary: fitting (%s)", decision.reason)
+    counts = [store.num_keypoints(sha) for sha in unique]
+    vocabulary = _fit(
+        cfg, _StoreDescriptors(store, unique), counts, info={"fitted_on": "collection", "fitted_on_contents": seen}
+    )
+    vocabulary.save(run.vocabulary)
+    return vocabulary
+
+
+def _previous_rows(run: RunLayout, cfg_hash: str, encoder_fp: str) -> dict[str, np.ndarray]:
+    """sha256 -> stored descriptor of the last descriptors.parquet, when it was computed with the
+    same settings and the same vocabulary/checkpoint (else empty: everything is encoded again)."""
+    from pipeline import artifacts
+
+    if not run.descriptors.is_file():
+        return {}
+    try:
+        meta = artifacts.read_meta(run.descriptors)
+        extra = meta.get("extra", {})
+        if meta.get("config_hash") != cfg_hash or extra.get("encoder_fingerprint") != encoder_fp:
+            return {}
+        shas = extra.get("row_sha256")
+        if not isinstance(shas, list):
+            return {}
+        t = artifacts.read_table(run.descriptors, "descriptors")
+    except UserError:
+        return {}
+    col = t.column("descriptor").combine_chunks()
+    if len(shas) != len(col):
+        return {}
+    dim = col.type.list_size
+    x = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(len(col), dim)
+    return {sha: x[k] for k, sha in enumerate(shas)}
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
-    """Write ``run.descriptors`` for every accepted image of ``run``; returns its path (skips when fresh)."""
+    """Write ``run.descriptors`` for every accepted image of ``run``; returns its path (skips when fresh).
+
+    Incremental: descriptors of contents the last table already holds (same settings, same
+    vocabulary or checkpoint) are copied; only new contents are encoded.
+    """
     import pyarrow as pa
 
     from pipeline import artifacts
     from pipeline.log import progress
+    from pipeline.mapping.faults import fault_point
 
     images = artifacts.read_table(run.images, "images").to_pydict()
     rows = [
@@ -263,6 +336,14 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     rows.sort()
     encoder = Encoder(cfg.descriptors.encoder)
     cfg_hash = descriptors_hash(cfg)
+    store = FeatureStore(run.features_dir, features_hash(cfg.features))
+    unique = list(dict.fromkeys(sha for _, sha, _ in sorted(rows, key=lambda r: r[2])))  # distinct, path order
+    vocabulary: Vocabulary | None = None
+    if encoder == Encoder.VLAD:
+        missing = [sha for sha in unique if not store.has(sha)]
+        if missing:
+            raise UserError(store.root, f"no local features for {len(missing)} image(s): run the features stage first")
+        vocabulary = _select_vocabulary(cfg, run, store, unique)
 
     def input_fp() -> str:
         parts: list[Any] = [artifacts.file_fingerprint(run.images)]
@@ -285,61 +366,82 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         log.info("descriptors: copied from the shared cache %s (same config and images)", shared)
         return Path(run.descriptors)
 
+    encoder_fp = _encoder_fingerprint(cfg, run)
+    known = _previous_rows(run, cfg_hash, encoder_fp)
+    todo = [sha for sha in unique if sha not in known]
     ids = np.array([r[0] for r in rows], dtype=np.int32)
     t0 = time.perf_counter()
     extra: dict[str, Any] = {"encoder": encoder.value}
+    fresh: dict[str, np.ndarray] = {}
     if encoder == Encoder.VLAD:
-        store = FeatureStore(run.features_dir, features_hash(cfg.features))
-        unique = list(dict.fromkeys(sha for _, sha, _ in rows))  # distinct contents, image_id order
-        missing = [sha for sha in unique if not store.has(sha)]
-        if missing:
-            raise UserError(store.root, f"no local features for {len(missing)} image(s): run the features stage first")
-        key = vocabulary_key(cfg)
-        vocabulary = Vocabulary.load(run.vocabulary, key)
-        if vocabulary is None:
-            descs = _StoreDescriptors(store, unique)
-            counts = [store.num_keypoints(sha) for sha in unique]
-            vocabulary = _fit(cfg, descs, counts, info={"fitted_on": "collection"})
-            vocabulary.save(run.vocabulary)
-        else:
-            log.info("VLAD vocabulary reused (%s, key %s)", run.vocabulary, key)
-        by_sha: dict[str, np.ndarray] = {}
+        assert vocabulary is not None
         empty = 0
-        for sha in progress(unique, desc="descriptors", total=len(unique), unit="img"):
+        for sha in progress(todo, desc="descriptors", total=len(todo), unit="img"):
+            fault_point("describe")
             desc = store.read(sha).descriptors
             empty += len(desc) == 0
-            by_sha[sha] = vocabulary.encode(desc)
+            fresh[sha] = vocabulary.encode(desc)
         if empty:
             log.warning("descriptors: %d image(s) without keypoints got the fixed fallback descriptor", empty)
-        matrix = np.stack([by_sha[sha] for _, sha, _ in rows]) if rows else np.zeros((0, vocabulary.dim), np.float32)
-        extra.update({"vocabulary_key": key, "empty_images": int(empty)})
+        dim = vocabulary.dim
+        extra.update({"vocabulary_key": vocabulary_key(cfg), "empty_images": int(empty)})
     else:
         net = _net_encoder(cfg)
         root = run.images_root()
-        cache: dict[str, np.ndarray] = {}
-        for _, sha, path in progress(rows, desc="descriptors", total=len(rows), unit="img"):
-            if sha not in cache:
-                rgb, _ = load_image(root / path, 0)
-                cache[sha] = net.encode(rgb)
-        matrix = np.stack([cache[sha] for _, sha, _ in rows]) if rows else np.zeros((0, net.dim), np.float32)
+        first_path = {}
+        for _, sha, path in rows:
+            first_path.setdefault(sha, path)
+        for sha in progress(todo, desc="descriptors", total=len(todo), unit="img"):
+            fault_point("describe")
+            rgb, _ = load_image(root / first_path[sha], 0)
+            fresh[sha] = net.encode(rgb)
+        dim = net.dim
         extra.update({"checkpoint": cfg.descriptors.checkpoint, "arch": cfg.descriptors.cnn_arch})
-    matrix = l2_normalise(matrix)
+    if fresh:  # each row is normalised on its own: a reused row is bit-identical to a recomputed one
+        normed = l2_normalise(np.stack([fresh[sha] for sha in todo]))
+        fresh = {sha: normed[k] for k, sha in enumerate(todo)}
+    by_sha = {**known, **fresh}
+    matrix = np.stack([by_sha[sha] for _, sha, _ in rows]) if rows else np.zeros((0, dim), np.float32)
     dim = int(matrix.shape[1])
     elapsed = time.perf_counter() - t0
-    log.info("descriptors: %d images, D = %d, %.4f s/image", len(rows), dim, elapsed / max(len(rows), 1))
+    log.info(
+        "descriptors: %d images, D = %d; %d contents encoded (%.4f s/image), %d reused",
+        len(rows),
+        dim,
+        len(todo),
+        elapsed / max(len(todo), 1),
+        len(unique) - len(todo),
+    )
     table = pa.table(
         {
             "image_id": pa.array(ids, pa.int32()),
             "descriptor": pa.FixedSizeListArray.from_arrays(pa.array(matrix.reshape(-1), pa.float32()), dim),
         }
     )
-    extra["dim"] = dim
+    extra.update(
+        dim=dim,
+        encoder_fingerprint=encoder_fp,
+        row_sha256=[sha for _, sha, _ in rows],
+        encoded=len(todo),
+        reused=len(unique) - len(todo),
+    )
     artifacts.write_table(
         run.descriptors, "descriptors", table, config_hash=cfg_hash, input_fingerprint=input_fp(), extra=extra
     )
     if shared is not None:
         _publish_to_shared(run, shared)
     return Path(run.descriptors)
+
+
+def _encoder_fingerprint(cfg: BuildConfig, run: RunLayout) -> str:
+    """What a stored descriptor depends on besides the settings: the vocabulary's bytes (VLAD) or
+    the checkpoint file's (network encoders)."""
+    from pipeline.artifacts import file_fingerprint
+
+    if Encoder(cfg.descriptors.encoder) == Encoder.VLAD:
+        return _vocabulary_fingerprint(run)
+    ck = cfg.descriptors.checkpoint
+    return file_fingerprint(ck) if ck and Path(ck).is_file() else "-"
 
 
 # VLAD vocabulary + descriptors shared by the runs of one feature cache (every method of a benchmark

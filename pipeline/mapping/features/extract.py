@@ -290,13 +290,24 @@ def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     empty: list[str] = []
     t0 = time.perf_counter()
+    lost: dict[str, str] = {}  # path -> reason, files that vanished or broke since ingest
     for sha, path in progress(todo, desc="features", total=len(todo), unit="img"):
-        feats = extract_image(cfg.features, images_root / path)
+        try:
+            feats = extract_image(cfg.features, images_root / path)
+        except UserError as exc:
+            what = "vanished" if exc.reason == "image file not found" else "unreadable"
+            lost[path] = f"{what} after ingest ({exc.reason})"
+            log.warning("%s: %s; marked rejected, the build goes on", path, lost[path])
+            continue
         if len(feats) == 0:
             empty.append(path)
             log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
         store.write(sha, feats)
     elapsed = time.perf_counter() - t0
+    if lost:
+        from pipeline.mapping.ingest import mark_rejected
+
+        mark_rejected(run, lost)
     if todo:
         log.info(
             "features: extracted %d (%d empty), cached %d, %.3f s/image",
