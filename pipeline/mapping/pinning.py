@@ -176,11 +176,6 @@ def decide(cfg: BuildConfig, run: RunLayout, cfg_hash: str) -> Decision:
     done = cal.get("computed_on")
     if not isinstance(done, dict) or "images" not in done:
         return Decision(COMPUTE, "calibration.json does not record the images it was computed on")
-    if cfg.descriptors.encoder == Encoder.VLAD and cal.get("vocabulary_sha256") not in (
-        None,
-        vocabulary_digest(run.vocabulary),
-    ):
-        return Decision(COMPUTE, "the vocabulary is not the one calibration was computed with")
     n_then, n_now = int(done["images"]), len(accepted_images(run))
     growth = float(cfg.calibration.recompute_growth)
     if growth > 0 and n_then > 0 and n_now >= growth * n_then:
@@ -188,6 +183,11 @@ def decide(cfg: BuildConfig, run: RunLayout, cfg_hash: str) -> Decision:
             COMPUTE,
             f"the collection grew from {n_then} to {n_now} images (>= {growth:g}x, calibration.recompute_growth)",
         )
+    if cfg.descriptors.encoder == Encoder.VLAD and cal.get("vocabulary_sha256") not in (
+        None,
+        vocabulary_digest(run.vocabulary),
+    ):
+        return Decision(COMPUTE, "the vocabulary is not the one calibration was computed with")
     return Decision(
         KEEP,
         f"computed on {n_then} images, now {n_now} (< {growth:g}x); --recalibrate to recompute",

@@ -375,7 +375,7 @@ def verify_pairs(
     fresh: list[pd.DataFrame] = []
     if tasks:
         for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify {tag.rstrip('-')}".rstrip()):
-            fault_point("verify")
+            fault_point("verify" if not tag else "verify-" + tag.rstrip("-"))
             busy += float(res["seconds"][0])
             fresh.append(pd.DataFrame({k: res[k] for k in ("i", "j", "num_matches", "inliers", "model")}))
     wall = time.perf_counter() - t0
