@@ -14,6 +14,7 @@ include: "workflows/evaluate.smk"
 include: "workflows/real.smk"
 include: "workflows/replay.smk"
 include: "workflows/paper.smk"
+include: "workflows/nightly.smk"
 
 
 rule all:

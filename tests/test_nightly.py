@@ -318,3 +318,20 @@ def test_inspect_shows_the_last_builds(base, capsys):
     assert cli.main(["inspect", str(base["run"])]) == 0
     out = capsys.readouterr().out
     assert "builds (RUN/history.parquet)" in out and "computed" in out
+
+
+def test_the_nightly_workflow_calls_build_then_gc(tmp_path, image_folder):
+    snakemake = str(Path(sys.executable).parent / "snakemake")
+    cmd = [snakemake, "-s", str(ROOT / "Snakefile"), "--configfile", str(ROOT / "workflows/config/default.yaml")]
+    cmd += ["--directory", str(tmp_path), "-n", "-p", "nightly", "--config", f"images={image_folder}"]
+    res = subprocess.run(
+        [*cmd, f"run={tmp_path / 'run'}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = res.stdout + res.stderr
+    assert "nightly_build" in out and "nightly_gc" in out
+    assert f"build {image_folder} --out {tmp_path / 'run'} --preset fast" in out and f"gc {tmp_path / 'run'}" in out

@@ -44,6 +44,21 @@ properties:
       ravel: fast
     description: 'Method name -> build preset (chain presets with ''+''), or {preset: P, set: {section.field: value}} for
       a variant of a preset (hyperparameter sensitivity).'
+  images:
+    type: string
+    description: 'Nightly builds (workflows/nightly.smk): the plain photo folder to map.'
+  run:
+    type: string
+    description: 'Nightly builds: the run directory every night''s build brings up to date.'
+  nightly_preset:
+    type: string
+    pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+    default: fast
+    description: 'Nightly builds: the build preset.'
+  nightly_gc:
+    type: boolean
+    default: true
+    description: 'Nightly builds: run `pipeline gc RUN` after each build (deletes removed images'' files).'
   conditions:
     type: array
     items:
