@@ -105,7 +105,9 @@ TABLES: dict[str, Table] = {
         _t(
             "images",
             1,
-            "Every file found under the input folder, accepted or rejected, in sorted path order.",
+            "Every file found under the input folder, accepted or rejected, in sorted path order. Join key: "
+            "`image_id` within one RUN (stable across its nightly builds; docs/nightly.md); `path` or `sha256` "
+            "across RUNs (a fresh rebuild numbers its images afresh).",
             C(
                 "image_id",
                 pa.int32(),

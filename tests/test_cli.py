@@ -15,6 +15,7 @@ COMMANDS = [
     "simulate",
     "perturb",
     "build",
+    "gc",
     "reconstruct",
     "evaluate",
     "localize",
