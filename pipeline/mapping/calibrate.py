@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, write_json, write_table
+from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, write_json, write_table
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, CalibrationConfig, Encoder, RetrievalMode, config_hash
 from pipeline.errors import UserError
 from pipeline.mapping import pinning
@@ -273,7 +273,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         return run.calibration
     log.info("calibration: computing (%s)", decision.reason)
     fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.descriptors))
-    if is_fresh(run.calibration, cfg_hash, fp) and run.calibration_samples.exists():
+    recorded = is_fresh(run.calibration, cfg_hash, fp) and "computed_on" in read_json(run.calibration)
+    if recorded and run.calibration_samples.exists():
         log.info("calibration.json is up to date; skipping")
         pinning.clear_request(run)
         return run.calibration

@@ -276,8 +276,10 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     files = walk_files(images_dir, cfg.ingest.follow_symlinks)
     listing = [(p.relative_to(images_dir).as_posix(), *_stat(p)) for p in files]
     previous, state, next_id = _previous(run, chash)
+    retry = any(_base(r) is None for r in previous)  # unreadable or vanished rows are probed again
     if (
-        previous
+        not retry
+        and previous
         and state
         and len(state) == len(listing)
         and all(state.get(r, (0, 0))[:2] == (s, m) for r, s, m in listing)

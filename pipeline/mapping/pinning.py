@@ -55,6 +55,7 @@ class Decision:
 
     action: str
     reason: str
+    refit_vocabulary: bool = False  # True when the VLAD vocabulary is fitted again too (--recalibrate, growth)
 
 
 def _marker(run: RunLayout) -> Path:
@@ -161,7 +162,7 @@ def accepted_images(run: RunLayout) -> list[int]:
 def decide(cfg: BuildConfig, run: RunLayout, cfg_hash: str) -> Decision:
     """The rule of this module's docstring. ``cfg_hash``: the calibrate stage's config hash."""
     if recalibration_requested(run):
-        return Decision(COMPUTE, "--recalibrate requested")
+        return Decision(COMPUTE, "--recalibrate requested", refit_vocabulary=True)
     pin = pinned(run)
     if pin is not None:
         return Decision(PINNED, f"pinned from {pin['pinned_from']} (build --calibration)")
@@ -182,6 +183,7 @@ def decide(cfg: BuildConfig, run: RunLayout, cfg_hash: str) -> Decision:
         return Decision(
             COMPUTE,
             f"the collection grew from {n_then} to {n_now} images (>= {growth:g}x, calibration.recompute_growth)",
+            refit_vocabulary=True,
         )
     if cfg.descriptors.encoder == Encoder.VLAD and cal.get("vocabulary_sha256") not in (
         None,

@@ -247,19 +247,20 @@ def _vocabulary_fingerprint(run: RunLayout) -> str:
     return ",".join(file_fingerprint(p) if p.is_file() else "-" for p in (npy, pca))
 
 
-def _select_vocabulary(cfg: BuildConfig, run: RunLayout, store: FeatureStore, unique: list[str]) -> Vocabulary:
+def _select_vocabulary(
+    cfg: BuildConfig, run: RunLayout, store: FeatureStore, unique: list[str], decision: Any
+) -> Vocabulary:
     """The vocabulary this build encodes with (:mod:`pipeline.mapping.pinning`): the pinned one,
-    the RUN's kept one, or a new fit on ``unique`` (distinct contents in path order) when
-    calibration is recomputed. A fit is recorded with the digest of the contents it saw, so a
+    the RUN's existing one (fitted by its first build), or a new fit on ``unique`` (distinct
+    contents in path order) when there is none or the calibration is recomputed with a new
+    vocabulary (``--recalibrate``, growth). A fit records the digest of the contents it saw, so a
     rerun of a killed recalibrating build reuses it instead of fitting again."""
     import shutil
 
     from pipeline.artifacts import fingerprint
     from pipeline.mapping import pinning
-    from pipeline.mapping.calibrate import calibration_hash
 
     key = vocabulary_key(cfg)
-    decision = pinning.decide(cfg, run, calibration_hash(cfg))
     if decision.action == pinning.PINNED and (run.calibration_pin / "vocabulary.npy").is_file():
         src = run.calibration_pin / "vocabulary.npy"
         if pinning.vocabulary_digest(src) != pinning.vocabulary_digest(run.vocabulary):
@@ -273,8 +274,8 @@ def _select_vocabulary(cfg: BuildConfig, run: RunLayout, store: FeatureStore, un
         log.info("VLAD vocabulary: the pinned one (%s)", decision.reason)
         return vocabulary
     vocabulary = Vocabulary.load(run.vocabulary, key)
-    if decision.action == pinning.KEEP and vocabulary is not None:
-        log.info("VLAD vocabulary kept (%s, key %s): %s", run.vocabulary, key, decision.reason)
+    if not decision.refit_vocabulary and vocabulary is not None:
+        log.info("VLAD vocabulary kept (%s, key %s); calibration %s", run.vocabulary, key, decision.reason)
         return vocabulary
     seen = fingerprint(sorted(unique))
     if vocabulary is not None and vocabulary.info.get("fitted_on_contents") == seen:
@@ -339,11 +340,27 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     store = FeatureStore(run.features_dir, features_hash(cfg.features))
     unique = list(dict.fromkeys(sha for _, sha, _ in sorted(rows, key=lambda r: r[2])))  # distinct, path order
     vocabulary: Vocabulary | None = None
+    shared = None
     if encoder == Encoder.VLAD:
+        from pipeline.mapping import pinning
+        from pipeline.mapping.calibrate import calibration_hash
+
         missing = [sha for sha in unique if not store.has(sha)]
         if missing:
             raise UserError(store.root, f"no local features for {len(missing)} image(s): run the features stage first")
-        vocabulary = _select_vocabulary(cfg, run, store, unique)
+        decision = pinning.decide(cfg, run, calibration_hash(cfg))
+        # another run of one feature cache described exactly these images with these settings: copy
+        # (not when a pin or a refit decides the vocabulary)
+        shared = _shared_entry(run, cfg_hash, rows)
+        if (
+            shared is not None
+            and decision.action != pinning.PINNED
+            and not decision.refit_vocabulary
+            and not run.descriptors.is_file()
+            and _copy_from_shared(shared, run)
+        ):
+            log.info("descriptors: copied from the shared cache %s (same config and images)", shared)
+        vocabulary = _select_vocabulary(cfg, run, store, unique, decision)
 
     def input_fp() -> str:
         parts: list[Any] = [artifacts.file_fingerprint(run.images)]
@@ -355,15 +372,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
 
     if artifacts.is_fresh(run.descriptors, cfg_hash, input_fp()):
         log.info("descriptors: up to date (%s)", run.descriptors)
-        return Path(run.descriptors)
-
-    shared = _shared_entry(run, cfg_hash, rows) if encoder == Encoder.VLAD else None
-    if (
-        shared is not None
-        and _copy_from_shared(shared, run)
-        and artifacts.is_fresh(run.descriptors, cfg_hash, input_fp())
-    ):
-        log.info("descriptors: copied from the shared cache %s (same config and images)", shared)
         return Path(run.descriptors)
 
     encoder_fp = _encoder_fingerprint(cfg, run)
