@@ -335,3 +335,23 @@ def test_the_nightly_workflow_calls_build_then_gc(tmp_path, image_folder):
     out = res.stdout + res.stderr
     assert "nightly_build" in out and "nightly_gc" in out
     assert f"build {image_folder} --out {tmp_path / 'run'} --preset fast" in out and f"gc {tmp_path / 'run'}" in out
+
+
+def test_network_descriptors_are_encoded_for_new_content_only(tmp_path):
+    photos = tmp_path / "photos"
+    for k in range(3):
+        _photo(k, photos / f"p{k:02d}.jpg")
+    cfg = build_config("fast", {"descriptors": {"encoder": "cnn-gem", "image_size": 96}})
+    run = tmp_path / "run"
+    build.main(cfg, photos, run, until="ingest")
+    build.main(cfg, photos, run, only="describe")  # the network reads the images, not the features
+    first = canonical_descriptors(run)
+    _photo(5, photos / "a05.jpg")
+    build.main(cfg, photos, run, until="ingest")
+    build.main(cfg, photos, run, only="describe")
+    from pipeline.artifacts import read_meta
+
+    extra = read_meta(RunLayout(run).descriptors)["extra"]
+    assert (extra["encoded"], extra["reused"]) == (1, 3)
+    now = canonical_descriptors(run)
+    pd.testing.assert_frame_equal(now[now["path"] != "a05.jpg"].reset_index(drop=True), first, check_exact=True)
