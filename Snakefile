@@ -15,6 +15,7 @@ include: "workflows/real.smk"
 include: "workflows/replay.smk"
 include: "workflows/navigation.smk"
 include: "workflows/paper.smk"
+include: "workflows/nightly.smk"
 
 
 rule all:

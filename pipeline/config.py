@@ -146,6 +146,7 @@ class CalibrationConfig:
     sample_above: int = 5_000  # more 'ok' images than this: each anchor is matched against a sample of sample_size images, not all (reports/bench/scale.md), count
     sample_size: int = 1_000  # M: images per anchor when sampled (x4 while 2-means is degenerate), count
     sample_nearest: float = 0.5  # share of the sample that is the anchor's nearest descriptors, fraction
+    recompute_growth: float = 2.0  # a RUN's kept calibration (and VLAD vocabulary) is recomputed once the accepted images reach this multiple of those it was computed on (0 = never), ratio
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -56,6 +56,7 @@ from pipeline.artifacts import (
 )
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, config_hash
 from pipeline.errors import UserError
+from pipeline.mapping.faults import fault_point
 from pipeline.mapping.tasks import run_tasks
 
 __all__ = ["load_image_table", "load_matches", "main", "stage_hash", "verify_hash", "verify_pairs"]
@@ -315,6 +316,7 @@ def verify_pairs(
     fresh: list[pd.DataFrame] = []
     if tasks:
         for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify {tag.rstrip('-')}".rstrip()):
+            fault_point("verify" if not tag else "verify-" + tag.rstrip("-"))
             busy += float(res["seconds"][0])
             fresh.append(pd.DataFrame({k: res[k] for k in ("i", "j", "num_matches", "inliers", "model")}))
     wall = time.perf_counter() - t0

@@ -44,6 +44,21 @@ properties:
       ravel: fast
     description: 'Method name -> build preset (chain presets with ''+''), or {preset: P, set: {section.field: value}} for
       a variant of a preset (hyperparameter sensitivity).'
+  images:
+    type: string
+    description: 'Nightly builds (workflows/nightly.smk): the plain photo folder to map.'
+  run:
+    type: string
+    description: 'Nightly builds: the run directory every night''s build brings up to date.'
+  nightly_preset:
+    type: string
+    pattern: ^[a-z0-9-]+(\+[a-z0-9-]+)*$
+    default: fast
+    description: 'Nightly builds: the build preset.'
+  nightly_gc:
+    type: boolean
+    default: true
+    description: 'Nightly builds: run `pipeline gc RUN` after each build (deletes removed images'' files).'
   conditions:
     type: array
     items:
@@ -386,10 +401,15 @@ properties:
             type: number
             default: 0.5
             description: share of the sample that is the anchor's nearest descriptors, fraction
+          recompute_growth:
+            type: number
+            default: 2.0
+            description: a RUN's kept calibration (and VLAD vocabulary) is recomputed once the accepted images reach this
+              multiple of those it was computed on (0 = never), ratio
         description: 'CalibrationConfig(*, enabled: ''bool'' = True, seed: ''int'' = 0, anchor: ''int'' = -1, fallback_tau:
           ''float'' = 15.0, fallback_d_vpr: ''float'' = 1.7, min_cluster_size: ''int'' = 2, min_cluster_gap: ''float'' = 2.0,
           cluster_space: ''str'' = ''log'', cluster_zeros: ''bool'' = True, attempts: ''int'' = 3, sample_above: ''int'' =
-          5000, sample_size: ''int'' = 1000, sample_nearest: ''float'' = 0.5)'
+          5000, sample_size: ''int'' = 1000, sample_nearest: ''float'' = 0.5, recompute_growth: ''float'' = 2.0)'
       retrieval:
         type: object
         additionalProperties: false

@@ -300,16 +300,23 @@ def features_of(cfg: FeaturesConfig, rgb: np.ndarray, original_size: tuple[int, 
 def extract_chunk(cfg: BuildConfig, features_dir: str, images_root: str, items: list[tuple[str, str]]) -> dict:
     """Extract and store (one packed shard, :meth:`FeatureStore.batch`) the images ``items``
     ((sha256, path under ``images_root``)); runs in this process or on a Dask worker. Returns the
-    paths that gave no keypoints."""
+    paths that gave no keypoints and, with their reasons, those that could not be read (a file
+    that vanished or broke since ingest is marked rejected by the stage, and the build goes on)."""
     store = FeatureStore(features_dir, features_hash(cfg.features))
     empty: list[str] = []
+    lost: dict[str, str] = {}  # path -> reason: files that vanished or broke since ingest
     with store.batch():  # what was extracted before a stop is kept
         for sha, path in items:
-            feats = extract_image(cfg.features, Path(images_root) / path)
+            try:
+                feats = extract_image(cfg.features, Path(images_root) / path)
+            except UserError as exc:
+                what = "vanished" if exc.reason == "image file not found" else "unreadable"
+                lost[path] = f"{what} after ingest ({exc.reason})"
+                continue
             if len(feats) == 0:
                 empty.append(path)
             store.write(sha, feats)
-    return {"empty": empty}
+    return {"empty": empty, "lost": lost}
 
 
 def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
@@ -336,15 +343,23 @@ def run_stage(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     empty: list[str] = []
     t0 = time.perf_counter()
+    lost: dict[str, str] = {}  # path -> reason, files that vanished or broke since ingest
     workers = 1 if cfg.verify.scheduler else max(1, int(cfg.features.workers))
     size = min(SHARD_IMAGES, max(16, -(-len(todo) // (4 * workers)))) if todo else 1
     calls = [(cfg, str(run.features_dir), str(images_root), todo[k : k + size]) for k in range(0, len(todo), size)]
     tasks = {"scheduler": cfg.verify.scheduler, "workers": cfg.features.workers}
     for res in run_tasks(extract_chunk, calls, **tasks, desc="features", unit="chunk"):
+        for path, reason in res["lost"].items():
+            lost[path] = reason
+            log.warning("%s: %s; marked rejected, the build goes on", path, reason)
         for path in res["empty"]:
             empty.append(path)
             log.warning("%s: no keypoints (textureless image); kept as an isolated vertex", path)
     elapsed = time.perf_counter() - t0
+    if lost:
+        from pipeline.mapping.ingest import mark_rejected
+
+        mark_rejected(run, lost)
     if todo:
         log.info(
             "features: extracted %d (%d empty), cached %d, %.3f s/image",

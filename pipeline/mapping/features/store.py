@@ -179,6 +179,33 @@ class FeatureStore:
         self._index = self._load_index()
         return sorted(self._index)
 
+    def retain(self, live: set[str], dry_run: bool = False) -> tuple[int, int]:
+        """Drop every stored image whose SHA-256 is not in ``live``: a shard with no live image is
+        deleted, one with some is rewritten with only those (the new shard is in place before the
+        old one goes, so a stop in between leaves both, which read as one). Returns (files
+        removed, bytes freed); ``dry_run`` only counts."""
+        removed, freed = 0, 0
+        for shard in self.shards():
+            with pa.memory_map(str(shard)) as source:
+                shas = json.loads((pa.ipc.open_file(source).schema.metadata or {}).get(b"sha256", b"[]"))
+            keep = [s for s in shas if s in live]
+            if len(keep) == len(shas):
+                continue
+            size = shard.stat().st_size
+            kept = size * len(keep) // max(len(shas), 1)  # estimate for a dry run
+            if not dry_run:
+                if keep:
+                    with pa.memory_map(str(shard)) as source:
+                        reader = pa.ipc.open_file(source)
+                        items = [(s, self._decode(reader.get_batch(shas.index(s)))) for s in keep]
+                    kept = self._write_shard(items).stat().st_size
+                self._open.pop(shard, None)
+                shard.unlink()
+                self._index = None
+            removed += 1
+            freed += size - kept
+        return removed, freed
+
     def has(self, sha256: str) -> bool:
         if self._pending is not None and any(s == sha256 for s, _ in self._pending):
             return True
@@ -256,7 +283,10 @@ class FeatureStore:
         return len(self._record(sha256).column("scores").values)
 
     def read(self, sha256: str) -> LocalFeatures:
-        b = self._record(sha256)
+        return self._decode(self._record(sha256))
+
+    @staticmethod
+    def _decode(b: pa.RecordBatch) -> LocalFeatures:
         col = {name: b.column(name) for name in b.schema.names}
         m = len(col["scores"].values)
         dim = int(col["dim"][0].as_py())
