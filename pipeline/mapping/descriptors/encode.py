@@ -34,7 +34,7 @@ from pipeline.config import BuildConfig, Encoder, from_dict, to_dict
 from pipeline.errors import UserError
 from pipeline.mapping.features import features_hash
 from pipeline.mapping.features.image import load_image, resize_long_side
-from pipeline.mapping.features.store import FeatureStore
+from pipeline.mapping.features.store import FeatureStore, as_stored
 
 from .vlad import Vocabulary, fit_pca, fit_vocabulary, l2_normalise, sample_indices
 from .whiten import fit_sample
@@ -107,7 +107,8 @@ class _VladQuery:
 
         image = resize_long_side(_rgb3(rgb), self.cfg.features.resize_long_side)
         _, _, desc = extract(self.cfg.features, image)
-        return self.vocabulary.encode(desc)
+        # at the precision the feature store keeps, so a map image encodes as the stage encoded it
+        return self.vocabulary.encode(as_stored(desc))
 
 
 def _net_encoder(cfg: BuildConfig) -> Any:
@@ -181,7 +182,9 @@ def encode_collection(cfg: BuildConfig, rgbs: Sequence[np.ndarray]) -> tuple[np.
         return np.stack([enc.encode(_rgb3(r)) for r in rgbs]) if len(rgbs) else np.zeros((0, enc.dim)), None
     from pipeline.mapping.features.extract import extract
 
-    descs = [extract(cfg.features, resize_long_side(_rgb3(r), cfg.features.resize_long_side))[2] for r in rgbs]
+    descs = [
+        as_stored(extract(cfg.features, resize_long_side(_rgb3(r), cfg.features.resize_long_side))[2]) for r in rgbs
+    ]
     vocabulary = _fit(cfg, descs, counts=[len(d) for d in descs], info={"source": "in-memory collection"})
     return _encode_vlad(vocabulary, descs), vocabulary
 

@@ -55,7 +55,7 @@ from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, FeaturesConfig, con
 if TYPE_CHECKING:
     from pipeline.artifacts import RunLayout
 
-__all__ = ["SHARD_IMAGES", "FeatureStore", "LocalFeatures", "features_hash", "open_store"]
+__all__ = ["SHARD_IMAGES", "FeatureStore", "LocalFeatures", "as_stored", "features_hash", "open_store"]
 
 SHARD_IMAGES = 256  # images per shard written by an extraction (a killed one redoes at most this many), count
 OPEN_SHARDS = 64  # memory-mapped shards a store keeps open at once (least recently used closed first), count
@@ -109,6 +109,13 @@ def _one_list(values: np.ndarray) -> pa.ListArray:
     kind = pa.float16() if values.dtype == np.float16 else pa.float32()
     flat = pa.Array.from_buffers(kind, values.size, [None, pa.py_buffer(np.ascontiguousarray(values))])
     return pa.ListArray.from_arrays(pa.array([0, values.size], pa.int32()), flat)
+
+
+def as_stored(descriptors: np.ndarray) -> np.ndarray:
+    """Local descriptors at the precision the store keeps them (float16), as float32 again: what a
+    reader of the store gets for them. Query encoders use it so that a map image described from
+    scratch gets the descriptor the ``describe`` stage gave it from the store."""
+    return np.asarray(descriptors, np.float32).astype(np.float16).astype(np.float32)
 
 
 def _batch(sha256: str, feats: LocalFeatures) -> pa.RecordBatch:
