@@ -269,6 +269,8 @@ class NavigateConfig:
     seed: int = 0  # episode sampling seed
     path_mode: str = "widest"  # global plan: widest (max-min W), hops (fewest edges) or inverse (min sum 1/W)
     replan: bool = True  # replan on a deviation (False: ablation, keep the first plan)
+    off_path_hops: int = 0  # a MAP vertex this many hops from the plan still counts as on it (0 = the paper)
+    replan_dwell: int = 1  # replan when a deviation persisted this many steps (1 = the paper: at once), steps
     controller: str = "image"  # local controller: image (feature matches) or privileged (true pose + geodesic)
     localizer: str = "bpl"  # belief inside the loop: bpl or vpr (single-frame, ablation)
     condition: str = "clean"  # robot camera frames: clean or noise (the mapping +noise perturbation)

@@ -199,3 +199,20 @@ def test_no_replanning_ablation_keeps_the_first_plan() -> None:
         d = planner.step(g.descriptors[v])
         assert not d.replanned
     assert d.path == list(range(10)) and planner.replans == 0
+
+
+def test_off_path_tolerance_and_dwell_hold_the_plan() -> None:
+    # chain 0..9 with the branch 3-10-11-12: vertex 10 is one hop off the plan 0..9
+    planner, g = _planner(NavigateConfig(off_path_hops=1, deviation_hops=5, on_path_min_prob=0.0))
+    planner.set_goal(g.descriptors[9])
+    planner.start(g.descriptors[3])
+    d = planner.step(g.descriptors[10])
+    assert d.map_vertex == 10 and not d.replanned  # within one hop of the plan: no replan
+    planner, g = _planner(NavigateConfig(replan_dwell=3))
+    planner.set_goal(g.descriptors[9])
+    planner.start(g.descriptors[3])
+    seen = []
+    for v in (10, 11, 12, 12, 12):
+        d = planner.step(g.descriptors[v])
+        seen.append(d.replanned)
+    assert planner.replans >= 1 and not any(seen[:2])  # only once the deviation persisted 3 steps

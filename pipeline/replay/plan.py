@@ -252,6 +252,7 @@ class BASSPlanner:
         self.goal: int = -1
         self.path: list[int] = []
         self.replans = 0
+        self._deviated = 0
 
     def set_goal(self, goal_descriptor: np.ndarray) -> int:
         """Goal identification: the vertex whose descriptor is most similar to the goal image's."""
@@ -272,6 +273,7 @@ class BASSPlanner:
             raise RuntimeError("call set_goal() first")
         self.filter.reset()
         self.replans = 0
+        self._deviated = 0
         r = self.filter.update(descriptor)
         self.path = self._plan(r.estimate)
         return self._decide(r, replanned=True, reason="start" if self.path else "no-path")
@@ -284,7 +286,7 @@ class BASSPlanner:
         b, v = r.belief, r.estimate
         reason = ""
         mass = float(b[self.path].sum())
-        if v not in self.path:
+        if v not in self.path and not self._near_path(v):
             reason = "off-path"
         elif hop_distance(self.adj, v, self._subgoal(b), self.cfg.deviation_hops) > self.cfg.deviation_hops:
             reason = "far-from-subgoal"
@@ -292,6 +294,9 @@ class BASSPlanner:
             reason = "low-mass"
         if reason and not self.cfg.replan:
             reason = ""  # ablation: follow the first plan whatever the belief says
+        self._deviated = self._deviated + 1 if reason else 0
+        if reason and self._deviated < self.cfg.replan_dwell:
+            reason = ""  # a deviation must persist replan_dwell steps (1 = the paper: replan at once)
         if reason:
             path = self._plan(v)
             if path:
@@ -300,6 +305,25 @@ class BASSPlanner:
             else:
                 reason = "no-path"  # MAP vertex in another component: keep the old plan
         return self._decide(r, replanned=bool(reason) and reason != "no-path", reason=reason)
+
+    def _near_path(self, v: int) -> bool:
+        """MAP vertex within ``off_path_hops`` hops of the plan (0 = on it, the paper's test)."""
+        tol = self.cfg.off_path_hops
+        if tol <= 0:
+            return False
+        on = set(self.path)
+        seen, frontier = {v}, [v]
+        for _ in range(tol):
+            nxt = []
+            for a in frontier:
+                for u, _ in self.adj[a]:
+                    if u in on:
+                        return True
+                    if u not in seen:
+                        seen.add(u)
+                        nxt.append(u)
+            frontier = nxt
+        return False
 
     def _subgoal(self, belief: np.ndarray) -> int:
         k = int(np.argmax(belief[self.path]))

@@ -780,6 +780,14 @@ properties:
         type: boolean
         default: true
         description: 'replan on a deviation (False: ablation, keep the first plan)'
+      off_path_hops:
+        type: integer
+        default: 0
+        description: a MAP vertex this many hops from the plan still counts as on it (0 = the paper)
+      replan_dwell:
+        type: integer
+        default: 1
+        description: 'replan when a deviation persisted this many steps (1 = the paper: at once), steps'
       controller:
         type: string
         default: image
