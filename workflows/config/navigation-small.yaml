@@ -26,6 +26,8 @@ navigation:
   ablations:
     image-noise: {condition: noise}
     hops: {path_mode: hops}
+    no-replan: {replan: false}
+    image-hold: {off_path_hops: 1, replan_dwell: 3}
   ablation_worlds: [home-1]
 # Shorter episodes and a 1 s control period (half the steps per metre of the 0.5 s default): one
 # step cost ~23 s of wall time on the loaded VM (1.4 s of CPU: one ALIKED extraction).

@@ -33,4 +33,7 @@ navigation:
     delta1: {lookahead: 1}
     delta3: {lookahead: 3}
     vpr: {localizer: vpr}
+    # not the paper's rule: hold the plan while the MAP vertex is within one hop of it, and replan
+    # only after a deviation persisted 3 steps (reports/navigation/README.md: the diagnosis)
+    image-hold: {off_path_hops: 1, replan_dwell: 3}
   ablation_worlds: [home-0, home-1, home-2, home-3, home-4, commercial-0, commercial-1, commercial-2, commercial-3, commercial-4]
