@@ -369,3 +369,29 @@ def navigation_targets():
 
 def replay_runs():
     return [run_dir(*key) for key in replay_map_keys()]
+
+
+# BASS navigation benchmark (workflows/navigation.smk)
+NAV = config.get("navigation", {})
+NAV_VARIANTS = NAV.get("variants", {"image": {}})
+NAV_ABLATIONS = NAV.get("ablations", {})
+NAV_DIR = f"{DATADIR}/navigation"
+
+
+def nav_jobs():
+    """(scene, variant) of every navigation job."""
+    worlds = NAV.get("worlds", config["worlds"])
+    jobs = [(scene, v) for scene in worlds for v in NAV_VARIANTS]
+    jobs += [
+        (scene, v)
+        for scene in NAV.get("ablation_worlds", worlds[:1])
+        for v in NAV_ABLATIONS
+    ]
+    return jobs
+
+
+def nav_sets(wildcards):
+    spec = {**NAV_VARIANTS, **NAV_ABLATIONS}[wildcards.variant]
+    return " ".join(
+        f"--set navigate.{k}={json.dumps(v)}" for k, v in sorted(spec.items())
+    )

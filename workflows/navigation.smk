@@ -2,33 +2,8 @@
 # on the RAVEL maps of the mapping benchmark (clean/ravel), one `pipeline navigate` job per world
 # and variant. config["navigation"]: episodes per job, the main variants (every world) and the
 # ablations (config["navigation"]["ablation_worlds"]); a variant is a set of navigate.* fields.
-NAV = config.get("navigation", {})
-NAV_VARIANTS = NAV.get("variants", {"image": {}})
-NAV_ABLATIONS = NAV.get("ablations", {})
-NAV_DIR = f"{DATADIR}/navigation"
-
-
 wildcard_constraints:
     variant="[a-z0-9-]+",
-
-
-def nav_jobs():
-    """(scene, variant) of every navigation job."""
-    worlds = NAV.get("worlds", config["worlds"])
-    jobs = [(scene, v) for scene in worlds for v in NAV_VARIANTS]
-    jobs += [
-        (scene, v)
-        for scene in NAV.get("ablation_worlds", worlds[:1])
-        for v in NAV_ABLATIONS
-    ]
-    return jobs
-
-
-def nav_sets(wildcards):
-    spec = {**NAV_VARIANTS, **NAV_ABLATIONS}[wildcards.variant]
-    return " ".join(
-        f"--set navigate.{k}={json.dumps(v)}" for k, v in sorted(spec.items())
-    )
 
 
 rule navigate_variant:
@@ -46,9 +21,9 @@ rule navigate_variant:
     threads: 2
     params:
         pipeline=PIPELINE,
-        run=f"{DATADIR}/runs/{{scene}}/clean/ravel",
-        world=f"{DATADIR}/worlds/{{scene}}",
-        out=f"{NAV_DIR}/{{scene}}/{{variant}}",
+        run=lambda wildcards, input: str(Path(input.edges).parent),
+        world=lambda wildcards, input: str(Path(input.world).parent),
+        out=lambda wildcards, output: str(Path(output[0]).parent),
         episodes=NAV.get("episodes", 20),
         sets=nav_sets,
         config=CONFIGFILE,
@@ -68,11 +43,11 @@ rule navigation_report:
         CONDA_ENV
     params:
         pipeline=PIPELINE,
-        out=f"{config.get('reports_dir', 'reports')}/{NAV.get('report', 'navigation')}",
+        out=lambda wildcards, output: str(Path(output[0]).parent),
         worlds=lambda wildcards: " ".join(
             f"--world {DATADIR}/worlds/{s}"
             for s in NAV.get("worlds", config["worlds"])
         ),
-        dirs=" ".join(f"{NAV_DIR}/{scene}/{v}" for scene, v in nav_jobs()),
+        dirs=lambda wildcards, input: " ".join(str(Path(p).parent) for p in input),
     shell:
         "{params.pipeline} navreport {params.dirs} --out {params.out} {params.worlds} > {log} 2>&1"
