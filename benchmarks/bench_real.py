@@ -341,7 +341,11 @@ def targets(name: str, d: dict[str, Any]) -> list[str]:
     missing = m["missing_colmap_registered"]
     out.append(
         f"{name}: COLMAP registers {col['registered']} of {d['images']}, we register {m['registered']}; "
-        + ("every image COLMAP registers, we register (met)." if not missing else f"we miss {missing} (not met).")
+        + (
+            "every image COLMAP registers, we register (met)."
+            if not missing
+            else f"we miss {len(missing)} of COLMAP's ({', '.join(missing[:4])}{', ...' if len(missing) > 4 else ''}; not met)."
+        )
     )
     if d["poses"] and m.get("centre_error_common", {}).get("mean") is None:
         out.append(
@@ -381,7 +385,9 @@ def render_markdown(report: dict[str, Any]) -> str:
     lines = [
         "# Real photos: this pipeline beside COLMAP exhaustive (issue 33)",
         "",
-        f"- last command: `{report['command']}` (each set below names the invocation that measured it)",
+        "- commands: "
+        + "; ".join(f"`{c}`" for c in report.get("invocations", [report["command"]]))
+        + " (each set below names the invocation that measured it)",
         f"- git commit of the last invocation: `{report['git_commit']}`",
         f"- machine: {m.get('nproc')} CPUs ({m.get('cpu_model', '?')}), {m.get('ram_gib', '?')} GiB RAM; "
         f"load average at start {' / '.join(f'{x:.2f}' for x in report['load_average_start'])}, at end "
@@ -481,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     root, work = Path(args.data), Path(args.work)
     out = Path(args.out)
     command = "python -m benchmarks.bench_real " + " ".join(argv if argv is not None else sys.argv[1:])
+    commit = _git("rev-parse", "--short", "HEAD")  # at the start: the code that runs
     sets: dict[str, Any] = {}
     if args.merge and (out / "real.json").is_file():
         old = json.loads((out / "real.json").read_text())
@@ -500,14 +507,14 @@ def main(argv: list[str] | None = None) -> int:
         sets[name] = bench_set(name, root, work, args.preset, args.mapper_threads, alt=not args.no_alt)
         sets[name]["invocation"] = {
             "command": command,
-            "git_commit": _git("rev-parse", "--short", "HEAD"),
+            "git_commit": commit,
             "wall_s": time.perf_counter() - t_set,
             "load_average_start": load,
             "load_average_end": list(os.getloadavg()),
         }
     report = {
         "command": command,
-        "git_commit": _git("rev-parse", "--short", "HEAD"),
+        "git_commit": commit,
         "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "created_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "machine": machine_info(),
