@@ -130,6 +130,14 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
     from pipeline.mapping.retrieve import _retrieve, degree_stats
 
     out: dict[str, Any] = {"images": n, "dim": dim, "rss_after_imports_mib": round(_rss_mib(), 1)}
+
+    def done(stage: str, t_wall: float, c_cpu: float) -> None:
+        """Stage finished: its wall and CPU seconds (all threads), saved at once (a stopped run keeps them)."""
+        out[stage]["seconds"] = round(time.perf_counter() - t_wall, 2)
+        out[stage]["cpu_s"] = round(time.process_time() - c_cpu, 2)
+        if args.partial:
+            Path(args.partial).write_text(json.dumps(out))
+
     t0 = time.perf_counter()
     x = planted_descriptors(n, dim, args.route, args.rho, args.noise, args.seed)
     ids = np.arange(n, dtype=np.int64)
@@ -143,12 +151,11 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
 
     # -- calibration: sampled (the default config) and, beside it, each anchor against all N
     cc = CalibrationConfig()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     q0, qf = calibrate.choose_anchors(ids, x, cc)
     pool = calibrate.anchor_pool(ids, x, [q0, qf], cc, match)
     th = calibrate.derive_thresholds(pool["inliers"].to_numpy(), pool["distance"].to_numpy(), cc)
     out["calibration"] = {
-        "seconds": round(time.perf_counter() - t0, 2),
         "pairs_matched": len(pool),
         "sampled": calibrate.sampling_record(cc, n, pool)["sampled"],
         "tau": th["tau"],
@@ -156,31 +163,32 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
         "fallback_used": th["fallback_used"],
         "peak_rss_mib": round(_rss_mib(), 1),
     }
+    done("calibration", t0, c0)
     full_cc = CalibrationConfig(sample_above=n)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     full = calibrate.anchor_pool(ids, x, [q0, qf], full_cc, match)
     fth = calibrate.derive_thresholds(full["inliers"].to_numpy(), full["distance"].to_numpy(), full_cc)
     out["calibration_full"] = {
-        "seconds": round(time.perf_counter() - t0, 2),
         "pairs_matched": len(full),
         "tau": fth["tau"],
         "d_vpr": fth["d_vpr"],
         "fallback_used": fth["fallback_used"],
     }
+    done("calibration_full", t0, c0)
     del full
 
     # -- retrieval at the sampled calibration's radius, index by N (the default RetrievalConfig)
     rc = RetrievalConfig()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     a, b, _, what, _, search = _retrieve(x, rc, float(th["d_vpr"]))
     out["retrieval"] = {
-        "seconds": round(time.perf_counter() - t0, 2),
         "what": what,
         "search": search,
         "pairs": len(a),
         "per_image": degree_stats(n, a, b),
         "peak_rss_mib": round(_rss_mib(), 1),
     }
+    done("retrieval", t0, c0)
     if n <= args.exact_compare_max and search["index"] != "flat":
         from dataclasses import replace
 
@@ -195,13 +203,12 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
         }
 
     # -- pruning on the oracle's inlier counts
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     inl = synthetic_inliers(a, b, args.route, args.overlap, args.peak)
     edges, tau_add = prune(a, b, inl, float(th["tau"]), GraphConfig(loop_rule="kmeans"))
     t_prune = time.perf_counter() - t0
     stats = graph_stats(ids, edges)
     out["pruning"] = {
-        "seconds": round(time.perf_counter() - t0, 2),
         "prune_s": round(t_prune, 2),
         "graph_stats_s": round(time.perf_counter() - t0 - t_prune, 2),
         "edges": len(edges),
@@ -210,7 +217,9 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
         "largest_component_share": round(stats["largest_component_share"], 4),
         "peak_rss_mib": round(_rss_mib(), 1),
     }
+    done("pruning", t0, c0)
     out["total_s"] = round(out["calibration"]["seconds"] + out["retrieval"]["seconds"] + out["pruning"]["seconds"], 2)
+    out["total_cpu_s"] = round(sum(out[k]["cpu_s"] for k in ("calibration", "retrieval", "pruning")), 2)
     out["peak_rss_mib"] = round(_rss_mib(), 1)
     return out
 
@@ -233,22 +242,29 @@ def _markdown(res: dict[str, Any]) -> str:
         "would verify. Peak RSS is the process's high-water mark after the stage (`ru_maxrss`), so it "
         "includes the descriptors (generated first).",
         "",
-        "| images | retrieval s | index | recall (sample) | calibration s | cal. pairs | pruning s (prune + stats) "
-        "| total s | peak RSS MiB |",
-        "|---:|---:|---|---:|---:|---:|---:|---:|---:|",
+        "Wall s is under the shared load; CPU s (user + system of all the process's threads) does not "
+        "grow with other jobs and bounds an idle run's wall time from above (the stages use at most 2 "
+        "threads, so idle wall lies between CPU s / 2 and CPU s).",
+        "",
+        "| images | calibration wall / CPU s | cal. pairs | retrieval wall / CPU s | index | recall (sample) "
+        "| pruning wall / CPU s (prune + stats wall) | total wall / CPU s | peak RSS MiB |",
+        "|---:|---:|---:|---:|---|---:|---:|---:|---:|",
     ]
+
+    def ws(stage: dict[str, Any] | None) -> str:
+        if not stage or "seconds" not in stage:
+            return "not reached"
+        return f"{stage['seconds']:.1f} / {stage['cpu_s']:.1f}" if "cpu_s" in stage else f"{stage['seconds']:.1f} / -"
+
     for r in res["sizes"]:
-        if "error" in r:
-            lines.append(f"| {r['images']:,} | failed: {r['error']} | | | | | | | |")
-            continue
-        s = r["retrieval"]["search"]
-        rec = f"{s['recall']:.4f} ({s['sample']})" if "recall" in s else "exact"
-        p = r["pruning"]
+        c, rt, p = r.get("calibration"), r.get("retrieval"), r.get("pruning")
+        s = (rt or {}).get("search", {})
+        rec = f"{s['recall']:.4f} ({s['sample']})" if "recall" in s else ("exact" if s else "")
+        pr = f"{ws(p)} ({p['prune_s']:.1f} + {p['graph_stats_s']:.1f})" if p and "seconds" in p else ws(p)
+        tot = f"{r['total_s']:.1f} / {r.get('total_cpu_s', float('nan')):.1f}" if "total_s" in r else r.get("error", "")
         lines.append(
-            f"| {r['images']:,} | {r['retrieval']['seconds']:.1f} | {s['index']} | {rec} | "
-            f"{r['calibration']['seconds']:.1f} | {r['calibration']['pairs_matched']:,} | "
-            f"{p['seconds']:.1f} ({p['prune_s']:.1f} + {p['graph_stats_s']:.1f}) | {r['total_s']:.1f} | "
-            f"{r['peak_rss_mib']:,.0f} |"
+            f"| {r['images']:,} | {ws(c)} | {c['pairs_matched'] if c else ''} | {ws(rt)} | {s.get('index', '')} | "
+            f"{rec} | {pr} | {tot} | {r.get('peak_rss_mib', '')} |"
         )
     lines += [
         "",
@@ -258,7 +274,7 @@ def _markdown(res: dict[str, Any]) -> str:
         "|---:|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in res["sizes"]:
-        if "error" in r:
+        if "calibration_full" not in r:
             continue
         c, f = r["calibration"], r["calibration_full"]
         lines.append(
@@ -291,7 +307,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--exact-compare-max", type=int, default=100_000, help="also run exact retrieval up to this N")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2, help="OpenMP/BLAS threads in each size's process")
-    ap.add_argument("--timeout", type=float, default=3600, help="seconds per size before it is stopped")
+    ap.add_argument("--timeout", type=float, default=3600, help="seconds from the start before a size is stopped")
+    ap.add_argument("--parallel", action="store_true", help="run the sizes at the same time (each its own process)")
+    ap.add_argument("--partial", default="", help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(ROOT / "reports" / "bench"))
     ap.add_argument("--one", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -305,7 +323,10 @@ def main(argv: list[str] | None = None) -> int:
         "dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
         "machine": _machine(),
         "load_start": " ".join(f"{v:.2f}" for v in os.getloadavg()),
-        "params": {k: getattr(args, k) for k in ("dim", "route", "rho", "noise", "overlap", "peak", "seed", "threads")},
+        "params": {
+            k: getattr(args, k)
+            for k in ("dim", "route", "rho", "noise", "overlap", "peak", "seed", "threads", "parallel")
+        },
         "sizes": [],
     }
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "OPENBLAS_NUM_THREADS": str(args.threads)}
@@ -313,25 +334,45 @@ def main(argv: list[str] | None = None) -> int:
     env["PIPELINE_NO_PROGRESS"] = "1"
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    for n in [int(s) for s in args.sizes.split(",") if s]:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", str(n), *_pass(args)]
-        t0 = time.perf_counter()
-        try:
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=args.timeout)
-            if proc.returncode != 0:
-                row = {"images": n, "error": f"exit {proc.returncode}: {proc.stderr.strip().splitlines()[-1:]}"}
-            else:
-                row = json.loads(proc.stdout.strip().splitlines()[-1])
-        except subprocess.TimeoutExpired:
-            row = {"images": n, "error": f"stopped after {args.timeout:.0f} s"}
-        row["process_wall_s"] = round(time.perf_counter() - t0, 1)
-        res["sizes"].append(row)
-        print(json.dumps(row), flush=True)
-        res["wall_s"] = time.perf_counter() - t_start
-        res["load_end"] = " ".join(f"{v:.2f}" for v in os.getloadavg())
-        (out_dir / "scale-bench.json").write_text(json.dumps(res, indent=2) + "\n")
-        (out_dir / "scale-bench.md").write_text(_markdown(res))
+    sizes = [int(v) for v in args.sizes.split(",") if v]
+    procs = {}
+    for n in sizes:
+        partial = out_dir / f".scale-bench-{n}.partial.json"
+        partial.unlink(missing_ok=True)
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", str(n), "--partial", str(partial), *_pass(args)]
+        procs[n] = (subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True), partial)
+        if not args.parallel:
+            _collect(res, n, *procs[n], args.timeout, t_start, out_dir)
+    if args.parallel:
+        for n in sizes:
+            _collect(res, n, *procs[n], args.timeout, t_start, out_dir)
     return 0
+
+
+def _collect(
+    res: dict[str, Any], n: int, proc: Any, partial: Path, timeout: float, t_start: float, out_dir: Path
+) -> None:
+    """Wait for one size's process (stopped after ``timeout`` s from the start); its row, or what it finished."""
+    try:
+        stdout, stderr = proc.communicate(timeout=max(1.0, timeout - (time.perf_counter() - t_start)))
+        if proc.returncode != 0:
+            row = {"images": n, "error": f"exit {proc.returncode}: {stderr.strip().splitlines()[-1:]}"}
+        else:
+            row = json.loads(stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        row = {"images": n, "error": f"stopped after {timeout:.0f} s"}
+    if "error" in row and partial.is_file():
+        row = {**json.loads(partial.read_text()), "error": row["error"]}  # the stages it finished
+    partial.unlink(missing_ok=True)
+    row["process_wall_s"] = round(time.perf_counter() - t_start, 1)
+    res["sizes"].append(row)
+    print(json.dumps(row), flush=True)
+    res["wall_s"] = time.perf_counter() - t_start
+    res["load_end"] = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    (out_dir / "scale-bench.json").write_text(json.dumps(res, indent=2) + "\n")
+    (out_dir / "scale-bench.md").write_text(_markdown(res))
 
 
 def _pass(args: argparse.Namespace) -> list[str]:
