@@ -32,13 +32,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from benchmarks.bench_localize import _machine
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -54,19 +56,6 @@ def _git(*args: str) -> str | None:
         return None
 
 
-def _machine() -> dict[str, Any]:
-    model = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": model or platform.processor(), "cores": os.cpu_count(), "python": platform.python_version()}
-
-
-# ------------------------------------------------------------------------------ synthetic collection
 def planted_descriptors(n: int, dim: int, route: int, rho: float, noise: float, seed: int):
     """[n x dim] float32 unit rows on routes of ``route`` images (AR(1) place signal + image noise)."""
     import numpy as np
