@@ -48,19 +48,6 @@ def _live(run: RunLayout) -> set[str]:
     return {sha for sha, st in zip(t["sha256"], t["status"]) if st == "ok" and sha}
 
 
-def _clean_temporaries(folder: Path, older_than_s: float) -> None:
-    """Delete temporary files of killed writers older than ``older_than_s`` (younger ones may be in flight)."""
-    import time
-
-    now = time.time()
-    for p in folder.glob(".*.tmp*"):
-        try:
-            if now - p.stat().st_mtime > older_than_s:
-                p.unlink(missing_ok=True)
-        except FileNotFoundError:
-            pass
-
-
 def _gc_other_stores(features_dir: Path, current: str, dry_run: bool, report: dict[str, Any]) -> None:
     """Feature stores of other settings or of an older store format (the run cannot read them)."""
     import shutil
@@ -136,7 +123,7 @@ def main(run: RunLayout, dry_run: bool = False) -> dict[str, Any]:
     """Delete (or with ``dry_run`` count) what only removed images use; returns the report."""
     from pipeline.mapping.build import run_lock
     from pipeline.mapping.features.store import features_hash
-    from pipeline.mapping.verify import STALE_TEMPORARY_S, verify_hash
+    from pipeline.mapping.verify import clean_temporaries, verify_hash
 
     info = run.run_info()
     if "config" not in info:
@@ -169,7 +156,7 @@ def main(run: RunLayout, dry_run: bool = False) -> dict[str, Any]:
             report["skipped"].append(f"{run.verify_chunks} (a shared verification cache)")
         elif chunks.is_dir():
             if not dry_run:
-                _clean_temporaries(chunks, STALE_TEMPORARY_S)
+                clean_temporaries(chunks)
             for parquet in sorted(chunks.glob("chunk-*.parquet")):
                 try:
                     _gc_chunk(parquet, live, dry_run, report)

@@ -59,7 +59,16 @@ from pipeline.errors import UserError
 from pipeline.mapping.faults import fault_point
 from pipeline.mapping.tasks import run_tasks
 
-__all__ = ["load_image_table", "load_matches", "main", "stage_hash", "verify_hash", "verify_pairs"]
+__all__ = [
+    "STALE_TEMPORARY_S",
+    "clean_temporaries",
+    "load_image_table",
+    "load_matches",
+    "main",
+    "stage_hash",
+    "verify_hash",
+    "verify_pairs",
+]
 
 log = logging.getLogger(__name__)
 
@@ -190,7 +199,7 @@ def _run_chunks(
 STALE_TEMPORARY_S = 3600.0  # a chunk's temporary file older than this was left by a killed writer, s
 
 
-def _clean_temporaries(folder: Path, older_than_s: float = STALE_TEMPORARY_S) -> None:
+def clean_temporaries(folder: Path, older_than_s: float = STALE_TEMPORARY_S) -> None:
     """Remove temporary files a killed writer left behind (finished files are renamed, never partial).
 
     Only those older than ``older_than_s``: the cache folder is shared by concurrent runs (every
@@ -275,7 +284,7 @@ def verify_pairs(
     vhash = verify_hash(cfg)
     folder = run.verify_chunks / vhash
     folder.mkdir(parents=True, exist_ok=True)
-    _clean_temporaries(folder)
+    clean_temporaries(folder)
     cache = _load_cache(folder)
     known = (
         df.merge(cache[["lo", "hi"]].assign(_hit=True), on=["lo", "hi"], how="left")["_hit"]

@@ -133,6 +133,13 @@ def _batch(sha256: str, feats: LocalFeatures) -> pa.RecordBatch:
     return pa.RecordBatch.from_arrays(columns, schema=_SCHEMA)
 
 
+def _shard_contents(shard: Path) -> list[str]:
+    """The SHA-256 of a shard's images in batch order, from its schema metadata (no batch is read)."""
+    with pa.memory_map(str(shard)) as source:
+        meta = pa.ipc.open_file(source).schema.metadata or {}
+    return json.loads(meta.get(b"sha256", b"[]"))
+
+
 def _values(column: pa.Array) -> np.ndarray:
     """The values of a one-row list column as a numpy array."""
     return column.values.to_numpy(zero_copy_only=False)
@@ -166,9 +173,7 @@ class FeatureStore:
     def _load_index(self) -> dict[str, tuple[Path, int]]:
         index: dict[str, tuple[Path, int]] = {}
         for shard in self.shards():
-            with pa.memory_map(str(shard)) as source:
-                meta = pa.ipc.open_file(source).schema.metadata or {}
-            for k, sha in enumerate(json.loads(meta.get(b"sha256", b"[]"))):
+            for k, sha in enumerate(_shard_contents(shard)):
                 index.setdefault(sha, (shard, k))
         return index
 
@@ -193,8 +198,7 @@ class FeatureStore:
         removed, bytes freed); ``dry_run`` only counts."""
         removed, freed = 0, 0
         for shard in self.shards():
-            with pa.memory_map(str(shard)) as source:
-                shas = json.loads((pa.ipc.open_file(source).schema.metadata or {}).get(b"sha256", b"[]"))
+            shas = _shard_contents(shard)
             keep = [s for s in shas if s in live]
             if len(keep) == len(shas):
                 continue
