@@ -230,3 +230,29 @@ def test_packed_store_keeps_a_stopped_batch_and_sees_other_writers(tmp_path: Pat
     FeatureStore(tmp_path, "cfg").write("a" * 64, _random_features(np.random.default_rng(2), 7))
     assert FeatureStore(tmp_path, "cfg").num_keypoints("a" * 64) in (5, 7)
     assert not list((tmp_path / "cfg" / "shards").glob(".*.tmp"))  # no partial shard left behind
+
+
+def test_packed_store_misses_reread_the_shards_only_when_they_changed(tmp_path: Path, monkeypatch) -> None:
+    """Checking many new images against a large store reads the shards' metadata once, not once per
+    image; a shard another process adds afterwards is still found."""
+    import os
+
+    rng = np.random.default_rng(3)
+    writer = FeatureStore(tmp_path, "cfg")
+    writer.write("a" * 64, _random_features(rng, 4))
+    shards = writer.shards_dir
+    old = shards.stat().st_mtime_ns - 10_000_000_000  # as if written long ago (no coarse-clock doubt)
+    os.utime(shards, ns=(old, old))
+    reader = FeatureStore(tmp_path, "cfg")
+    reads: list[int] = []
+    real = FeatureStore._load_index
+
+    def counting(self):  # type: ignore[no-untyped-def]
+        reads.append(1)
+        return real(self)
+
+    monkeypatch.setattr(FeatureStore, "_load_index", counting)
+    assert [reader.has(f"{k:064x}") for k in range(50)] == [False] * 50
+    assert reader.has("a" * 64) and len(reads) == 1
+    writer.write("b" * 64, _random_features(rng, 5))  # another process adds a shard
+    assert reader.has("b" * 64) and len(reads) == 2

@@ -41,6 +41,7 @@ import collections
 import contextlib
 import json
 import os
+import time
 import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -159,6 +160,7 @@ class FeatureStore:
         self.config_hash = config_hash
         self.shard_images = max(1, int(shard_images))
         self._index: dict[str, tuple[Path, int]] | None = None
+        self._loaded: tuple[int | None, int] = (None, 0)  # shards folder mtime and time of the index read
         self._pending: list[tuple[str, LocalFeatures]] | None = None
         self._open: collections.OrderedDict[Path, pa.ipc.RecordBatchFileReader] = collections.OrderedDict()
 
@@ -170,18 +172,35 @@ class FeatureStore:
         """The shard files, in name order."""
         return sorted(self.shards_dir.glob("*.arrow")) if self.shards_dir.is_dir() else []
 
+    def _stamp(self) -> int | None:
+        """The shards folder's mtime (a shard renamed into it changes it), None when there is none."""
+        try:
+            return self.shards_dir.stat().st_mtime_ns
+        except FileNotFoundError:
+            return None
+
     def _load_index(self) -> dict[str, tuple[Path, int]]:
+        self._loaded = (self._stamp(), time.time_ns())
         index: dict[str, tuple[Path, int]] = {}
         for shard in self.shards():
             for k, sha in enumerate(_shard_contents(shard)):
                 index.setdefault(sha, (shard, k))
         return index
 
+    def _may_be_stale(self) -> bool:
+        """Whether a shard may have appeared since the index was read: the folder changed since, or it
+        changed so shortly before that a coarse filesystem clock cannot tell (2 s)."""
+        stamp, loaded_at = self._loaded
+        now = self._stamp()
+        return now != stamp or (now is not None and loaded_at - now < 2_000_000_000)
+
     def _locate(self, sha256: str) -> tuple[Path, int] | None:
         if self._index is None:
             self._index = self._load_index()
         where = self._index.get(sha256)
-        if where is None:  # written by another process since the index was read?
+        # a miss re-reads the shards only when another process may have added one: checking N new
+        # images of a large store must not read every shard's metadata N times
+        if where is None and self._may_be_stale():
             self._index = self._load_index()
             where = self._index.get(sha256)
         return where
