@@ -155,6 +155,8 @@ def colmap_exhaustive(
     """
     import pycolmap
 
+    from pipeline.config import ReconstructConfig
+
     if work.exists():
         shutil.rmtree(work)
     (work / "sparse").mkdir(parents=True)
@@ -184,14 +186,27 @@ def colmap_exhaustive(
         }
     finally:
         db.close()
+    # the same mapper policy as ours (pipeline.mapping.export.reconstruct): COLMAP's defaults, then the
+    # relaxed initial pair when the largest model holds fewer than relaxed_below of the images
+    relax = ReconstructConfig()
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = 0
     opts.num_threads = threads
     t0 = time.perf_counter()
     recs = pycolmap.incremental_mapping(str(db_path), str(images), str(work / "sparse"), opts)
+    init = "default"
+    largest = max((r.num_reg_images() for r in recs.values()), default=0)
+    if relax.relaxed_init and largest < relax.relaxed_below * counts["images"]:
+        opts.mapper.init_min_tri_angle = relax.relaxed_min_tri_angle_deg
+        opts.mapper.init_max_forward_motion = relax.relaxed_max_forward_motion
+        shutil.rmtree(work / "sparse")
+        (work / "sparse").mkdir()
+        again = pycolmap.incremental_mapping(str(db_path), str(images), str(work / "sparse"), opts)
+        if max((r.num_reg_images() for r in again.values()), default=0) > largest:
+            recs, init = again, "relaxed"
     t["map"] = time.perf_counter() - t0
     stats, centres = model_stats(recs)
-    return {**counts, **stats, "stages_s": t, "total_s": sum(t.values())}, centres
+    return {**counts, **stats, "initialization": init, "stages_s": t, "total_s": sum(t.values())}, centres
 
 
 # -------------------------------------------------------------------------------------------- ours
@@ -246,6 +261,7 @@ def ours(
         t_rec = time.perf_counter() - t0
         stats, cen = model_stats(_load_models(run.sparse_dir))
         out["modes"][mode] = {
+            "initialization": read_json(run.sparse_dir / "summary.json").get("initialization"),
             "pairs_exported": stamp["pairs"],
             "export_s": t_export,
             "reconstruct_s": t_rec,
@@ -395,6 +411,10 @@ def render_markdown(report: dict[str, Any]) -> str:
         "jobs, so wall times are noisy; compare them only within this run.",
         f"- wall time of the last invocation: {report['wall_s']:.0f} s; preset `{report['preset']}`, mapper "
         f"threads {report['mapper_threads']} (both), COLMAP SIFT on CPU with its defaults",
+        "- mapper policy (both): COLMAP's incremental mapping with its defaults; when the largest model holds "
+        "fewer than half of the images, once more with the relaxed initial pair of `reconstruct.*` "
+        "(init_min_tri_angle 1 deg, init_max_forward_motion 1.0), keeping the try that registers more "
+        "(column 'initial pair')",
         "",
         "## Targets",
         "",
@@ -424,8 +444,8 @@ def render_markdown(report: dict[str, Any]) -> str:
             f"{col['pairs_matched']} pairs matched, {col['pairs_verified']} verified, {col['cameras']} camera(s).",
             "",
             "| method | pairs to SfM | registered (largest / all models) | points | reproj. px | centre err. mean / median"
-            " (own images) | centre err. mean, images both register (ours / COLMAP) |",
-            "|---|---|---|---|---|---|---|",
+            " (own images) | centre err. mean, images both register (ours / COLMAP) | initial pair |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         rows = [(f"ours, export.pairs = {k}", o, k) for k in MODES]
         rows += [(f"ours ({a['set']})", a, MODES[-1])] if a else []
@@ -436,12 +456,14 @@ def render_markdown(report: dict[str, Any]) -> str:
             lines.append(
                 f"| {label} | {mm['pairs_exported']} | {mm['registered']} / {mm['registered_all_models']} | "
                 f"{mm['points']} | {_f(mm['reproj_px'])} | {_f(ce.get('mean'), 3)} / {_f(ce.get('median'), 3)} | "
-                f"{_f(cc.get('mean'), 3)} / {_f(kc.get('mean'), 3)} ({cc.get('images', '—')} images) |"
+                f"{_f(cc.get('mean'), 3)} / {_f(kc.get('mean'), 3)} ({cc.get('images', '—')} images) | "
+                f"{mm.get('initialization') or '—'} |"
             )
         ce = col.get("centre_error") or {}
         lines.append(
             f"| COLMAP exhaustive | {col['pairs_verified']} | {col['registered']} / {col['registered_all_models']} | "
-            f"{col['points']} | {_f(col['reproj_px'])} | {_f(ce.get('mean'), 3)} / {_f(ce.get('median'), 3)} | |"
+            f"{col['points']} | {_f(col['reproj_px'])} | {_f(ce.get('mean'), 3)} / {_f(ce.get('median'), 3)} | | "
+            f"{col.get('initialization') or '—'} |"
         )
         lines += [
             "",

@@ -114,12 +114,14 @@ def cmd_build(args: argparse.Namespace) -> int:
 
 def cmd_reconstruct(args: argparse.Namespace) -> int:
 
+    from pipeline.config import ReconstructConfig
     from pipeline.mapping.build import run_lock
 
+    cfg = _section_config(args, "reconstruct", ReconstructConfig)
     fn = _stage("pipeline.mapping.export", "reconstruct", "reconstruct")
     run = _existing_run(args.run)
     with run_lock(run):
-        out = fn(run, threads=args.threads)
+        out = fn(run, threads=args.threads, cfg=cfg)
     print(f"reconstruction written to {out}")
     return 0
 
@@ -416,7 +418,7 @@ def make_parser() -> argparse.ArgumentParser:
     g.add_argument("--dry-run", action="store_true", help="only report what would be deleted")
     g.set_defaults(func=cmd_gc)
 
-    r = sub.add_parser("reconstruct", parents=[common], help="SfM with pycolmap on RUN/colmap/database.db")
+    r = sub.add_parser("reconstruct", parents=[common, cfg], help="SfM with pycolmap on RUN/colmap/database.db")
     r.add_argument("run", metavar="RUN_DIR")
     r.add_argument(
         "--threads",

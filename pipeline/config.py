@@ -44,6 +44,7 @@ __all__ = [
     "NavigateConfig",
     "PathsConfig",
     "Ransac",
+    "ReconstructConfig",
     "RetrievalConfig",
     "RetrievalMode",
     "SimConfig",
@@ -314,6 +315,18 @@ class EvaluateConfig:
     true_edge: str = "same-or-adjacent"  # an image pair is a true edge when its nodes are equal or GT-adjacent
     pose_max_distance_m: float = 3.0  # real data: pairs closer than this ...
     pose_max_angle_deg: float = 60.0  # ... and with viewing directions within this angle overlap
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReconstructConfig:
+    # COLMAP's initial pair needs a wide triangulation angle and rejects pure forward motion; a drive
+    # matched by retrieval (near neighbours only) has neither (docs/real.md: KITTI 0 of 51 registered
+    # with the defaults, 51 of 51 relaxed). When the default mapping registers fewer than
+    # relaxed_below of the images, pycolmap maps again with the two init limits below.
+    relaxed_init: bool = True  # map again with a relaxed initial pair when the default registers too few
+    relaxed_below: float = 0.5  # share of the database's images the largest default model must reach
+    relaxed_min_tri_angle_deg: float = 1.0  # init_min_tri_angle of the second try (COLMAP default 16), degrees
+    relaxed_max_forward_motion: float = 1.0  # init_max_forward_motion of the second try (COLMAP 0.95; 1 = off)
 
 
 # Presets: nested overrides on top of the defaults. Baselines and ablations are presets too, so

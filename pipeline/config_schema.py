@@ -76,6 +76,7 @@ def schema() -> dict[str, Any]:
         "localize": (C.LocalizeConfig, "BPL localization (pipeline.config.LocalizeConfig)."),
         "navigate": (C.NavigateConfig, "BASS navigation (pipeline.config.NavigateConfig)."),
         "evaluate": (C.EvaluateConfig, "Evaluation (pipeline.config.EvaluateConfig)."),
+        "reconstruct": (C.ReconstructConfig, "SfM on the exported database (pipeline.config.ReconstructConfig)."),
     }
     props: dict[str, Any] = {
         "datadir": {"type": "string", "default": "data", "description": "Folder for generated worlds and runs."},

@@ -234,3 +234,69 @@ def test_sacre_coeur_real_photos(tmp_path: Path) -> None:
     export.reconstruct(run)
     summary = json.loads((run.sparse_dir / "summary.json").read_text())
     assert summary["registered_images"] >= 3
+
+
+def forward_drive_run(root: Path, n_cams: int = 8, step: float = 0.3) -> RunLayout:
+    """A COLMAP database of a camera driving straight ahead (KITTI-like: far points, no sideways motion).
+
+    Exact projections (plus 0.3 px noise) of 1,500 points 15-60 m ahead, matched between frames one and
+    two apart, with the two-view geometry the export writes. Every pair's triangulation angle is a few
+    degrees and its motion is along the optical axis: COLMAP's default initial-pair limits reject it.
+    """
+    import pycolmap
+
+    from pipeline.mapping import export
+
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-6, 6, 1500), rng.uniform(-3, 3, 1500), rng.uniform(15, 60, 1500)]
+    run = RunLayout(root / "run")
+    run.colmap_dir.mkdir(parents=True)
+    (root / "images").mkdir()
+    run.run_json.write_text(json.dumps({"images_root": str(root / "images")}))
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        cam = pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[F, F, W / 2, H / 2])
+        cam.has_prior_focal_length = True
+        cam.camera_id = db.write_camera(cam)
+        rig = pycolmap.Rig()
+        rig.add_ref_sensor(cam.sensor_id)
+        rig_id = db.write_rig(rig)
+        ids, kps, seen = [], [], []
+        for c in range(n_cams):
+            p = pts - np.array([0.0, 0.0, step * c])
+            uv = F * p[:, :2] / p[:, 2:3] + [W / 2, H / 2]
+            seen.append((uv[:, 0] > 0) & (uv[:, 0] < W) & (uv[:, 1] > 0) & (uv[:, 1] < H))
+            kps.append(uv + rng.normal(0, 0.3, uv.shape))
+            ids.append(db.write_image(pycolmap.Image(name=f"{c:03d}.png", camera_id=cam.camera_id)))
+            frame = pycolmap.Frame()
+            frame.rig_id = rig_id
+            frame.add_data_id(pycolmap.data_t(sensor_id=cam.sensor_id, id=ids[-1]))
+            db.write_frame(frame)
+            db.write_keypoints(ids[-1], kps[-1].astype(np.float32))
+        for a in range(n_cams):
+            for b in range(a + 1, min(n_cams, a + 3)):
+                both = np.flatnonzero(seen[a] & seen[b])
+                m = np.c_[both, both]
+                db.write_matches(ids[a], ids[b], m.astype(np.uint32))
+                db.write_two_view_geometry(ids[a], ids[b], export._geometry(cam, kps[a], cam, kps[b], m))
+    finally:
+        db.close()
+    return run
+
+
+def test_forward_motion_maps_with_the_relaxed_initial_pair(tmp_path: Path) -> None:
+    from pipeline.config import ReconstructConfig
+    from pipeline.mapping import export
+
+    run = forward_drive_run(tmp_path)
+    export.reconstruct(run, cfg=ReconstructConfig(relaxed_init=False))
+    plain = json.loads((run.sparse_dir / "summary.json").read_text())
+    assert plain["initialization"] == "default" and plain["registered_images"] < 4  # COLMAP's limits: no map
+    export.reconstruct(run)  # default config: a second try with the relaxed limits, kept as it registers more
+    relaxed = json.loads((run.sparse_dir / "summary.json").read_text())
+    assert relaxed["initialization"] == "relaxed" and relaxed["registered_images"] == 8
+    assert relaxed["registered_per_try"] == {"default": plain["registered_images"], "relaxed": 8}
+    assert relaxed["points"] > 500 and relaxed["mean_reprojection_error_px"] < 1.0
+    assert not (run.sparse_dir.parent / "sparse.relaxed").exists()
+    with pytest.raises(UserError, match="relaxed_below"):
+        export.reconstruct(run, cfg=ReconstructConfig(relaxed_below=1.5))

@@ -44,7 +44,7 @@ from pipeline.artifacts import (
     read_table,
     write_json,
 )
-from pipeline.config import BuildConfig, ExportPairs, config_hash
+from pipeline.config import BuildConfig, ExportPairs, ReconstructConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
 
@@ -283,30 +283,78 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     return run.colmap_db
 
 
-def reconstruct(run: RunLayout, threads: int = 1) -> Path:
+def _map(run: RunLayout, out: Path, threads: int, relax: ReconstructConfig | None) -> dict[int, Any]:
+    """One pycolmap.incremental_mapping into ``out``; with ``relax``, its initial-pair limits."""
+    import pycolmap
+
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    image_root = run.images_root()
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.random_seed = 0
+    opts.num_threads = threads
+    opts.extract_colors = image_root.is_dir()
+    if relax is not None:
+        opts.mapper.init_min_tri_angle = float(relax.relaxed_min_tri_angle_deg)
+        opts.mapper.init_max_forward_motion = float(relax.relaxed_max_forward_motion)
+    return pycolmap.incremental_mapping(str(run.colmap_db), str(image_root), str(out), opts)
+
+
+def _largest(recs: dict[int, Any]) -> int:
+    return max((int(r.num_reg_images()) for r in recs.values()), default=0)
+
+
+def reconstruct(run: RunLayout, threads: int = 1, cfg: ReconstructConfig | None = None) -> Path:
     """pycolmap.incremental_mapping on run.colmap_db; writes the models and run.sparse_dir/summary.json.
 
     ``threads = 1`` (default) makes the reconstruction repeatable: COLMAP's RANSAC is seeded
     (``random_seed = 0``) but its bundle adjustment (Ceres) sums in thread order, so with more
     threads two runs on the same database can register different images. More threads (-1 = all
     cores) is faster on large collections, not repeatable.
+
+    COLMAP's defaults come first. When their largest model holds fewer than ``cfg.relaxed_below`` of
+    the images and ``cfg.relaxed_init`` is on, the mapping runs again with the relaxed initial-pair
+    limits of ``cfg`` (small triangulation angle, forward motion allowed: what a drive or a walk
+    matched by retrieval needs, see :class:`pipeline.config.ReconstructConfig`), and the try with
+    more registered images is kept. ``summary.json`` says which (``initialization``).
     """
     import pycolmap
 
+    cfg = cfg or ReconstructConfig()
     if threads == 0 or threads < -1:
         raise UserError("--threads", f"must be a positive count or -1 (all cores), got {threads}")
+    if not 0.0 <= cfg.relaxed_below <= 1.0:
+        raise UserError("reconstruct.relaxed_below", f"must be a share in [0, 1], got {cfg.relaxed_below}")
 
     if not run.colmap_db.is_file():
         raise UserError(run.colmap_db, "file not found; run the COLMAP export first")
-    image_root = run.images_root()
-    if run.sparse_dir.exists():
-        shutil.rmtree(run.sparse_dir)
-    run.sparse_dir.mkdir(parents=True)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.random_seed = 0
-    opts.num_threads = threads
-    opts.extract_colors = image_root.is_dir()
-    recs = pycolmap.incremental_mapping(str(run.colmap_db), str(image_root), str(run.sparse_dir), opts)
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        total = db.num_images()
+    finally:
+        db.close()
+    recs = _map(run, run.sparse_dir, threads, None)
+    init = "default"
+    tries = {"default": _largest(recs)}
+    if cfg.relaxed_init and total and tries["default"] < cfg.relaxed_below * total:
+        log.info(
+            "SfM: %d of %d images registered with COLMAP's initial-pair limits; mapping again with "
+            "init_min_tri_angle %.1f deg, init_max_forward_motion %.2f",
+            tries["default"],
+            total,
+            cfg.relaxed_min_tri_angle_deg,
+            cfg.relaxed_max_forward_motion,
+        )
+        relaxed_dir = run.sparse_dir.parent / (run.sparse_dir.name + ".relaxed")
+        relaxed = _map(run, relaxed_dir, threads, cfg)
+        tries["relaxed"] = _largest(relaxed)
+        if tries["relaxed"] > tries["default"]:
+            shutil.rmtree(run.sparse_dir)
+            relaxed_dir.replace(run.sparse_dir)
+            recs, init = relaxed, "relaxed"
+        else:
+            shutil.rmtree(relaxed_dir)
     models = []
     for idx in sorted(recs):
         rec = recs[idx]
@@ -321,23 +369,21 @@ def reconstruct(run: RunLayout, threads: int = 1) -> Path:
             }
         )
     best = max(models, key=lambda m: m["registered_images"], default=None)
-    db = pycolmap.Database.open(str(run.colmap_db))
-    try:
-        total = db.num_images()
-    finally:
-        db.close()
     summary = {
         "images_in_database": int(total),
         "models": models,
         "registered_images": best["registered_images"] if best else 0,
         "points": best["points"] if best else 0,
         "mean_reprojection_error_px": best["mean_reprojection_error_px"] if best else None,
+        "initialization": init,
+        "registered_per_try": tries,
     }
     log.info(
-        "SfM: %d of %d images registered in the largest of %d models, %d points",
+        "SfM: %d of %d images registered in the largest of %d models, %d points (%s initialization)",
         summary["registered_images"],
         total,
         len(models),
         summary["points"],
+        init,
     )
     return write_json(run.sparse_dir / "summary.json", summary)

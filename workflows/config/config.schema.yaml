@@ -938,3 +938,24 @@ properties:
         default: 60.0
         description: '... and with viewing directions within this angle overlap'
     description: Evaluation (pipeline.config.EvaluateConfig).
+  reconstruct:
+    type: object
+    additionalProperties: false
+    properties:
+      relaxed_init:
+        type: boolean
+        default: true
+        description: map again with a relaxed initial pair when the default registers too few
+      relaxed_below:
+        type: number
+        default: 0.5
+        description: share of the database's images the largest default model must reach
+      relaxed_min_tri_angle_deg:
+        type: number
+        default: 1.0
+        description: init_min_tri_angle of the second try (COLMAP default 16), degrees
+      relaxed_max_forward_motion:
+        type: number
+        default: 1.0
+        description: init_max_forward_motion of the second try (COLMAP 0.95; 1 = off)
+    description: SfM on the exported database (pipeline.config.ReconstructConfig).
