@@ -13,18 +13,28 @@ from pipeline.mapping import build
 
 COMMANDS = [
     "simulate",
+    "paths",
     "perturb",
+    "posegt",
     "build",
     "gc",
     "reconstruct",
     "evaluate",
     "localize",
     "navigate",
+    "navreport",
     "report",
     "inspect",
     "timings",
     "demo",
 ]
+
+
+def test_every_command_is_listed_here() -> None:
+    import argparse
+
+    sub = next(a for a in cli.make_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert sorted(sub.choices) == sorted(COMMANDS)
 
 
 @pytest.mark.parametrize("command", COMMANDS)
