@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.artifacts import RunLayout, read_json, read_meta, read_table
+from pipeline.artifacts import RunLayout, read_json, read_meta, read_table, write_table
 from pipeline.config import LocalizeConfig, build_config
 from pipeline.errors import UserError
 from pipeline.mapping import build
@@ -230,3 +231,38 @@ def test_guided_replay_computes_the_nearest_counts_once(photo_map) -> None:
     cache.unlink()
     batch, _ = verified_inliers(inp.map, stream, inp.stream["file"], "rot+gauss", cfg.seed, cand)
     np.testing.assert_array_equal(batch, np.asarray(shared["inliers"]))
+
+
+def test_bass_replay_on_a_recorded_stream(photo_map, tmp_path) -> None:
+    """`navigate --stream`: which subgoal BASS would pick and when it would replan, one row per frame."""
+    from pipeline.config import NavigateConfig
+    from pipeline.replay.navigation import replay_stream
+
+    ds, built = photo_map
+    # the photos are of different scenes (no verified edge): give a copy of the map the chain
+    # 0-1-...-7 of the line they were placed on, so that BASS has a path to plan
+    run = RunLayout(tmp_path / "run")
+    shutil.copytree(built.root, run.root, symlinks=True)
+    write_table(
+        run.edges,
+        "edges",
+        {
+            "i": np.arange(7, dtype=np.int32),
+            "j": np.arange(1, 8, dtype=np.int32),
+            "weight": np.full(7, 50.0),
+            "kind": ["msf"] * 7,
+        },
+    )
+    goal = ds.images_dir / "p7.png"
+    out = replay_stream(NavigateConfig(), LocalizeConfig(), run, ds.stream("view"), goal, tmp_path / "bass.parquet")
+    t = read_table(out, "bass_replay").to_pandas()
+    ids = set(read_table(run.images, "images", columns=["image_id"]).column("image_id").to_pylist())
+    assert t["frame"].tolist() == list(range(8))
+    assert read_meta(out)["extra"]["goal_vertex"] == 7  # the goal photo is the map's own p7
+    assert bool(t["replanned"].iloc[0]) and t["reason"].iloc[0] == "start"
+    assert set(t["map_vertex"]) <= ids and set(t["subgoal"]) <= ids
+    assert set(t["reason"]) <= {"", "start", "off-path", "far-from-subgoal", "low-mass", "no-path"}
+    assert (t["map_vertex"] == t["frame"]).sum() >= 6  # the view of photo k localizes at vertex k
+    assert bool(t["done"].iloc[-1]) and t["goal_prob"].iloc[-1] > 0.5  # standing at the goal's view
+    assert not t["done"].iloc[:4].any()  # ... and not at the far end of the line
+    assert (t["path_hops"] >= 0).all()
