@@ -299,7 +299,10 @@ class NavigateConfig:
     off_path_hops: int = 0  # a MAP vertex this many hops from the plan still counts as on it (0 = the paper)
     replan_dwell: int = 1  # replan when a deviation persisted this many steps (1 = the paper: at once), steps
     controller: str = "image"  # local controller: image (feature matches) or privileged (true pose + geodesic)
-    localizer: str = "bpl"  # belief inside the loop: bpl or vpr (single-frame, ablation)
+    localizer: str = "bpl"  # belief inside the loop: bpl, vpr (single-frame, ablation) or oracle (true pose: a bound)
+    progress_ratchet: bool = (
+        False  # the subgoal's progress index on the plan never decreases until a replan (not the paper)
+    )
     condition: str = "clean"  # robot camera frames: clean or noise (the mapping +noise perturbation)
     novel_goal_fraction: float = 0.5  # share of episodes whose goal is a novel render at a free pose, not a map image
     kidnap_every: int = 4  # every k-th episode teleports the robot mid-run (0 = never)

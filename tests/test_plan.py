@@ -216,3 +216,58 @@ def test_off_path_tolerance_and_dwell_hold_the_plan() -> None:
         d = planner.step(g.descriptors[v])
         seen.append(d.replanned)
     assert planner.replans >= 1 and not any(seen[:2])  # only once the deviation persisted 3 steps
+
+
+class _Robot:
+    """Just a true pose, as the oracle localizer reads it from the simulated agent."""
+
+    def __init__(self, x: float, y: float = 0.0, yaw: float = 0.0) -> None:
+        self.pose = (x, y, yaw)
+
+
+def test_oracle_localizer_takes_the_nearest_vertex_facing_the_same_way() -> None:
+    from pipeline.errors import UserError
+    from pipeline.replay.navigation import OracleLocalizer
+
+    # two views per place, facing +x (even vertices) and -x (odd vertices), places 1 m apart
+    poses = np.array([(k // 2, 0.0, 0.0 if k % 2 == 0 else np.pi) for k in range(8)], dtype=float)
+    robot = _Robot(2.2, 0.1, 0.3)
+    loc = OracleLocalizer(poses, robot)
+    r = loc.update(np.zeros(4))
+    assert r.estimate == 4 and r.belief[4] == 1.0 and r.belief.sum() == 1.0
+    robot.pose = (2.2, 0.1, np.pi - 0.2)  # turned around: the other view of the same place
+    assert loc.update(np.zeros(4)).estimate == 5
+    with pytest.raises(UserError, match="oracle"):
+        OracleLocalizer(np.full((3, 3), np.nan), robot)
+
+
+def test_progress_ratchet_keeps_the_subgoal_when_the_belief_flickers_back() -> None:
+    from pipeline.replay.navigation import OracleLocalizer
+
+    g = _Graph()
+    poses = np.array([(float(k), 0.0, 0.0) for k in range(10)] + [(3.0, float(k), 0.0) for k in (1, 2, 3)])
+    subgoals = {}
+    for ratchet in (False, True):
+        robot = _Robot(0.0)
+        cfg = NavigateConfig(progress_ratchet=ratchet, deviation_hops=5, on_path_min_prob=0.0)
+        planner = BASSPlanner(g, OracleLocalizer(poses, robot), cfg)
+        planner.set_goal(g.descriptors[9])
+        planner.start(g.descriptors[0])
+        seen = []
+        for x in (2.0, 4.0, 2.0, 4.0, 5.0):  # the estimate flickers back to vertex 2, then moves on
+            robot.pose = (x, 0.0, 0.0)
+            d = planner.step(g.descriptors[0])
+            assert not d.replanned
+            seen.append(d.subgoal)
+        subgoals[ratchet] = seen
+    assert subgoals[False] == [4, 6, 4, 6, 7]  # the paper's rule follows every flicker
+    assert subgoals[True] == [4, 6, 6, 6, 7]  # the ratchet keeps the progress made
+    # a replan starts the ratchet again on the new plan
+    robot = _Robot(0.0)
+    planner = BASSPlanner(g, OracleLocalizer(poses, robot), NavigateConfig(progress_ratchet=True))
+    planner.set_goal(g.descriptors[12])
+    planner.start(g.descriptors[0])
+    robot.pose = (6.0, 0.0, 0.0)
+    d = planner.step(g.descriptors[0])
+    assert d.replanned and d.path[:3] == [6, 5, 4] and d.path[-1] == 12
+    assert d.subgoal == 4  # progress restarts at the new plan's first vertex (index 0 + Delta 2)

@@ -52,10 +52,20 @@ from pipeline.artifacts import (
 from pipeline.config import LocalizeConfig, NavigateConfig, config_hash, to_dict
 from pipeline.errors import UserError
 from pipeline.log import progress
+from pipeline.replay.bpl import StepResult
 from pipeline.replay.control import Command, ImageController, LocalController, Observation, PrivilegedController, Target
 from pipeline.replay.plan import BASSPlanner, components
 
-__all__ = ["EpisodeSpec", "beams", "main", "replay_stream", "run_episode", "sample_episodes", "step_limit"]
+__all__ = [
+    "EpisodeSpec",
+    "OracleLocalizer",
+    "beams",
+    "main",
+    "replay_stream",
+    "run_episode",
+    "sample_episodes",
+    "step_limit",
+]
 
 log = logging.getLogger(__name__)
 
@@ -280,6 +290,33 @@ class _Sensor:
         return g, obs
 
 
+class OracleLocalizer:
+    """The ``oracle`` localizer of ``navigate.localizer`` (a bound, not a method): the belief is all
+    on the map vertex nearest to the robot's true position among those whose recorded heading is
+    within 90 degrees of the robot's (the nearest of all when none is). It isolates BASS and the
+    controller from localization errors."""
+
+    def __init__(self, poses: np.ndarray, agent: Any) -> None:
+        self.poses = np.asarray(poses, dtype=np.float64)
+        self.known = np.isfinite(self.poses).all(axis=1)
+        if not self.known.any():
+            raise UserError("navigate.localizer", "oracle needs the map vertices' recorded poses; none is known")
+        self.agent = agent
+
+    def reset(self, belief: np.ndarray | None = None) -> None:
+        pass
+
+    def update(self, descriptor: np.ndarray) -> StepResult:
+        x, y, yaw = self.agent.pose
+        d = np.hypot(self.poses[:, 0] - x, self.poses[:, 1] - y)
+        d[~self.known] = np.inf
+        facing = np.cos(self.poses[:, 2] - yaw) >= 0.0
+        v = int(np.argmin(np.where(facing, d, np.inf))) if (facing & self.known).any() else int(np.argmin(d))
+        belief = np.zeros(len(self.poses))
+        belief[v] = 1.0
+        return StepResult(v, 1.0, 0.0, 0.0, np.array([v] * min(5, len(belief))), belief)
+
+
 class _MapTargets:
     """Subgoal images of a map: stored local features (px of the original image) and poses."""
 
@@ -431,8 +468,8 @@ def main(
         raise UserError(world.occupancy, "missing: navigation needs a simulated world")
     if cfg.controller not in ("image", "privileged"):
         raise UserError("navigate.controller", f"unknown controller '{cfg.controller}' (image, privileged)")
-    if cfg.localizer not in ("bpl", "vpr"):
-        raise UserError("navigate.localizer", f"unknown localizer '{cfg.localizer}' (bpl, vpr)")
+    if cfg.localizer not in ("bpl", "vpr", "oracle"):
+        raise UserError("navigate.localizer", f"unknown localizer '{cfg.localizer}' (bpl, vpr, oracle)")
     md = load_map(run)
     poses = _vertex_poses(md, world)
     _check_scene(md, poses, world)
@@ -461,8 +498,9 @@ def main(
         )
     else:
         controller = geo
-    loc = method_config(cfg.localizer, loc_cfg)
-    planner = BASSPlanner(md, make_localizer(cfg.localizer, loc, md), cfg)
+    loc = method_config("bpl" if cfg.localizer == "oracle" else cfg.localizer, loc_cfg)
+    localizer = OracleLocalizer(poses, agent) if cfg.localizer == "oracle" else make_localizer(cfg.localizer, loc, md)
+    planner = BASSPlanner(md, localizer, cfg)
     label = components(planner.adj)
     targets = _MapTargets(run, md, sensor.cfg, poses)
     specs, rejected = sample_episodes(episodes, agent, geo, poses, label, cfg)
@@ -587,6 +625,8 @@ def replay_stream(
 
     if not Path(goal_image).is_file():
         raise UserError(goal_image, "goal image not found")
+    if cfg.localizer == "oracle":
+        raise UserError("navigate.localizer", "oracle needs a simulated robot's true pose, not a recorded stream")
     md = load_map(run)
     frames = read_stream(Path(stream_dir))
     files = frames["file"]

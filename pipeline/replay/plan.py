@@ -7,7 +7,8 @@ Planning (paper §BASS, appendix Alg. 2):
   weakest edge weight (``conf(P) = min W_ij``), ties broken by fewer hops (:func:`widest_path`);
   the ablations plan the fewest hops or the smallest sum of 1 / W_ij (:func:`cheapest_path`,
   ``navigate.path_mode``);
-- subgoal: ``k* = argmax_k b_t(P_k)``, subgoal ``P_{min(k* + Delta, |P| - 1)}``;
+- subgoal: ``k* = argmax_k b_t(P_k)``, subgoal ``P_{min(k* + Delta, |P| - 1)}``
+  (``navigate.progress_ratchet``, not the paper's rule: ``k*`` never decreases between replans);
 - deviation and replanning: replan from the MAP vertex when it is not on the path, when its
   hop distance to the current subgoal exceeds ``D_thres`` (3), or when the belief *mass* on the
   path drops below ``on_path_min_prob`` (the appendix takes the *maximum* belief on the path;
@@ -253,6 +254,7 @@ class BASSPlanner:
         self.path: list[int] = []
         self.replans = 0
         self._deviated = 0
+        self._k = 0  # progress index on the plan (navigate.progress_ratchet: never decreases until a replan)
 
     def set_goal(self, goal_descriptor: np.ndarray) -> int:
         """Goal identification: the vertex whose descriptor is most similar to the goal image's."""
@@ -274,6 +276,7 @@ class BASSPlanner:
         self.filter.reset()
         self.replans = 0
         self._deviated = 0
+        self._k = 0
         r = self.filter.update(descriptor)
         self.path = self._plan(r.estimate)
         return self._decide(r, replanned=True, reason="start" if self.path else "no-path")
@@ -302,6 +305,7 @@ class BASSPlanner:
             if path:
                 self.path = path
                 self.replans += 1
+                self._k = 0
             else:
                 reason = "no-path"  # MAP vertex in another component: keep the old plan
         return self._decide(r, replanned=bool(reason) and reason != "no-path", reason=reason)
@@ -326,16 +330,28 @@ class BASSPlanner:
         return False
 
     def _subgoal(self, belief: np.ndarray) -> int:
+        """``P[min(k* + Delta, |P| - 1)]`` with ``k* = argmax_k b(P_k)``; with ``progress_ratchet``,
+        ``k*`` is at least the previous step's (progress along a plan is not undone by a belief that
+        flickers back to an earlier vertex; a replan resets it)."""
         k = int(np.argmax(belief[self.path]))
+        if self.cfg.progress_ratchet:
+            k = max(k, min(self._k, len(self.path) - 1))
         return self.path[min(k + self.cfg.lookahead, len(self.path) - 1)]
+
+    def _advance(self, belief: np.ndarray) -> None:
+        if self.path:
+            self._k = max(self._k, int(np.argmax(belief[self.path])))
 
     def _decide(self, r: StepResult, replanned: bool, reason: str) -> Decision:
         b = r.belief
         path = self.path or [r.estimate]
+        subgoal = self._subgoal(b) if self.path else int(r.estimate)
+        if self.cfg.progress_ratchet:
+            self._advance(b)
         goal_prob = float(b[self.goal])
         return Decision(
             map_vertex=int(r.estimate),
-            subgoal=self._subgoal(b) if self.path else int(r.estimate),
+            subgoal=subgoal,
             path=list(path),
             replanned=replanned,
             reason=reason,

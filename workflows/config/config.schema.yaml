@@ -887,7 +887,10 @@ properties:
       localizer:
         type: string
         default: bpl
-        description: 'belief inside the loop: bpl or vpr (single-frame, ablation)'
+        description: 'belief inside the loop: bpl, vpr (single-frame, ablation) or oracle (true pose: a bound)'
+      progress_ratchet:
+        type: boolean
+        default: false
       condition:
         type: string
         default: clean
