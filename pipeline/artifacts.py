@@ -23,7 +23,7 @@ import json
 import os
 import subprocess
 import tempfile
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +46,7 @@ __all__ = [
     "fingerprint",
     "git_commit",
     "is_fresh",
+    "iter_batches",
     "read_json",
     "read_meta",
     "read_table",
@@ -251,6 +252,22 @@ TABLES: dict[str, Table] = {
             C("num_matches", pa.int32(), "Tentative local matches (LightGlue or MNN)."),
             C("inliers", pa.int32(), "Inliers of the robust two-view model."),
             C("model", pa.string(), "'fundamental', 'essential', 'homography', 'none' (too few matches)."),
+        ),
+        _t(
+            "verify_index",
+            1,
+            "Index of the verification cache (RUN/verify_chunks/<verify_hash>/index.parquet): one row per pair "
+            "of every finished chunk, sorted by (chunk, row), so a lookup opens only the chunks it needs. "
+            "Rebuilt from the chunks when absent; chunks it does not list are added and listed chunks that "
+            "are gone are dropped on the next read (pipeline/mapping/verify.py).",
+            C("lo", pa.string(), "SHA-256 of the pair's image with the smaller hash."),
+            C("hi", pa.string(), "SHA-256 of the other image (lo <= hi)."),
+            C("num_matches", pa.int32(), "Tentative local matches."),
+            C("inliers", pa.int32(), "Inliers of the robust two-view model."),
+            C("model", pa.string(), "'fundamental', 'essential', 'homography' or 'none'."),
+            C("chunk", pa.string(), "Name of the chunk files without suffix (chunk-<k>-<digest>), in the same folder."),
+            C("row", pa.int32(), "Row of the pair in the chunk's parquet (and its slice of the .npz offsets)."),
+            where="RUN/verify_chunks/<verify_hash>",
         ),
         _t(
             "edges",
@@ -562,8 +579,8 @@ def read_meta(path: str | Path) -> dict[str, Any]:
     return json.loads(md[META_KEY])
 
 
-def read_table(path: str | Path, spec: Table | str, columns: list[str] | None = None) -> pa.Table:
-    """Read and validate an artifact: right table, compatible version, expected columns and types."""
+def _checked(path: str | Path, spec: Table | str) -> tuple[Path, Table]:
+    """The artifact's path and spec after checking its metadata: right table, compatible version."""
     spec = TABLES[spec] if isinstance(spec, str) else spec
     p = Path(path)
     meta = read_meta(p)
@@ -575,8 +592,10 @@ def read_table(path: str | Path, spec: Table | str, columns: list[str] | None = 
             f"schema version {meta.get('schema_version')} of '{spec.name}' is incompatible with this "
             f"pipeline (expects {spec.version}, producer {meta.get('producer')}); rebuild it",
         )
-    table = pq.read_table(p, columns=columns)
-    schema = table.schema
+    return p, spec
+
+
+def _check_columns(p: Path, spec: Table, schema: pa.Schema, columns: list[str] | None) -> None:
     for c in spec.columns:
         if columns is not None and c.name not in columns:
             continue
@@ -586,7 +605,26 @@ def read_table(path: str | Path, spec: Table | str, columns: list[str] | None = 
         ok = got == c.type or (c.type == FLOAT_VECTOR and (pa.types.is_fixed_size_list(got) or pa.types.is_list(got)))
         if not ok:
             raise UserError(p, f"column '{c.name}' has type {got}, expected {c.type}")
+
+
+def read_table(path: str | Path, spec: Table | str, columns: list[str] | None = None) -> pa.Table:
+    """Read and validate an artifact: right table, compatible version, expected columns and types."""
+    p, spec = _checked(path, spec)
+    table = pq.read_table(p, columns=columns)
+    _check_columns(p, spec, table.schema, columns)
     return table
+
+
+def iter_batches(
+    path: str | Path, spec: Table | str, columns: list[str] | None = None, batch_size: int = 65_536
+) -> Iterator[pa.RecordBatch]:
+    """The artifact's rows as record batches of at most ``batch_size`` rows, one row group read at a
+    time (``write_table`` writes groups of 100,000 rows); validated like :func:`read_table` before it
+    returns, so a bad file raises here and not at the first batch."""
+    p, spec = _checked(path, spec)
+    pf = pq.ParquetFile(p)
+    _check_columns(p, spec, pf.schema_arrow, columns)
+    return pf.iter_batches(batch_size=batch_size, columns=columns)
 
 
 def write_json(

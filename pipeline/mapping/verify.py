@@ -17,10 +17,21 @@ result does not depend on the ids ingest happened to give the images. The cache 
   The parquet is written last, so it is the completion marker of the chunk.
 * ``chunk-<k>-<digest>.npz``: the pairs' matches, ``offsets`` int64 [P+1], ``matches`` int32 [T x 2] and
   ``inlier_mask`` bool [T]; rows ``offsets[p]:offsets[p+1]`` belong to row p of the parquet; column 0
-  indexes the keypoints of the image with the SMALLER SHA-256 (read them with :func:`load_matches`,
+  indexes the keypoints of the image with the SMALLER SHA-256 (read them with :func:`iter_matches`,
   which turns them into (i, j) order). The COLMAP export reads the inlier matches from here.
 
-A run killed at any point (even ``kill -9``) leaves only complete chunks; the next run loads every
+Beside them, one consolidated index of the folder, ``index.parquet`` (table ``verify_index``): a row per
+pair of every chunk (lo, hi, num_matches, inliers, model, chunk name, row in the chunk), sorted by (chunk,
+row). A lookup reads the index and the folder listing, then opens only the chunks that hold the pairs it
+wants: reuse opens none (the results are in the index), :func:`iter_matches` opens one ``.npz`` per chunk
+it needs, one at a time. The index is rewritten (atomically) when a verification has written new chunks,
+and by a read that finds it stale: chunks the listing has and the index lacks (a killed run's, a
+concurrent run's, a cache written before the index existed) are read and added, listed chunks that are
+gone (gc) are dropped; a missing or unreadable index is rebuilt from the chunks. It is a cache of the
+chunks, never their replacement: deleting it costs one read of every chunk. When two chunks hold the
+same pair, the one whose name sorts first wins, as before the index.
+
+A run killed at any point (even ``kill -9``) leaves only complete chunks; the next run indexes every
 chunk of the folder, matches only the pairs that are missing and writes the same ``verified.parquet``
 as an uninterrupted run. A re-build on a grown folder reuses every pair whose two images were verified
 before with the same settings (ids may shift; the join is by SHA-256) and matches only the new pairs.
@@ -60,8 +71,10 @@ from pipeline.mapping.faults import fault_point
 from pipeline.mapping.tasks import run_tasks
 
 __all__ = [
+    "INDEX_NAME",
     "STALE_TEMPORARY_S",
     "clean_temporaries",
+    "iter_matches",
     "load_image_table",
     "load_matches",
     "main",
@@ -117,7 +130,8 @@ def _match_chunk(
     """Verify one chunk of pairs and write its two cache files; runs on a Dask worker.
 
     rows: (i, j, sha256_i, sha256_j, distance) with i < j. Features are read once per image per chunk.
-    Returns the results as plain lists (i, j, num_matches, inliers, model) and the compute time.
+    Returns the results as plain lists (i, j, num_matches, inliers, model, lo, hi), the chunk's name
+    and the compute time.
     """
     from pipeline.mapping.features.store import LocalFeatures
     from pipeline.mapping.matching import feature_store, match_pair
@@ -145,12 +159,15 @@ def _match_chunk(
         return f
 
     out: dict[str, list[Any]] = {k: [] for k in ("i", "j", "distance", "num_matches", "inliers", "model")}
+    keys: dict[str, list[str]] = {"lo": [], "hi": []}
     offsets = [0]
     all_matches: list[np.ndarray] = []
     all_masks: list[np.ndarray] = []
     sha_of: dict[str, str] = {}
     for i, j, si, sj, dist in rows:
         lo, hi = (si, sj) if si <= sj else (sj, si)
+        keys["lo"].append(lo)
+        keys["hi"].append(hi)
         r = match_pair(cfg, get(lo), get(hi))
         out["i"].append(int(i))
         out["j"].append(int(j))
@@ -178,6 +195,8 @@ def _match_chunk(
         config_hash=vhash,
         extra={"sha256": sha_of, "verify_hash": vhash, "match_columns": "sha256-order"},
     )
+    out.update(keys)
+    out["chunk"] = [parquet.stem]
     out["seconds"] = [time.perf_counter() - t0]
     return out
 
@@ -215,43 +234,105 @@ def clean_temporaries(folder: Path, older_than_s: float = STALE_TEMPORARY_S) -> 
                 pass
 
 
+INDEX_NAME = "index.parquet"  # the cache folder's consolidated index (table verify_index)
+_INDEX_COLUMNS = ["lo", "hi", "num_matches", "inliers", "model", "chunk", "row"]
+
+
+def _empty_index() -> pd.DataFrame:
+    return pd.DataFrame(
+        {c: pd.Series(dtype=object if c in ("lo", "hi", "model", "chunk") else np.int64) for c in _INDEX_COLUMNS}
+    )
+
+
+def _read_chunk_table(parquet: Path) -> tuple[dict[str, Any], pd.DataFrame]:
+    """A chunk's ``ulvn.extra`` and its verified rows (the one place a chunk's parquet is read)."""
+    extra = read_meta(parquet).get("extra", {})
+    return extra, read_table(parquet, "verified", columns=["i", "j", "num_matches", "inliers", "model"]).to_pandas()
+
+
+def _chunk_index(parquet: Path) -> pd.DataFrame | None:
+    """The index rows of one finished chunk, None when it is unreadable or has no content keys."""
+    try:
+        extra, t = _read_chunk_table(parquet)
+    except UserError:
+        log.warning("ignoring unreadable verification chunk %s", parquet)
+        return None
+    sha = extra.get("sha256", {})
+    si = t["i"].astype(str).map(sha)
+    sj = t["j"].astype(str).map(sha)
+    if si.isna().any() or sj.isna().any():
+        log.warning("ignoring verification chunk without content keys %s", parquet)
+        return None
+    swap = si > sj
+    return pd.DataFrame(
+        {
+            "lo": np.where(swap, sj, si),
+            "hi": np.where(swap, si, sj),
+            "num_matches": t["num_matches"].to_numpy(),
+            "inliers": t["inliers"].to_numpy(),
+            "model": t["model"].to_numpy(),
+            "chunk": parquet.stem,
+            "row": np.arange(len(t)),
+        }
+    )
+
+
+def _write_index(folder: Path, index: pd.DataFrame) -> None:
+    """Write the index atomically; a folder this process cannot write (a shared cache) keeps none."""
+    data = {c: index[c].to_numpy() for c in _INDEX_COLUMNS if c not in ("lo", "hi", "model", "chunk")}
+    for c in ("lo", "hi", "model", "chunk"):
+        data[c] = index[c].astype(str).tolist()
+    try:
+        write_table(folder / INDEX_NAME, "verify_index", data, extra={"chunks": int(index["chunk"].nunique())})
+    except OSError as exc:
+        log.info("verification cache index not written (%s); it is rebuilt in memory on each read", exc)
+
+
+def _load_index(folder: Path, fresh: list[pd.DataFrame] | None = None) -> pd.DataFrame:
+    """Every pair of every finished chunk of ``folder`` (duplicates kept), sorted by (chunk, row).
+
+    Reads ``index.parquet`` and the folder listing; reads the chunks the index lacks (``fresh``:
+    index rows of chunks this process has just written, so they need no read), drops those that are
+    gone, and rewrites the index when it changed.
+    """
+    if not folder.is_dir():
+        return _empty_index()
+    listed = sorted(p.stem for p in folder.glob("chunk-*.parquet"))
+    path = folder / INDEX_NAME
+    index = _empty_index()
+    if path.is_file():
+        try:
+            index = read_table(path, "verify_index").to_pandas()
+        except UserError as exc:
+            log.warning("verification cache index unreadable (%s); rebuilding it from the chunks", exc)
+    have = set(index["chunk"].unique())
+    known = set(listed)
+    gone = have - known
+    given = {str(f["chunk"].iloc[0]): f for f in fresh or [] if len(f)}
+    missing = [n for n in listed if n not in have]
+    if not gone and not missing:
+        return index
+    parts = [index[~index["chunk"].isin(gone)]] if gone else [index]
+    added = 0
+    for name in missing:
+        rows = given.get(name)
+        if rows is None:
+            rows = _chunk_index(folder / f"{name}.parquet")
+        if rows is not None:
+            parts.append(rows)
+            added += 1
+    if not gone and not added:  # only unreadable chunks are missing: nothing to write
+        return index
+    index = pd.concat(parts, ignore_index=True).sort_values(["chunk", "row"], kind="stable").reset_index(drop=True)
+    index[["num_matches", "inliers", "row"]] = index[["num_matches", "inliers", "row"]].astype(np.int64)
+    _write_index(folder, index)
+    return index
+
+
 def _load_cache(folder: Path) -> pd.DataFrame:
-    """Index of every finished chunk: lo, hi (SHA-256, lo <= hi), num_matches, inliers, model, stem, row."""
-    cols = ["lo", "hi", "num_matches", "inliers", "model", "stem", "row"]
-    frames = []
-    if folder.is_dir():
-        for p in sorted(folder.glob("chunk-*.parquet")):
-            try:
-                extra = read_meta(p).get("extra", {})
-                t = read_table(p, "verified").to_pandas()
-            except UserError:
-                log.warning("ignoring unreadable verification chunk %s", p)
-                continue
-            sha = extra.get("sha256", {})
-            si = t["i"].astype(str).map(sha)
-            sj = t["j"].astype(str).map(sha)
-            if si.isna().any() or sj.isna().any():
-                log.warning("ignoring verification chunk without content keys %s", p)
-                continue
-            swap = si > sj
-            frames.append(
-                pd.DataFrame(
-                    {
-                        "lo": np.where(swap, sj, si),
-                        "hi": np.where(swap, si, sj),
-                        "num_matches": t["num_matches"].to_numpy(),
-                        "inliers": t["inliers"].to_numpy(),
-                        "model": t["model"].to_numpy(),
-                        "stem": str(p.with_suffix("")),
-                        "row": np.arange(len(t)),
-                    }
-                )
-            )
-    if not frames:
-        return pd.DataFrame(
-            {c: pd.Series(dtype=object if c in ("lo", "hi", "model", "stem") else np.int64) for c in cols}
-        )
-    return pd.concat(frames, ignore_index=True).drop_duplicates(["lo", "hi"], keep="first")
+    """The cached pairs: lo, hi (SHA-256, lo <= hi), num_matches, inliers, model, chunk, row; one row per
+    pair (the chunk whose name sorts first when two hold it). Reads the index, not the chunks."""
+    return _load_index(folder).drop_duplicates(["lo", "hi"], keep="first").reset_index(drop=True)
 
 
 def _digest(lo: np.ndarray, hi: np.ndarray) -> str:
@@ -323,11 +404,22 @@ def verify_pairs(
     store_dir = Path(run.features_dir)
     busy = 0.0  # seconds spent inside the chunk tasks, summed over workers
     fresh: list[pd.DataFrame] = []
+    indexed: list[pd.DataFrame] = []
     if tasks:
         for res in _run_chunks(cfg, store_dir, tasks, vhash, desc=f"verify {tag.rstrip('-')}".rstrip()):
             fault_point("verify" if not tag else "verify-" + tag.rstrip("-"))
             busy += float(res["seconds"][0])
             fresh.append(pd.DataFrame({k: res[k] for k in ("i", "j", "num_matches", "inliers", "model")}))
+            indexed.append(
+                pd.DataFrame(
+                    {
+                        **{k: res[k] for k in ("lo", "hi", "num_matches", "inliers", "model")},
+                        "chunk": res["chunk"][0],
+                        "row": np.arange(len(res["i"])),
+                    }
+                )
+            )
+        _load_index(folder, indexed)  # adds the new chunks to the index without reading them back
     wall = time.perf_counter() - t0
     rate = todo / wall if todo and wall > 0 else 0.0
     if todo:
@@ -362,52 +454,75 @@ def verify_pairs(
     return out, stats
 
 
+def _open_chunk_matches(npz: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """offsets, matches and inlier_mask of one chunk's ``.npz`` (the one place they are read)."""
+    with np.load(npz, allow_pickle=False) as z:
+        return z["offsets"], z["matches"], z["inlier_mask"]
+
+
+def iter_matches(
+    cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame
+) -> Iterator[tuple[int, int, np.ndarray | None, np.ndarray | None]]:
+    """Stored matches of ``pairs`` (columns i, j), one chunk at a time.
+
+    Yields (i, j, matches [K x 2] int32 with column 0 indexing image i, inlier_mask [K] bool) for every
+    pair of ``pairs`` once: first the pairs found in the cache, grouped by chunk (each chunk's ``.npz``
+    is read once, and only while its pairs are yielded), then the pairs without stored matches as
+    (i, j, None, None), in the order of ``pairs``. Pairs with an image images.parquet does not know are
+    left out.
+    """
+    images = load_image_table(run)
+    sha_by_id = pd.Series(images["sha256"].to_numpy(), index=images["image_id"].to_numpy().astype(np.int64))
+    want = pd.DataFrame({"i": pairs["i"].to_numpy().astype(np.int64), "j": pairs["j"].to_numpy().astype(np.int64)})
+    si = sha_by_id.reindex(want["i"].to_numpy()).to_numpy()
+    sj = sha_by_id.reindex(want["j"].to_numpy()).to_numpy()
+    known = ~(pd.isna(si) | pd.isna(sj))
+    want, si, sj = want[known].reset_index(drop=True), si[known], sj[known]
+    swap = si > sj
+    want["lo"], want["hi"], want["swap"] = np.where(swap, sj, si), np.where(swap, si, sj), swap
+    want["_order"] = np.arange(len(want))
+    folder = run.verify_chunks / verify_hash(cfg)
+    cache = _load_cache(folder)[["lo", "hi", "chunk", "row"]]
+    plan = want.merge(cache, on=["lo", "hi"], how="left").sort_values("_order", kind="stable")
+    hit = plan["chunk"].notna().to_numpy()
+    found = plan[hit].sort_values(["chunk", "_order"], kind="stable")
+    served = np.zeros(len(plan), bool)
+    for name, items in found.groupby("chunk", sort=True):
+        npz = folder / f"{name}.npz"
+        if not npz.is_file():
+            continue
+        off, m, mask = _open_chunk_matches(npz)
+        for i, j, row, sw, order in zip(items["i"], items["j"], items["row"], items["swap"], items["_order"]):
+            a, b = off[int(row)], off[int(row) + 1]
+            mm = m[a:b]
+            served[order] = True
+            yield int(i), int(j), (mm[:, ::-1].copy() if sw else mm.copy()), mask[a:b].copy()
+        del off, m, mask
+    rest = plan[~served]
+    for i, j in zip(rest["i"], rest["j"]):
+        yield int(i), int(j), None, None
+
+
 def load_matches(
     cfg: BuildConfig, run: RunLayout, pairs: pd.DataFrame
 ) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
-    """Stored matches of ``pairs`` (columns i, j) from the verification cache.
+    """Stored matches of ``pairs`` (columns i, j) from the verification cache, all in memory: for a few
+    pairs; :func:`iter_matches` streams them.
 
     Returns {(i, j): (matches [K x 2] int32 with column 0 indexing image i, inlier_mask [K] bool)}; pairs
     without stored matches are absent (the caller re-matches them).
     """
-    images = load_image_table(run)
-    sha_by_id = dict(zip(images["image_id"].astype(int), images["sha256"]))
-    cache = _load_cache(run.verify_chunks / verify_hash(cfg))
-    if cache.empty:
-        return {}
-    where = {
-        (lo, hi): (stem, int(row)) for lo, hi, stem, row in zip(cache["lo"], cache["hi"], cache["stem"], cache["row"])
-    }
-    wanted: dict[str, list[tuple[int, int, int, bool]]] = {}
-    for i, j in zip(pairs["i"].astype(int), pairs["j"].astype(int)):
-        si, sj = sha_by_id.get(i), sha_by_id.get(j)
-        if si is None or sj is None:
-            continue
-        swap = si > sj
-        hit = where.get((sj, si) if swap else (si, sj))
-        if hit is not None:
-            wanted.setdefault(hit[0], []).append((i, j, hit[1], swap))
-    out: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    for stem, items in wanted.items():
-        npz = Path(stem + ".npz")
-        if not npz.is_file():
-            continue
-        with np.load(npz, allow_pickle=False) as z:
-            off, m, mask = z["offsets"], z["matches"], z["inlier_mask"]
-        for i, j, row, swap in items:
-            mm = m[off[row] : off[row + 1]]
-            out[(i, j)] = (mm[:, ::-1].copy() if swap else mm.copy(), mask[off[row] : off[row + 1]].copy())
-    return out
+    return {(i, j): (m, k) for i, j, m, k in iter_matches(cfg, run, pairs) if m is not None and k is not None}
 
 
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Verify every candidate pair; writes ``run.verified`` (table 'verified', sorted by (i, j))."""
-    cand = read_table(run.candidates, "candidates").to_pandas()
     cfg_hash = stage_hash(cfg)
     fp = fingerprint(file_fingerprint(run.images), file_fingerprint(run.candidates))
     if is_fresh(run.verified, cfg_hash, fp):
         log.info("verified.parquet is up to date; skipping")
         return run.verified
+    cand = read_table(run.candidates, "candidates").to_pandas()
     cand = cand.sort_values(["i", "j"], kind="stable").reset_index(drop=True)
     if not cfg.verify.enabled:
         n = len(cand)
