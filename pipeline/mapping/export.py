@@ -15,6 +15,12 @@
   inlier matches). The matches come from the verification cache (the ``.npz`` beside each chunk, see
   :mod:`pipeline.mapping.verify`); pairs without stored matches are matched again from the feature store.
 
+It streams: images and keypoints are written in one pass and not kept; the pairs are then written
+grouped by verification chunk (:func:`pipeline.mapping.verify.iter_matches`: one chunk's matches in
+memory at a time), each pair's keypoints read again from the feature store through a small LRU of
+:data:`KEYPOINT_CACHE_IMAGES` images. What stays in memory is per image, not per keypoint or match: the
+database ids, the cameras (one per image without camera.json) and the SHA-256 of each image.
+
 Which pairs are exported is ``export.pairs`` (:func:`export_pairs`): ``edges`` = the map's edges
 (edges.parquet, the spanning forest and strong loops: a tree-like subset), ``above_tau`` = every
 verified pair with more than tau inliers, ``verified`` (default, from docs/real.md's measurements) =
@@ -27,6 +33,7 @@ Image ids in the database are COLMAP's (1-based); image names are the ``path`` o
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import shutil
@@ -48,9 +55,11 @@ from pipeline.config import BuildConfig, ExportPairs, ReconstructConfig, config_
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["export_pairs", "known_camera", "main", "reconstruct"]
+__all__ = ["KEYPOINT_CACHE_IMAGES", "export_pairs", "known_camera", "main", "reconstruct"]
 
 log = logging.getLogger(__name__)
+
+KEYPOINT_CACHE_IMAGES = 256  # images whose keypoints the pair pass keeps (least recently used dropped), count
 
 
 def known_camera(run: RunLayout) -> dict[str, float] | None:
@@ -117,8 +126,10 @@ def export_pairs(cfg: BuildConfig, run: RunLayout) -> tuple[Any, list[Any]]:
     parts: list[Any] = [file_fingerprint(run.edges)]
     if mode == ExportPairs.EDGES:
         return edges[["i", "j"]].reset_index(drop=True), parts
-    ver = read_table(run.verified, "verified", columns=["i", "j", "inliers", "model"]).to_pandas()
-    if not cfg.verify.enabled or (len(ver) and bool((ver["model"] == "unverified").all())):
+    from pipeline.mapping.verify import read_verified
+
+    ver, modelled, unverified = read_verified(run, ["i", "j", "inliers"])
+    if not cfg.verify.enabled or unverified:
         log.warning("export.pairs = %s needs verified pairs; verification is off, exporting the edges", mode)
         return edges[["i", "j"]].reset_index(drop=True), parts
     parts.append(file_fingerprint(run.verified))
@@ -129,8 +140,9 @@ def export_pairs(cfg: BuildConfig, run: RunLayout) -> tuple[Any, list[Any]]:
         parts.append(tau)
         keep = ver["inliers"] > tau
     else:
-        keep = (ver["model"] != "none") & (ver["inliers"] >= max(1, int(cfg.export.min_inliers)))
-    out = pd.concat([ver.loc[keep, ["i", "j"]], edges[["i", "j"]]]).drop_duplicates()
+        keep = modelled & (ver["inliers"] >= max(1, int(cfg.export.min_inliers)))
+    kept = pd.DataFrame({"i": ver["i"][keep], "j": ver["j"][keep]})
+    out = pd.concat([kept, edges[["i", "j"]]]).drop_duplicates()
     return out.sort_values(["i", "j"], kind="stable").reset_index(drop=True), parts
 
 
@@ -163,7 +175,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
 
     from pipeline.mapping.exif import exif_focal
     from pipeline.mapping.matching import feature_store, match_pair
-    from pipeline.mapping.verify import load_image_table, load_matches, verify_hash
+    from pipeline.mapping.verify import iter_matches, load_image_table, verify_hash
 
     if not cfg.export.enabled:
         log.info("COLMAP export disabled (export.enabled = false)")
@@ -188,19 +200,33 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     db = pycolmap.Database.open(str(tmp_db))
     db_id: dict[int, int] = {}
     cams: dict[int, Any] = {}
-    keypoints: dict[int, np.ndarray] = {}
     shared: dict[tuple[int, int], tuple[Any, int]] = {}
-    feats_cache: dict[int, Any] = {}
+    sha_of: dict[int, str] = {}  # images with stored features
     priors: dict[str, int] = {"known": 0, "35mm": 0, "focal_plane": 0, "guessed": 0}
+    kp_cache: collections.OrderedDict[int, np.ndarray] = collections.OrderedDict()
+
+    def keypoints(iid: int) -> np.ndarray:
+        """Keypoints [M x 2] float64 of an exported image, through the LRU."""
+        kp = kp_cache.get(iid)
+        if kp is not None:
+            kp_cache.move_to_end(iid)
+            return kp
+        sha = sha_of.get(iid)
+        kp = np.zeros((0, 2), np.float64) if sha is None else np.asarray(store.read_keypoints(sha)[0], np.float64)
+        kp_cache[iid] = kp
+        if len(kp_cache) > KEYPOINT_CACHE_IMAGES:
+            kp_cache.popitem(last=False)
+        return kp
+
     try:
         for row in progress(images.itertuples(index=False), desc="colmap images", total=len(images)):
             iid = int(row.image_id)
             if not store.has(row.sha256):
                 log.warning("image %d has no stored features; exported without keypoints", iid)
-                feats = None
+                kp32, size = np.zeros((0, 2), np.float32), None
             else:
-                feats = store.read(row.sha256)
-            w, h = (int(row.width), int(row.height)) if feats is None else feats.image_size
+                kp32, size = store.read_keypoints(row.sha256)
+            w, h = (int(row.width), int(row.height)) if size is None else size
             key = (w, h)
             if known is not None and key in shared:
                 cam, rig_id = shared[key]
@@ -226,31 +252,26 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             frame.rig_id = rig_id
             frame.add_data_id(pycolmap.data_t(sensor_id=cam.sensor_id, id=image_id))
             db.write_frame(frame)
-            kp = np.zeros((0, 2), np.float64) if feats is None else np.asarray(feats.keypoints, np.float64)
-            db.write_keypoints(image_id, kp.astype(np.float32))
-            db_id[iid], cams[iid], keypoints[iid] = image_id, cam, kp
-            if feats is not None:
-                feats_cache[iid] = row.sha256
-        stored = load_matches(cfg, run, edges)
+            db.write_keypoints(image_id, np.asarray(kp32, np.float32))
+            db_id[iid], cams[iid] = image_id, cam
+            if size is not None:
+                sha_of[iid] = row.sha256
         rematched = 0
         written = 0
-        for e in progress(edges.itertuples(index=False), desc="colmap pairs", total=len(edges)):
-            i, j = int(e.i), int(e.j)
-            if i not in db_id or j not in db_id:
-                continue
-            hit = stored.get((i, j))
-            if hit is None:
-                if i not in feats_cache or j not in feats_cache:
+        exported = list(db_id)
+        pairs = edges[edges["i"].isin(exported) & edges["j"].isin(exported)]
+        for i, j, matches, mask in progress(iter_matches(cfg, run, pairs), desc="colmap pairs", total=len(pairs)):
+            if matches is None or mask is None:
+                if i not in sha_of or j not in sha_of:
                     continue
-                r = match_pair(cfg, store.read(feats_cache[i]), store.read(feats_cache[j]))
-                hit = (r.matches, r.inlier_mask)
+                r = match_pair(cfg, store.read(sha_of[i]), store.read(sha_of[j]))
+                matches, mask = r.matches, r.inlier_mask
                 rematched += 1
-            matches, mask = hit
             inl = np.asarray(matches, np.int64)[np.asarray(mask, bool)]
             if len(inl) == 0:
                 continue
             db.write_matches(db_id[i], db_id[j], inl.astype(np.uint32))
-            geom = _geometry(cams[i], keypoints[i], cams[j], keypoints[j], inl)
+            geom = _geometry(cams[i], keypoints(i), cams[j], keypoints(j), inl)
             db.write_two_view_geometry(db_id[i], db_id[j], geom)
             written += 1
         n_images = db.num_images()

@@ -208,8 +208,10 @@ def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolat
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Write run.edges and run.graph_stats from verified.parquet and calibration.json."""
     gc = cfg.graph
-    ver = read_table(run.verified, "verified").to_pandas()
-    unverified = (not cfg.verify.enabled) or (len(ver) > 0 and bool((ver["model"] == "unverified").all()))
+    from pipeline.mapping.verify import read_verified
+
+    ver, _, all_unverified = read_verified(run, ["i", "j", "distance", "inliers"])
+    unverified = (not cfg.verify.enabled) or all_unverified
     tau: float | None = None
     parts: list[Any] = [file_fingerprint(run.images), file_fingerprint(run.verified)]
     if not unverified:
@@ -230,12 +232,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         return run.edges
     images = read_table(run.images, "images").to_pandas()
     vertices = np.sort(images.loc[images["status"] == "ok", "image_id"].to_numpy().astype(np.int64))
-    i = ver["i"].to_numpy().astype(np.int64)
-    j = ver["j"].to_numpy().astype(np.int64)
+    i = ver["i"].astype(np.int64)
+    j = ver["j"].astype(np.int64)
     known = np.isin(i, vertices) & np.isin(j, vertices)
     tau_add = None
     if unverified:
-        w = 2.0 - ver["distance"].to_numpy().astype(np.float64)
+        w = 2.0 - ver["distance"].astype(np.float64)
         order = np.lexsort((j[known], i[known]))
         edges = pd.DataFrame({"i": i[known][order], "j": j[known][order], "weight": w[known][order], "kind": "raw"})
         rule = "none (unverified: weight = 2 - distance)"
@@ -244,7 +246,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         from pipeline.mapping.ingest import path_rank
 
         rank = path_rank(images)
-        edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc, rank)
+        edges, tau_add = prune(i[known], j[known], ver["inliers"][known], tau, gc, rank)
         rule = str(gc.loop_rule) if gc.msf else "none (msf disabled)"
     fault_point("prune")
     stats = graph_stats(vertices, edges, gc.seed)
@@ -255,7 +257,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         tau=tau,
         tau_add=tau_add,
         loop_rule=rule,
-        verified_pairs=len(ver),
+        verified_pairs=len(i),
         pairs_above_tau=int((ver["inliers"] > tau).sum()) if tau is not None else None,
     )
     stats["isolated_without_keypoints"] = _no_keypoints(cfg, run, images, stats["isolated_vertex_ids"])

@@ -61,6 +61,7 @@ from pipeline.artifacts import (
     file_fingerprint,
     fingerprint,
     is_fresh,
+    iter_batches,
     read_meta,
     read_table,
     write_table,
@@ -68,6 +69,7 @@ from pipeline.artifacts import (
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, config_hash
 from pipeline.errors import UserError
 from pipeline.mapping.faults import fault_point
+from pipeline.mapping.matching import MODEL_NONE
 from pipeline.mapping.tasks import run_tasks
 
 __all__ = [
@@ -78,6 +80,7 @@ __all__ = [
     "load_image_table",
     "load_matches",
     "main",
+    "read_verified",
     "stage_hash",
     "verify_hash",
     "verify_pairs",
@@ -115,6 +118,27 @@ def stage_hash(cfg: BuildConfig) -> str:
 def load_image_table(run: RunLayout) -> pd.DataFrame:
     """images.parquet as a DataFrame (image_id, path, sha256, width, height, status, ...)."""
     return read_table(run.images, "images").to_pandas()
+
+
+def read_verified(run: RunLayout, columns: list[str]) -> tuple[dict[str, np.ndarray], np.ndarray, bool]:
+    """Numeric ``columns`` of verified.parquet, read one row group at a time, with what its ``model``
+    column says, compared in Arrow (never E Python strings): a mask [E] of the pairs whose model is
+    not 'none', and whether the run is unverified (it has pairs and every one is 'unverified')."""
+    import pyarrow.compute as pc
+
+    parts: dict[str, list[np.ndarray]] = {c: [] for c in columns}
+    modelled: list[np.ndarray] = []
+    unverified, n = True, 0
+    for b in iter_batches(run.verified, "verified", columns=[*columns, "model"]):
+        for c in columns:
+            parts[c].append(b.column(c).to_numpy(zero_copy_only=False))
+        m = b.column("model")
+        modelled.append(np.asarray(pc.not_equal(m, MODEL_NONE).to_numpy(zero_copy_only=False), bool))
+        unverified = unverified and bool(pc.all(pc.equal(m, MODEL_UNVERIFIED)).as_py() is not False)
+        n += b.num_rows
+    types = {"i": np.int32, "j": np.int32, "distance": np.float32, "num_matches": np.int32, "inliers": np.int32}
+    out = {c: np.concatenate(v) if v else np.zeros(0, types.get(c, np.float64)) for c, v in parts.items()}
+    return out, np.concatenate(modelled) if modelled else np.zeros(0, bool), unverified and n > 0
 
 
 # --------------------------------------------------------------------------- worker side

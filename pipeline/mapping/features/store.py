@@ -150,8 +150,8 @@ class FeatureStore:
     """Content-addressed packed shards of :class:`LocalFeatures` for one feature config.
 
     ``write`` stores one image (a shard of its own) unless it runs inside :meth:`batch`, which
-    packs up to :data:`SHARD_IMAGES` images per shard. ``has`` / ``read`` / ``num_keypoints``
-    read one image; the index of where each image is comes from the shards' metadata, read on
+    packs up to :data:`SHARD_IMAGES` images per shard. ``has`` / ``read`` / ``read_keypoints`` /
+    ``num_keypoints`` read one image (at most :data:`OPEN_SHARDS` shards stay memory-mapped); the index of where each image is comes from the shards' metadata, read on
     first use and again when an image is not found (another process may have added a shard).
     """
 
@@ -314,6 +314,14 @@ class FeatureStore:
 
     def read(self, sha256: str) -> LocalFeatures:
         return self._decode(self._record(sha256))
+
+    def read_keypoints(self, sha256: str) -> tuple[np.ndarray, tuple[int, int]]:
+        """Keypoints [M x 2] float32 and image size (w, h) of a stored image, without decoding its
+        descriptors (the COLMAP export needs nothing else)."""
+        b = self._record(sha256)
+        m = len(b.column("scores").values)
+        size = (int(b.column("image_w")[0].as_py()), int(b.column("image_h")[0].as_py()))
+        return _values(b.column("keypoints")).reshape(m, 2), size
 
     @staticmethod
     def _decode(b: pa.RecordBatch) -> LocalFeatures:
