@@ -131,3 +131,39 @@ def test_min_per_image_keeps_nearest_beyond_a_tight_radius(tmp_path: Path) -> No
     paper = build_config("sift", {"retrieval": {"min_per_image": 0, "exhaustive_below": 0}})
     retrieve.main(paper, run)
     assert len(table(run.candidates, "candidates")) == 0
+
+
+def test_load_descriptors_reads_row_groups_into_one_array(tmp_path: Path) -> None:
+    """Three row groups of a shuffled table with rejected images: the rows, filtered and ordered by id
+    or by path, equal what an eager read of the whole table gives."""
+    import pyarrow.parquet as pq
+
+    from pipeline.artifacts import RunLayout, write_table
+    from pipeline.mapping.retrieve import load_descriptors
+
+    n, dim = 230_000, 4
+    rng = np.random.default_rng(0)
+    ids = rng.permutation(n).astype(np.int32)
+    desc = rng.normal(size=(n, dim)).astype(np.float32)
+    run = RunLayout(tmp_path)
+    write_table(run.descriptors, "descriptors", {"image_id": ids, "descriptor": desc})
+    status = np.where(rng.random(n) < 0.1, "rejected", "ok")
+    names = [f"p{v:07d}.jpg" for v in rng.permutation(n)]  # path order differs from id order
+    rows = {"image_id": np.arange(n, dtype=np.int32), "path": names, "sha256": names, "status": status.tolist()}
+    rows |= {"width": np.ones(n, np.int32), "height": np.ones(n, np.int32), "reason": [None] * n}
+    write_table(run.images, "images", {**rows, "duplicate_of": [None] * n})
+    assert pq.ParquetFile(run.descriptors).num_row_groups == 3
+    ok = status[ids] == "ok"
+    by_id = np.argsort(ids[ok], kind="stable")
+    got_ids, got = load_descriptors(run)
+    np.testing.assert_array_equal(got_ids, ids[ok][by_id])
+    np.testing.assert_array_equal(got, desc[ok][by_id])
+    rank = np.array([names[i] for i in got_ids])
+    by_path = np.argsort(rank, kind="stable")
+    got_ids2, got2 = load_descriptors(run, path_order=True)
+    np.testing.assert_array_equal(got_ids2, got_ids[by_path])
+    np.testing.assert_array_equal(got2, got[by_path])
+    all_ids, everything = load_descriptors(run, ok_only=False)
+    np.testing.assert_array_equal(all_ids, np.arange(n))
+    np.testing.assert_array_equal(everything, desc[np.argsort(ids)])
+    assert got.flags.c_contiguous and got.dtype == np.float32

@@ -44,8 +44,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
-from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_table
+from pipeline.artifacts import (
+    RunLayout,
+    file_fingerprint,
+    fingerprint,
+    is_fresh,
+    iter_batches,
+    read_json,
+    read_table,
+    write_table,
+)
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalConfig, RetrievalMode, config_hash
 from pipeline.errors import UserError
 from pipeline.log import progress
@@ -67,28 +77,45 @@ log = logging.getLogger(__name__)
 _MAX_BATCH_RESULTS = 4_000_000  # cap on range-search results held at once (batch rows * N)
 
 
-def load_descriptors(run: RunLayout, ok_only: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def load_descriptors(run: RunLayout, ok_only: bool = True, path_order: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Global descriptors of the run: (image_ids [N] int64, descriptors [N x D] float32, unit L2 norm).
 
-    With ``ok_only`` only images whose status in images.parquet is 'ok' are returned.
+    With ``ok_only`` only images whose status in images.parquet is 'ok' are returned. Rows are in
+    image_id order, or with ``path_order`` in the images' path rank (== image_id order on a fresh RUN).
+    The table is read one row group at a time into the one [N x D] array returned: it is never held twice.
     """
-    t = read_table(run.descriptors, "descriptors")
-    ids = t.column("image_id").to_numpy().astype(np.int64)
-    col = t.column("descriptor").combine_chunks()
-    dim = len(col[0]) if len(col) else 0
-    x = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(len(ids), dim)
+    ids = read_table(run.descriptors, "descriptors", columns=["image_id"]).column("image_id").to_numpy()
+    ids = np.asarray(ids, np.int64)
+    rows = np.arange(len(ids))
     if ok_only and run.images.exists():
         img = read_table(run.images, "images", columns=["image_id", "status"])
         ok = set(
             np.asarray(img.column("image_id").to_numpy())[np.asarray(img.column("status").to_pylist()) == "ok"].tolist()
         )
-        keep = np.array([i in ok for i in ids], bool)
-        ids, x = ids[keep], x[keep]
-    order = np.argsort(ids, kind="stable")
-    ids, x = ids[order], np.ascontiguousarray(x[order])
-    if len(ids) and not np.all(np.isfinite(x)):
-        raise UserError(run.descriptors, "holds non-finite descriptor values")
-    return ids, x
+        rows = rows[np.array([i in ok for i in ids], bool)]
+    rows = rows[np.argsort(ids[rows], kind="stable")]
+    if path_order:
+        from pipeline.mapping.ingest import path_rank
+
+        rank = path_rank(read_table(run.images, "images", columns=["image_id", "path"]))
+        rows = rows[np.argsort(np.array([rank[int(i)] for i in ids[rows]], np.int64), kind="stable")]
+    dest = np.full(len(ids), -1, np.int64)  # output row of each table row (-1: left out)
+    dest[rows] = np.arange(len(rows))
+    x = np.zeros((0, 0), np.float32)
+    start = 0
+    for b in iter_batches(run.descriptors, "descriptors", columns=["descriptor"]):
+        col = b.column("descriptor")
+        if start == 0:
+            dim = col.type.list_size if pa.types.is_fixed_size_list(col.type) else (len(col[0]) if len(col) else 0)
+            x = np.empty((len(rows), dim), np.float32)
+        part = np.asarray(col.flatten().to_numpy(zero_copy_only=False), np.float32).reshape(len(col), x.shape[1])
+        to = dest[start : start + len(col)]
+        keep = to >= 0
+        if not np.all(np.isfinite(part[keep])):
+            raise UserError(run.descriptors, "holds non-finite descriptor values")
+        x[to[keep]] = part[keep]
+        start += len(col)
+    return ids[rows], x
 
 
 def _finish(
@@ -109,15 +136,6 @@ def _finish(
     first = np.ones(len(a), bool)
     first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
     return a[first], b[first], d[first]
-
-
-def _in_path_order(run: RunLayout, ids: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows reordered by the images' path rank (== image_id order on a fresh RUN)."""
-    from pipeline.mapping.ingest import path_rank
-
-    rank = path_rank(read_table(run.images, "images", columns=["image_id", "path"]))
-    order = np.argsort(np.array([rank[int(i)] for i in ids], np.int64), kind="stable")
-    return ids[order], np.ascontiguousarray(x[order])
 
 
 def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -432,8 +450,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     if is_fresh(run.candidates, cfg_hash, fp):
         log.info("candidates.parquet is up to date; skipping")
         return run.candidates
-    ids, x = load_descriptors(run)
-    ids, x = _in_path_order(run, ids, x)  # ties by row then fall as in a fresh build of the same images
+    ids, x = load_descriptors(run, path_order=True)  # ties by row then fall as in a fresh build of the same images
     mode_name = str(rc.mode)
     if radius_mode and len(ids) < rc.exhaustive_below:
         mode_name = "exhaustive"
