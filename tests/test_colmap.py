@@ -300,3 +300,51 @@ def test_forward_motion_maps_with_the_relaxed_initial_pair(tmp_path: Path) -> No
     assert not (run.sparse_dir.parent / "sparse.relaxed").exists()
     with pytest.raises(UserError, match="relaxed_below"):
         export.reconstruct(run, cfg=ReconstructConfig(relaxed_below=1.5))
+
+
+def test_streamed_export_writes_what_the_eager_pieces_give(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The export streams the pairs chunk by chunk (here chunks hold pairs in shuffled order) with a
+    two-image keypoint LRU; for every exported pair the database holds the inliers ``load_matches``
+    gives and the geometry ``_geometry`` finds on the store's keypoints, and each chunk is read once."""
+    from dataclasses import replace
+
+    import pycolmap
+
+    from pipeline.mapping import export, prune, verify
+    from pipeline.mapping.matching import feature_store
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    run, cfg = scene_run(tmp_path, n_cams=7)
+    cfg = replace(cfg, verify=replace(cfg.verify, chunk_size=3))
+    cand = read_table(run.candidates, "candidates").to_pandas()
+    verify.verify_pairs(cfg, run, cand.sample(frac=1.0, random_state=3), tag="pre-")
+    verify.main(cfg, run)
+    prune.main(cfg, run)
+    opened: list[str] = []
+    real = verify._open_chunk_matches
+    monkeypatch.setattr(verify, "_open_chunk_matches", lambda p: opened.append(Path(p).name) or real(p))
+    monkeypatch.setattr(export, "KEYPOINT_CACHE_IMAGES", 2)
+    export.main(cfg, run)
+    assert len(opened) == len(set(opened)) == 7 and opened == sorted(opened)
+
+    pairs, _ = export.export_pairs(cfg, run)
+    stored = verify.load_matches(cfg, run, pairs)
+    meta = read_table(run.images, "images").to_pandas().set_index("image_id")
+    store = feature_store(cfg, run.features_dir)
+    db = pycolmap.Database.open(str(run.colmap_db))
+    try:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        cams = {im.image_id: db.read_camera(im.camera_id) for im in db.read_all_images()}
+        assert db.num_matched_image_pairs() == len(pairs) == 21
+        for i, j in zip(pairs["i"], pairs["j"]):
+            a, b = ids[meta.loc[i, "path"]], ids[meta.loc[j, "path"]]
+            m, mask = stored[(i, j)]
+            inl = m.astype(np.int64)[mask]
+            np.testing.assert_array_equal(db.read_matches(a, b), inl)
+            kp = [np.asarray(store.read(meta.loc[k, "sha256"]).keypoints, np.float64) for k in (i, j)]
+            want = export._geometry(cams[a], kp[0], cams[b], kp[1], inl)
+            got = db.read_two_view_geometry(a, b)
+            assert int(got.config) == int(want.config)
+            np.testing.assert_array_equal(got.inlier_matches, want.inlier_matches)
+    finally:
+        db.close()
