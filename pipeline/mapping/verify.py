@@ -84,6 +84,7 @@ __all__ = [
     "stage_hash",
     "verify_hash",
     "verify_pairs",
+    "write_chunk",
 ]
 
 log = logging.getLogger(__name__)
@@ -142,6 +143,39 @@ def read_verified(run: RunLayout, columns: list[str]) -> tuple[dict[str, np.ndar
 
 
 # --------------------------------------------------------------------------- worker side
+
+
+def write_chunk(
+    out_stem: str,
+    rows: dict[str, list[Any]],
+    sha_of: dict[str, str],
+    offsets: list[int],
+    matches: list[np.ndarray],
+    masks: list[np.ndarray],
+    vhash: str,
+) -> Path:
+    """Write one chunk's two cache files (the ``.npz`` first, the parquet, its completion marker, last).
+
+    rows: columns i, j, distance, num_matches, inliers, model of table ``verified``; sha_of: image id
+    (as a string) -> SHA-256; matches / masks: per pair, [K x 2] int32 in SHA-256 order and [K] bool,
+    with ``offsets`` their running sum [P+1]. Returns the parquet's path.
+    """
+    parquet = Path(out_stem + ".parquet")
+    with atomic_path(out_stem + ".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(
+            fh,
+            offsets=np.asarray(offsets, np.int64),
+            matches=np.concatenate(matches) if matches else np.zeros((0, 2), np.int32),
+            inlier_mask=np.concatenate(masks) if masks else np.zeros(0, bool),
+        )
+    write_table(
+        parquet,
+        "verified",
+        rows,
+        config_hash=vhash,
+        extra={"sha256": sha_of, "verify_hash": vhash, "match_columns": "sha256-order"},
+    )
+    return parquet
 
 
 def _match_chunk(
@@ -204,21 +238,7 @@ def _match_chunk(
         offsets.append(offsets[-1] + len(r.matches))
         sha_of[str(int(i))] = si
         sha_of[str(int(j))] = sj
-    parquet = Path(out_stem + ".parquet")
-    with atomic_path(out_stem + ".npz") as tmp, open(tmp, "wb") as fh:
-        np.savez(
-            fh,
-            offsets=np.asarray(offsets, np.int64),
-            matches=np.concatenate(all_matches) if all_matches else np.zeros((0, 2), np.int32),
-            inlier_mask=np.concatenate(all_masks) if all_masks else np.zeros(0, bool),
-        )
-    write_table(
-        parquet,
-        "verified",
-        out,
-        config_hash=vhash,
-        extra={"sha256": sha_of, "verify_hash": vhash, "match_columns": "sha256-order"},
-    )
+    parquet = write_chunk(out_stem, out, sha_of, offsets, all_matches, all_masks, vhash)
     out.update(keys)
     out["chunk"] = [parquet.stem]
     out["seconds"] = [time.perf_counter() - t0]
