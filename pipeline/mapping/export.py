@@ -18,7 +18,8 @@
 It streams: images and keypoints are written in one pass and not kept; the pairs are then written
 grouped by verification chunk (:func:`pipeline.mapping.verify.iter_matches`: one chunk's matches in
 memory at a time), each pair's keypoints read again from the feature store through a small LRU of
-:data:`KEYPOINT_CACHE_IMAGES` images. What stays in memory is per image, not per keypoint or match: the
+:data:`KEYPOINT_CACHE_IMAGES` images; the store keeps :data:`OPEN_SHARDS` shards memory-mapped (the
+pages read of a mapped shard count in the process's RSS until it is closed). What stays in memory is per image, not per keypoint or match: the
 database ids, the cameras (one per image without camera.json) and the SHA-256 of each image.
 
 Which pairs are exported is ``export.pairs`` (:func:`export_pairs`): ``edges`` = the map's edges
@@ -60,6 +61,7 @@ __all__ = ["KEYPOINT_CACHE_IMAGES", "export_pairs", "known_camera", "main", "rec
 log = logging.getLogger(__name__)
 
 KEYPOINT_CACHE_IMAGES = 256  # images whose keypoints the pair pass keeps (least recently used dropped), count
+OPEN_SHARDS = 4  # feature shards the export keeps memory-mapped: both passes walk them in order, count
 
 
 def known_camera(run: RunLayout) -> dict[str, float] | None:
@@ -191,7 +193,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         if meta.get("config_hash") == cfg_hash and meta.get("input_fingerprint") == fp:
             log.info("colmap/database.db is up to date; skipping")
             return run.colmap_db
-    store = feature_store(cfg, run.features_dir)
+    store = feature_store(cfg, run.features_dir, open_shards=OPEN_SHARDS)
     known = known_camera(run)
     image_root = run.images_root()
     run.colmap_dir.mkdir(parents=True, exist_ok=True)

@@ -269,9 +269,10 @@ def match_pair(
     return PairMatch(k, int(mask.sum()), model, matches, mask)
 
 
-def feature_store(cfg: BuildConfig, features_dir: Any) -> Any:
-    """The run's :class:`~pipeline.mapping.features.store.FeatureStore` for ``cfg.features`` under ``features_dir``."""
+def feature_store(cfg: BuildConfig, features_dir: Any, open_shards: int | None = None) -> Any:
+    """The run's :class:`~pipeline.mapping.features.store.FeatureStore` for ``cfg.features`` under ``features_dir``
+    (``open_shards``: how many shards it keeps memory-mapped, default the store's)."""
     from pipeline.mapping.features import features_hash
-    from pipeline.mapping.features.store import FeatureStore
+    from pipeline.mapping.features.store import OPEN_SHARDS, FeatureStore
 
-    return FeatureStore(features_dir, features_hash(cfg.features))
+    return FeatureStore(features_dir, features_hash(cfg.features), open_shards=open_shards or OPEN_SHARDS)

@@ -151,14 +151,21 @@ class FeatureStore:
 
     ``write`` stores one image (a shard of its own) unless it runs inside :meth:`batch`, which
     packs up to :data:`SHARD_IMAGES` images per shard. ``has`` / ``read`` / ``read_keypoints`` /
-    ``num_keypoints`` read one image (at most :data:`OPEN_SHARDS` shards stay memory-mapped); the index of where each image is comes from the shards' metadata, read on
+    ``num_keypoints`` read one image (at most ``open_shards`` shards stay memory-mapped); the index of where each image is comes from the shards' metadata, read on
     first use and again when an image is not found (another process may have added a shard).
     """
 
-    def __init__(self, features_dir: str | Path, config_hash: str, shard_images: int = SHARD_IMAGES) -> None:
+    def __init__(
+        self,
+        features_dir: str | Path,
+        config_hash: str,
+        shard_images: int = SHARD_IMAGES,
+        open_shards: int = OPEN_SHARDS,
+    ) -> None:
         self.root = Path(features_dir) / config_hash
         self.config_hash = config_hash
         self.shard_images = max(1, int(shard_images))
+        self.open_shards = max(1, int(open_shards))  # a mapped shard's pages count in the RSS once read
         self._index: dict[str, tuple[Path, int]] | None = None
         self._loaded: tuple[int | None, int] = (None, 0)  # shards folder mtime and time of the index read
         self._pending: list[tuple[str, LocalFeatures]] | None = None
@@ -302,7 +309,7 @@ class FeatureStore:
         if reader is None:
             reader = pa.ipc.open_file(pa.memory_map(str(shard)))
             self._open[shard] = reader
-            if len(self._open) > OPEN_SHARDS:
+            if len(self._open) > self.open_shards:
                 self._open.popitem(last=False)
         else:
             self._open.move_to_end(shard)
