@@ -270,6 +270,13 @@ def _markdown(r: dict[str, Any]) -> str:
         'imports and exits, so "above imports" is what the export itself holds at its peak. '
         f"Databases identical to the eager export's (every table, every row): **{r['databases_identical']}**.",
         "",
+        "What the streamed peak still holds: the pages read from its memory-mapped feature shards (at most "
+        "`export.OPEN_SHARDS` = 4 shards of 256 images are mapped at once; file-backed pages, which the kernel "
+        "can drop, but `ru_maxrss` counts them), what SQLite and pycolmap buffer, and one row per image (ids, "
+        "cameras, the store's index). None of it grows with the number of keypoints or matches of the collection "
+        "beyond one chunk and the keypoint LRU (`export.KEYPOINT_CACHE_IMAGES` images); the eager export held "
+        "every image's keypoints and every exported pair's matches at once.",
+        "",
     ]
     return "\n".join(lines)
 
