@@ -34,6 +34,7 @@ from pipeline.artifacts import (
     fingerprint,
     is_fresh,
     read_json,
+    read_meta,
     read_table,
     write_json,
     write_table,
@@ -42,7 +43,19 @@ from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, GraphConfig, LoopRu
 from pipeline.errors import UserError
 from pipeline.mapping.faults import fault_point
 
-__all__ = ["graph_stats", "kmeans_1d", "kmeans_tau_add", "main", "maximum_spanning_forest", "prune"]
+__all__ = [
+    "bridged_on",
+    "build_graph",
+    "graph_stats",
+    "kmeans_1d",
+    "kmeans_tau_add",
+    "log_graph",
+    "main",
+    "maximum_spanning_forest",
+    "prune",
+    "stage_key",
+    "write_graph",
+]
 
 log = logging.getLogger(__name__)
 
@@ -205,10 +218,9 @@ def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolat
     return out
 
 
-def main(cfg: BuildConfig, run: RunLayout) -> Path:
-    """Write run.edges and run.graph_stats from verified.parquet and calibration.json."""
+def stage_key(cfg: BuildConfig, run: RunLayout, ver: pd.DataFrame) -> tuple[str, str, float | None, bool]:
+    """(config hash, input fingerprint, tau, unverified) of this stage for the verified pairs ``ver``."""
     gc = cfg.graph
-    ver = read_table(run.verified, "verified").to_pandas()
     unverified = (not cfg.verify.enabled) or (len(ver) > 0 and bool((ver["model"] == "unverified").all()))
     tau: float | None = None
     parts: list[Any] = [file_fingerprint(run.images), file_fingerprint(run.verified)]
@@ -224,11 +236,15 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             tau = float(calib["tau"])
         parts.append(tau)
     cfg_hash = config_hash("graph", ALGORITHM_VERSIONS["graph"], gc, unverified)
-    fp = fingerprint(*parts)
-    if is_fresh(run.edges, cfg_hash, fp) and run.graph_stats.exists():
-        log.info("edges.parquet is up to date; skipping")
-        return run.edges
-    images = read_table(run.images, "images").to_pandas()
+    return cfg_hash, fingerprint(*parts), tau, unverified
+
+
+def build_graph(
+    cfg: BuildConfig, run: RunLayout, ver: pd.DataFrame, images: pd.DataFrame, tau: float | None, unverified: bool
+) -> tuple[pd.DataFrame, dict[str, Any], dict[str, Any]]:
+    """The map of the verified pairs ``ver`` over the 'ok' images of ``images``: (edges, graph stats,
+    the edges table's metadata). What :func:`main` writes; the bridge pass re-runs it on a longer table."""
+    gc = cfg.graph
     vertices = np.sort(images.loc[images["status"] == "ok", "image_id"].to_numpy().astype(np.int64))
     i = ver["i"].to_numpy().astype(np.int64)
     j = ver["j"].to_numpy().astype(np.int64)
@@ -246,7 +262,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         rank = path_rank(images)
         edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc, rank)
         rule = str(gc.loop_rule) if gc.msf else "none (msf disabled)"
-    fault_point("prune")
     stats = graph_stats(vertices, edges, gc.seed)
     stats.update(
         msf_edges=int((edges["kind"] == "msf").sum()),
@@ -259,6 +274,11 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         pairs_above_tau=int((ver["inliers"] > tau).sum()) if tau is not None else None,
     )
     stats["isolated_without_keypoints"] = _no_keypoints(cfg, run, images, stats["isolated_vertex_ids"])
+    return edges, stats, {"tau": tau, "tau_add": tau_add, "loop_rule": rule}
+
+
+def log_graph(stats: dict[str, Any]) -> None:
+    """One log line on the map (and a warning on images without keypoints)."""
     log.info(
         "graph: %d vertices, %d edges (%d msf, %d loop, %d raw), %d components, largest %d (%.0f%%), %d isolated",
         stats["vertices"],
@@ -273,6 +293,17 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     )
     if stats["isolated_without_keypoints"]:
         log.warning("%d images have no keypoints and stay isolated vertices", len(stats["isolated_without_keypoints"]))
+
+
+def write_graph(
+    run: RunLayout,
+    edges: pd.DataFrame,
+    stats: dict[str, Any],
+    extra: dict[str, Any],
+    cfg_hash: str,
+    fp: str,
+) -> Path:
+    """Write run.edges (table 'edges', metadata ``extra``) and run.graph_stats."""
     write_table(
         run.edges,
         "edges",
@@ -284,7 +315,34 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         },
         config_hash=cfg_hash,
         input_fingerprint=fp,
-        extra={"tau": tau, "tau_add": tau_add, "loop_rule": rule},
+        extra=extra,
     )
     write_json(run.graph_stats, stats, config_hash=cfg_hash, input_fingerprint=fp)
     return run.edges
+
+
+def bridged_on(cfg: BuildConfig, run: RunLayout, cfg_hash: str, fp: str) -> bool:
+    """True when run.edges is the bridge pass's map (retrieval.bridge_k > 0) built on this stage's
+    output for ``cfg_hash`` and ``fp`` (recorded as ``extra.pruned``): this stage is then up to date."""
+    if cfg.retrieval.bridge_k <= 0 or not run.edges.is_file():
+        return False
+    try:
+        pruned = read_meta(run.edges).get("extra", {}).get("pruned")
+    except UserError:
+        return False
+    return pruned == {"config_hash": cfg_hash, "input_fingerprint": fp}
+
+
+def main(cfg: BuildConfig, run: RunLayout) -> Path:
+    """Write run.edges and run.graph_stats from verified.parquet and calibration.json."""
+    ver = read_table(run.verified, "verified").to_pandas()
+    cfg_hash, fp, tau, unverified = stage_key(cfg, run, ver)
+    fresh = is_fresh(run.edges, cfg_hash, fp) or bridged_on(cfg, run, cfg_hash, fp)
+    if fresh and run.graph_stats.exists():
+        log.info("edges.parquet is up to date; skipping")
+        return run.edges
+    images = read_table(run.images, "images").to_pandas()
+    edges, stats, extra = build_graph(cfg, run, ver, images, tau, unverified)
+    fault_point("prune")
+    log_graph(stats)
+    return write_graph(run, edges, stats, extra, cfg_hash, fp)
