@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.artifacts import RunLayout, file_fingerprint, fingerprint, is_fresh, read_json, read_table, write_table
-from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalConfig, RetrievalMode, config_hash
+from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalConfig, RetrievalMode, config_hash, to_dict
 from pipeline.errors import UserError
 from pipeline.log import progress
 
@@ -56,9 +56,11 @@ __all__ = [
     "degree_stats",
     "exhaustive_pairs",
     "knn",
+    "knn_outside",
     "load_descriptors",
     "main",
     "radius_pairs",
+    "stage_hash",
     "topk_pairs",
 ]
 
@@ -235,6 +237,64 @@ def knn(
     for s in progress(starts, desc=f"retrieval ({kind})", total=len(starts), unit="batch"):
         _, out[s : s + _KNN_BATCH] = index.search(np.ascontiguousarray(x[q[s : s + _KNN_BATCH]]), k)
     return out
+
+
+def knn_outside(
+    x: np.ndarray,
+    groups: np.ndarray,
+    queries: np.ndarray,
+    k: int,
+    kind: str = "flat",
+    nlist: int = 0,
+    nprobe: int = 16,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each query row's ``k`` nearest rows of ``x`` [N x D] in another group (``groups`` [N], e.g. map
+    components): (query rows, neighbour rows, exact L2 distances), nearest first, ties by row.
+
+    One FAISS index of ``kind`` over all rows; the queries of each group search it with an ID selector
+    that leaves out the group's own rows, asking for the superset margin on top of k, and the hits are
+    re-scored exactly like every other retrieval (:func:`exact_distances`).
+    """
+    import faiss
+
+    n = len(x)
+    groups = np.asarray(groups, np.int64)
+    queries = np.asarray(queries, np.int64)
+    empty = np.zeros(0, np.int64)
+    if n < 2 or k <= 0 or len(queries) == 0:
+        return empty, empty, np.zeros(0, np.float32)
+    kk = max(1, min(int(k) + _SUPERSET_K, n))
+    index = _build_index(x, kind, kk, nlist, nprobe, seed)
+    rows, cols, dists = [], [], []
+    for g in np.unique(groups[queries]):
+        q = queries[groups[queries] == g]
+        own = np.ascontiguousarray(np.flatnonzero(groups == g).astype(np.int64))
+        inner = faiss.IDSelectorBatch(len(own), faiss.swig_ptr(own))
+        sel = faiss.IDSelectorNot(inner)
+        if kind == "ivf":
+            params = faiss.SearchParametersIVF(sel=sel, nprobe=int(index.nprobe))
+        elif kind == "hnsw":
+            params = faiss.SearchParametersHNSW(sel=sel, efSearch=int(index.hnsw.efSearch))
+        else:
+            params = faiss.SearchParameters(sel=sel)
+        for s in range(0, len(q), _KNN_BATCH):
+            part = q[s : s + _KNN_BATCH]
+            _, lab = index.search(np.ascontiguousarray(x[part]), kk, params=params)
+            a, c, d = _neighbour_lists(x, part, lab, int(k))
+            rows.append(a)
+            cols.append(c)
+            dists.append(d)
+        del inner, sel, params, own  # the selectors point into own: keep it alive until here
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(dists)
+
+
+def stage_hash(rc: RetrievalConfig) -> str:
+    """Config hash of candidates.parquet: the retrieval settings without the bridge pass's
+    (``bridge_*``, read by :mod:`pipeline.mapping.bridge`), so turning the second pass on or off
+    leaves the first pass's candidates, and everything built on them, as they are."""
+    d = {k: v for k, v in to_dict(rc).items() if not k.startswith("bridge_")}
+    return config_hash(d, ALGORITHM_VERSIONS["retrieval"])
 
 
 def _search_k(cap: int) -> int:
@@ -427,7 +487,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             raise UserError(run.calibration, "has no 'd_vpr'")
         d_vpr = float(calib["d_vpr"])
         parts.append(d_vpr)
-    cfg_hash = config_hash(rc, ALGORITHM_VERSIONS["retrieval"])
+    cfg_hash = stage_hash(rc)
     fp = fingerprint(*parts)
     if is_fresh(run.candidates, cfg_hash, fp):
         log.info("candidates.parquet is up to date; skipping")
