@@ -244,7 +244,8 @@ TABLES: dict[str, Table] = {
         _t(
             "verified",
             1,
-            "Geometric verification of every candidate pair.",
+            "Geometric verification of every candidate pair (verified.parquet). bridge.parquet holds the pairs "
+            "the bridge pass (retrieval.bridge_k) verified, in the same table; its extra says what the pass did.",
             C("i", pa.int32(), "Smaller image_id."),
             C("j", pa.int32(), "Larger image_id."),
             C("distance", pa.float32(), "L2 distance between global descriptors."),
@@ -255,7 +256,8 @@ TABLES: dict[str, Table] = {
         _t(
             "edges",
             1,
-            "The map: pruned graph edges (undirected, i < j).",
+            "The map: pruned graph edges (undirected, i < j). Written by the bridge pass, its extra also holds "
+            "'bridge' (what the pass did) and 'pruned' (the prune output it extended).",
             C("i", pa.int32(), "Smaller image_id."),
             C("j", pa.int32(), "Larger image_id."),
             C("weight", pa.float32(), "Edge weight W_ij: verified inliers (or similarity for unverified baselines)."),
@@ -668,6 +670,7 @@ class RunLayout:
     verified = property(lambda s: s.root / "verified.parquet")
     edges = property(lambda s: s.root / "edges.parquet")
     graph_stats = property(lambda s: s.root / "graph_stats.json")
+    bridge = property(lambda s: s.root / "bridge.parquet")  # the bridge pass's verified pairs (retrieval.bridge_k)
     colmap_dir = property(lambda s: s.root / "colmap")
     colmap_db = property(lambda s: s.root / "colmap" / "database.db")
     sparse_dir = property(lambda s: s.root / "colmap" / "sparse")

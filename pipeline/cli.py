@@ -385,7 +385,7 @@ def make_parser() -> argparse.ArgumentParser:
         help="build into a RUN made with other settings or another source: its run.json is replaced and each stage "
         "recomputes what its settings' hash says is stale (features and verified pairs under unchanged settings are reused)",
     )
-    stages = "ingest, features, describe, calibrate, retrieve, verify, prune, export"
+    stages = "ingest, features, describe, calibrate, retrieve, verify, prune, bridge (retrieval.bridge_k > 0), export"
     b.add_argument("--only", metavar="STAGE", help=f"run just this stage (its inputs must exist); stages: {stages}")
     b.add_argument("--until", metavar="STAGE", help=f"stop after this stage; stages: {stages}")
     b.add_argument("--scheduler", metavar="ADDRESS", help="dask.distributed scheduler address for verification")

@@ -167,6 +167,8 @@ class RetrievalConfig:
     seed: int = 0  # seed of the IVF training sample / k-means and of the recall sample
     radius_scale: float = 1.0  # multiplies the calibrated d_VPR (sensitivity studies)
     exhaustive_below: int = 20  # radius mode: fewer ok images than this verify every pair (0 = never), count
+    bridge_k: int = 0  # second pass when the map falls apart (stage bridge): every image outside the largest component is verified against its bridge_k nearest descriptors in other components, then the map is pruned again (0 = off; docs/real.md), count
+    bridge_rounds: int = 1  # bridge passes at most, each from the pieces still apart (bridge_k > 0), count
 
 
 @dataclass(frozen=True, kw_only=True)

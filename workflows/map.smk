@@ -135,6 +135,8 @@ if MAP_JOBS == "stage":
             config=CONFIGFILE,
             until="verify",
 
+    # --until bridge: prune, then the bridge pass (retrieval.bridge_k > 0; skipped when 0), both
+    # writing edges.parquet and graph_stats.json, so one rule owns them.
     use rule map_ingest as map_prune with:
         input:
             f"{RUN}/verified.parquet",
@@ -151,7 +153,7 @@ if MAP_JOBS == "stage":
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="prune",
+            until="bridge",
 
 else:
 
@@ -182,7 +184,7 @@ else:
             overrides=overrides_of,
             cache=feature_cache_of,
             config=CONFIGFILE,
-            until="prune",
+            until="bridge",
         shell:
             MAP_BUILD
 

@@ -10,6 +10,7 @@ calibrate   :mod:`.calibrate`                calibration.json, calibration_sampl
 retrieve    :mod:`.retrieve`                 candidates.parquet
 verify      :mod:`.verify`                   verified.parquet (+ verify_chunks/)
 prune       :mod:`.prune`                    edges.parquet, graph_stats.json
+bridge      :mod:`.bridge`                   bridge.parquet (+ edges, graph_stats again); retrieval.bridge_k > 0
 export      :mod:`.export`                   colmap/database.db (and ``reconstruct``: colmap/sparse/)
 =========== ================================ ==============================================
 

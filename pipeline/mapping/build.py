@@ -1,6 +1,9 @@
 """``build``: run the RAVEL stages in order on one run directory.
 
-ingest -> features -> describe -> calibrate -> retrieve -> verify -> prune -> export
+ingest -> features -> describe -> calibrate -> retrieve -> verify -> prune -> [bridge] -> export
+
+(bridge, the second retrieval pass of :mod:`pipeline.mapping.bridge`, runs only with
+``retrieval.bridge_k > 0``.)
 
 Each stage is a module with ``main(cfg: BuildConfig, run: RunLayout) -> Path`` that skips its
 work when its output is fresh (same config hash and input fingerprint), so a re-run, or a run on a
@@ -54,6 +57,7 @@ STAGES: list[tuple[str, str, str]] = [
     ("retrieve", "pipeline.mapping.retrieve", "main"),
     ("verify", "pipeline.mapping.verify", "main"),
     ("prune", "pipeline.mapping.prune", "main"),
+    ("bridge", "pipeline.mapping.bridge", "main"),
     ("export", "pipeline.mapping.export", "main"),
 ]
 STAGE_NAMES = [s[0] for s in STAGES]
@@ -186,10 +190,11 @@ def main(
     """
     import dataclasses
 
-    from pipeline.mapping import pinning
+    from pipeline.mapping import bridge, pinning
 
     only = None if only is None else stage_name(only)
     until = None if until is None else stage_name(until)
+    bridge.check_config(cfg)
     if scheduler:
         cfg = dataclasses.replace(cfg, verify=dataclasses.replace(cfg.verify, scheduler=scheduler))
     images_root, dataset_root = resolve_source(source)
@@ -356,6 +361,8 @@ def _select(only: str | None, until: str | None, cfg: BuildConfig) -> list[str]:
     names = STAGE_NAMES[: STAGE_NAMES.index(until) + 1] if until else list(STAGE_NAMES)
     if "export" in names and (not cfg.export.enabled or not cfg.verify.enabled):
         names.remove("export")
+    if "bridge" in names and cfg.retrieval.bridge_k == 0:  # off: the build is the one without the stage
+        names.remove("bridge")
     return names
 
 
@@ -368,6 +375,7 @@ def print_summary(run: RunLayout) -> None:
         ("calibration", run.calibration),
         ("candidates", run.candidates),
         ("verified", run.verified),
+        ("bridge", run.bridge),
         ("edges", run.edges),
         ("colmap db", run.colmap_db),
     ]:

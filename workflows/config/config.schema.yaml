@@ -468,10 +468,21 @@ properties:
             type: integer
             default: 20
             description: 'radius mode: fewer ok images than this verify every pair (0 = never), count'
+          bridge_k:
+            type: integer
+            default: 0
+            description: 'second pass when the map falls apart (stage bridge): every image outside the largest component is
+              verified against its bridge_k nearest descriptors in other components, then the map is pruned again (0 = off;
+              docs/real.md), count'
+          bridge_rounds:
+            type: integer
+            default: 1
+            description: bridge passes at most, each from the pieces still apart (bridge_k > 0), count
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
           ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''auto'', exact_max_images: ''int'' = 50000, approximate:
           ''str'' = ''ivf'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
-          = 0, radius_scale: ''float'' = 1.0, exhaustive_below: ''int'' = 20)'
+          = 0, radius_scale: ''float'' = 1.0, exhaustive_below: ''int'' = 20, bridge_k: ''int'' = 0, bridge_rounds: ''int''
+          = 1)'
       verify:
         type: object
         additionalProperties: false
