@@ -60,14 +60,21 @@ def check_config(cfg: BuildConfig) -> None:
         raise UserError("retrieval.bridge_rounds", f"must be >= 1, got {rc.bridge_rounds}")
 
 
-def components(vertices: np.ndarray, edges: pd.DataFrame, rank: dict[int, int]) -> list[list[int]]:
-    """Connected components of the map (image ids, each sorted), largest first; equal sizes are
-    ordered by the path rank of their first image, so a grown RUN orders them as a fresh build."""
+def components(vertices: np.ndarray, pairs: pd.DataFrame, tau: float, rank: dict[int, int]) -> list[list[int]]:
+    """Connected components of the map of the verified ``pairs`` (image ids, each sorted), largest
+    first; equal sizes are ordered by the path rank of their first image, so a grown RUN orders them
+    as a fresh build. The map's components are those of the pairs above ``tau`` between vertices
+    (the spanning forest spans each of them; loop edges join nothing), so no forest is needed here."""
     import networkx as nx
 
+    keep = (
+        (pairs["inliers"].to_numpy() > tau)
+        & pairs["i"].isin(vertices).to_numpy()
+        & pairs["j"].isin(vertices).to_numpy()
+    )
     g = nx.Graph()
     g.add_nodes_from(int(v) for v in vertices)
-    g.add_edges_from(zip(edges["i"].astype(int), edges["j"].astype(int)))
+    g.add_edges_from(zip(pairs["i"].to_numpy()[keep].astype(int), pairs["j"].to_numpy()[keep].astype(int)))
     comps = [sorted(c) for c in nx.connected_components(g)]
     return sorted(comps, key=lambda c: (-len(c), min(rank[v] for v in c)))
 
@@ -153,8 +160,8 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     order = np.argsort(np.array([rank[int(i)] for i in ids], np.int64), kind="stable")
     ids, x = ids[order], np.ascontiguousarray(x[order])
 
-    edges, stats, extra = prune.build_graph(cfg, run, ver, images, tau, unverified)
-    comps = components(vertices, edges, rank)
+    assert tau is not None
+    comps = components(vertices, ver, tau, rank)
     summary.update(components_before=len(comps), largest_component_before=len(comps[0]) if comps else 0)
     seen = set(zip(ver["i"].astype(int), ver["j"].astype(int)))
     found: list[pd.DataFrame] = []
@@ -189,10 +196,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         ok = int((done["inliers"] > tau).sum())
         accepted += ok
         if ok:
-            edges, stats, extra = prune.build_graph(
-                cfg, run, pd.concat([ver, *found], ignore_index=True), images, tau, False
-            )
-            comps = components(vertices, edges, rank)
+            comps = components(vertices, pd.concat([ver, *found], ignore_index=True), tau, rank)
         row.update(
             pairs_verified=len(done),
             pairs_matched=int(vstats["computed_pairs"]),
@@ -221,20 +225,31 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         )
     rounds = summary["rounds"]
     pairs = pd.concat(found, ignore_index=True) if found else empty
+    t_prune = time.perf_counter()
+    if accepted:  # prune again, on the longer table: the map this stage writes
+        edges, stats, extra = prune.build_graph(
+            cfg, run, pd.concat([ver, pairs], ignore_index=True), images, tau, False
+        )
+    elif not is_fresh(run.edges, prune_hash, prune_fp):  # an earlier pass's map is on disk: put prune's back
+        edges, stats, extra = prune.build_graph(cfg, run, ver, images, tau, False)
+        prune.write_graph(run, edges, stats, extra, prune_hash, prune_fp)
+    else:
+        edges = read_table(run.edges, "edges", columns=["i", "j"]).to_pandas()
+    summary["prune_seconds"] = round(time.perf_counter() - t_prune, 3)
     bridge_set = set(zip(pairs["i"].astype(int), pairs["j"].astype(int)))
     summary.update(
         components_after=len(comps),
         largest_component_after=len(comps[0]) if comps else 0,
-        border_images=sum(x["border_images"] for x in rounds),
-        pairs_retrieved=sum(x["pairs_retrieved"] for x in rounds),
-        pairs_already_verified=sum(x["pairs_already_verified"] for x in rounds),
+        border_images=sum(rw["border_images"] for rw in rounds),
+        pairs_retrieved=sum(rw["pairs_retrieved"] for rw in rounds),
+        pairs_already_verified=sum(rw["pairs_already_verified"] for rw in rounds),
         pairs_verified=len(pairs),
-        pairs_matched=sum(x["pairs_matched"] for x in rounds),
-        pairs_reused=sum(x["pairs_reused"] for x in rounds),
+        pairs_matched=sum(rw["pairs_matched"] for rw in rounds),
+        pairs_reused=sum(rw["pairs_reused"] for rw in rounds),
         pairs_accepted=accepted,
         bridge_edges=int(sum((int(a), int(b)) in bridge_set for a, b in zip(edges["i"], edges["j"]))),
-        retrieval_seconds=round(sum(x["retrieval_seconds"] for x in rounds), 3),
-        verify_seconds=round(sum(x["verify_seconds"] for x in rounds), 3),
+        retrieval_seconds=round(sum(rw["retrieval_seconds"] for rw in rounds), 3),
+        verify_seconds=round(sum(rw["verify_seconds"] for rw in rounds), 3),
         seconds=round(time.perf_counter() - t_all, 3),
     )
     if accepted:
@@ -244,8 +259,6 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         prune.write_graph(run, edges, stats, {**extra, "bridge": summary, "pruned": pruned}, h, fp)
         summary["edges"] = {"config_hash": h, "input_fingerprint": fp}
     else:
-        if not is_fresh(run.edges, prune_hash, prune_fp):  # an earlier pass's map: put prune's back
-            prune.write_graph(run, edges, stats, extra, prune_hash, prune_fp)
         summary["edges"] = {"config_hash": prune_hash, "input_fingerprint": prune_fp}
     log.info(
         "bridge pass (k = %d): components %d -> %d, largest %d -> %d; %d pairs retrieved, %d verified "
