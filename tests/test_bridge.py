@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 
 from pipeline.artifacts import RunLayout, read_json, read_meta, read_table, write_table
@@ -158,3 +159,47 @@ def test_bad_values_are_one_line(tmp_path, image_folder) -> None:
         bridge.main(with_bridge(build_config("fast"), 2, 0), RunLayout(tmp_path))
     r = run_cli("build", str(image_folder), "--out", str(tmp_path / "r"), "--set", "build.retrieval.bridge_k=-1")
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "bridge_k" in r.stderr
+
+
+def _by_path(run: RunLayout, path: Path, table: str, cols: list[str]) -> list[tuple]:
+    t = read_table(path, table).to_pandas()
+    name = dict(zip(*(read_table(run.images, "images").to_pandas()[c] for c in ("image_id", "path"))))
+    return sorted(
+        (*sorted((name[i], name[j])), *(t[c].iloc[k] for c in cols)) for k, (i, j) in enumerate(zip(t["i"], t["j"]))
+    )
+
+
+def test_the_pass_does_not_depend_on_image_ids(bridged, tmp_path) -> None:
+    """A RUN grown over nightly builds has ids out of path order: the pass must give the same map."""
+    import shutil
+
+    src, cfg = bridged["run"], bridged["cfg"]
+    run = RunLayout(tmp_path / "run")
+    shutil.copytree(src.root, run.root)  # the verification cache comes along: nothing is matched again
+    for p in (run.verified, run.edges, run.graph_stats, run.bridge):
+        p.unlink()
+    new_id = np.array([5, 2, 7, 0, 3, 6, 1, 4])
+    images = read_table(run.images, "images")
+    ids = new_id[images.column("image_id").to_numpy()].astype(np.int32)
+    write_table(run.images, "images", images.set_column(0, "image_id", pa.array(ids, images.schema.field(0).type)))
+    desc = read_table(run.descriptors, "descriptors").to_pandas()
+    g = np.stack(desc["descriptor"].to_numpy()).astype(np.float32)
+    write_table(
+        run.descriptors, "descriptors", {"image_id": new_id[desc["image_id"]].astype(np.int32), "descriptor": g}
+    )
+    cand = read_table(run.candidates, "candidates").to_pandas()
+    a, b = new_id[cand["i"]], new_id[cand["j"]]
+    write_table(
+        run.candidates,
+        "candidates",
+        {"i": np.minimum(a, b).astype(np.int32), "j": np.maximum(a, b).astype(np.int32), "distance": cand["distance"]},
+    )
+    verify.main(cfg, run)
+    prune.main(cfg, run)
+    bridge.main(cfg, run)
+    assert read_meta(run.bridge)["extra"]["pairs_matched"] == 0
+    cols = ["distance", "num_matches", "inliers", "model"]
+    assert _by_path(run, run.bridge, "verified", cols) == _by_path(src, src.bridge, "verified", cols)
+    assert _by_path(run, run.edges, "edges", ["weight", "kind"]) == _by_path(
+        src, src.edges, "edges", ["weight", "kind"]
+    )

@@ -118,3 +118,18 @@ def test_stage_image_without_keypoints_is_isolated(tmp_path: Path) -> None:
     assert stats["isolated_vertex_ids"] == [4] and stats["isolated_without_keypoints"] == [4]
     assert stats["vertices"] == 9 and stats["tau"] > 0 and stats["loop_rule"] == cfg.graph.loop_rule.value
     assert stats["msf_edges"] + stats["loop_edges"] == stats["edges"] == len(edges)
+
+
+def test_msf_ties_follow_path_rank_whatever_the_ids() -> None:
+    """A RUN grown over nightly builds has ids out of path order: equal weights must still be
+    decided by the path rank, as in a fresh build of the same images (ids == ranks)."""
+
+    cycle = [(0, 1), (1, 2), (2, 3), (0, 3)]  # a 4-cycle of equal weights, in ranks
+    gc = GraphConfig(loop_rule=LoopRule.NONE)
+    for id_of in ([0, 1, 2, 3], [3, 1, 0, 2], [2, 0, 3, 1], [13, 11, 10, 12]):
+        rank = {id_of[r]: r for r in range(4)}
+        i = np.array([min(id_of[a], id_of[b]) for a, b in cycle])
+        j = np.array([max(id_of[a], id_of[b]) for a, b in cycle])
+        edges, _ = prune(i, j, np.full(4, 50.0), 10.0, gc, rank)
+        kept = {tuple(sorted((rank[int(a)], rank[int(b)]))) for a, b in zip(edges["i"], edges["j"])}
+        assert kept == {(0, 1), (0, 3), (1, 2)}

@@ -1,10 +1,10 @@
 """Stage 6: the map graph: threshold at tau, maximum spanning forest, strong-loop reinsertion (RAVEL).
 
 W_ij = inliers_ij when inliers_ij > tau (tau from calibration.json, or ``cfg.graph.fixed_tau`` >= 0).
-The maximum spanning forest of the thresholded graph comes from ``networkx.maximum_spanning_tree``
-(Kruskal). networkx sorts edges by weight with Python's stable sort, so equal weights keep the order
-the edges were added in; we add them sorted by (i, j), which makes ties go to the smaller (i, j):
-the result is the same for the same input on every machine.
+The maximum spanning forest of the thresholded graph is Kruskal's (:func:`maximum_spanning_forest`):
+edges by weight, descending, equal weights by the pairs' path ranks (smaller pair first; == (i, j) on
+a fresh RUN), so ties go to the smaller pair and the result is the same for the same images on every
+machine, whatever ids the images got.
 
 Strong-loop reinsertion puts back non-forest edges with W > tau_add:
 
@@ -67,18 +67,32 @@ def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: 
     """Boolean mask [E] of the edges in the maximum spanning forest (Kruskal, ties by (i, j)).
 
     i, j: [E] vertex ids with i < j, unique pairs; w: [E] weights; ``order``: the edge order that
-    breaks ties (default: by (i, j)).
+    breaks ties (default: by (i, j)). Kruskal over the edges sorted by weight (descending), equal
+    weights in ``order``, with a union-find: the ties follow ``order`` exactly (networkx's Kruskal,
+    used before, visits equal weights in its adjacency order, which follows the vertex ids).
     """
-    import networkx as nx
-
+    n = len(i)
     if order is None:
         order = np.lexsort((j, i))
-    g = nx.Graph()
-    g.add_nodes_from(sorted(set(i.tolist()) | set(j.tolist())))
-    g.add_weighted_edges_from((int(i[k]), int(j[k]), float(w[k])) for k in order)
-    forest = nx.maximum_spanning_tree(g, weight="weight", algorithm="kruskal")
-    chosen = {(min(a, b), max(a, b)) for a, b in forest.edges()}
-    return np.fromiter(((int(a), int(b)) in chosen for a, b in zip(i, j)), bool, count=len(i))
+    pos = np.empty(n, np.int64)
+    pos[np.asarray(order, np.int64)] = np.arange(n)
+    seq = np.lexsort((pos, -np.asarray(w, np.float64)))
+    parent: dict[int, int] = {}
+
+    def root(v: int) -> int:
+        parent.setdefault(v, v)
+        while parent[v] != v:
+            parent[v] = parent[parent[v]]
+            v = parent[v]
+        return v
+
+    mask = np.zeros(n, bool)
+    for k in seq.tolist():
+        a, b = root(int(i[k])), root(int(j[k]))
+        if a != b:
+            parent[a] = b
+            mask[k] = True
+    return mask
 
 
 def kmeans_1d(values: np.ndarray, k: int, seed: int, nredo: int) -> tuple[np.ndarray, np.ndarray]:
