@@ -260,12 +260,12 @@ def build_graph(
     the edges table's metadata). What :func:`main` writes; the bridge pass re-runs it on a longer table."""
     gc = cfg.graph
     vertices = np.sort(images.loc[images["status"] == "ok", "image_id"].to_numpy().astype(np.int64))
-    i = ver["i"].astype(np.int64)
-    j = ver["j"].astype(np.int64)
+    i = ver["i"].to_numpy().astype(np.int64)
+    j = ver["j"].to_numpy().astype(np.int64)
     known = np.isin(i, vertices) & np.isin(j, vertices)
     tau_add = None
     if unverified:
-        w = 2.0 - ver["distance"].astype(np.float64)
+        w = 2.0 - ver["distance"].to_numpy().astype(np.float64)
         order = np.lexsort((j[known], i[known]))
         edges = pd.DataFrame({"i": i[known][order], "j": j[known][order], "weight": w[known][order], "kind": "raw"})
         rule = "none (unverified: weight = 2 - distance)"
@@ -274,7 +274,7 @@ def build_graph(
         from pipeline.mapping.ingest import path_rank
 
         rank = path_rank(images)
-        edges, tau_add = prune(i[known], j[known], ver["inliers"][known], tau, gc, rank)
+        edges, tau_add = prune(i[known], j[known], ver["inliers"].to_numpy()[known], tau, gc, rank)
         rule = str(gc.loop_rule) if gc.msf else "none (msf disabled)"
     stats = graph_stats(vertices, edges, gc.seed)
     stats.update(
@@ -284,7 +284,7 @@ def build_graph(
         tau=tau,
         tau_add=tau_add,
         loop_rule=rule,
-        verified_pairs=len(i),
+        verified_pairs=len(ver),
         pairs_above_tau=int((ver["inliers"] > tau).sum()) if tau is not None else None,
     )
     stats["isolated_without_keypoints"] = _no_keypoints(cfg, run, images, stats["isolated_vertex_ids"])
