@@ -352,7 +352,7 @@ TABLES: dict[str, Table] = {
         ),
         _t(
             "trajectories",
-            2,
+            3,
             "BASS rollouts, one row per step.",
             C("episode", pa.int32(), "Episode index."),
             C("step", pa.int32(), "Step index."),
@@ -369,8 +369,18 @@ TABLES: dict[str, Table] = {
             C("path_hops", pa.int32(), "Edges on the current plan."),
             C("path", pa.list_(pa.int32()), "image_ids of the new plan at a replan (empty otherwise)."),
             C("loc_error_m", pa.float64(), "Distance from the robot to the MAP vertex's recorded pose, m."),
-            C("status", pa.string(), "Controller state: drive, align, arrived, search, blocked, kidnapped, idle."),
+            C(
+                "status",
+                pa.string(),
+                "Controller state: drive, align, arrived, turn, search, blocked, kidnapped, idle.",
+            ),
             C("matches", pa.int32(), "Inlier matches with the target image (-1: privileged controller)."),
+            C(
+                "bearing_rad",
+                pa.float64(),
+                "Direction the controller steers to, robot frame, left positive (NaN: none).",
+            ),
+            C("parallax_deg", pa.float64(), "Image controller: derotated parallax to the target (NaN: none)."),
             C("v_mps", pa.float64(), "Commanded speed, m/s."),
             C("omega_radps", pa.float64(), "Commanded turn rate, rad/s."),
             C("collided", pa.bool_(), "The occupancy grid blocked this step's motion."),

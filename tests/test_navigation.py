@@ -113,6 +113,22 @@ def test_image_controller_steers_to_a_subgoal_ahead_left_or_right(world, agent) 
         assert sign * cmd.omega > 0.0, (turn, cmd)
 
 
+def test_a_subgoal_far_to_the_side_is_turned_to_in_the_direction_first_chosen(world, agent) -> None:
+    ctrl = ImageController(intrinsics(world), robot_radius_m=0.15, commit_turn_rad=0.8)
+    route = _route(world, agent)
+    (x0, y0, yaw), (x1, y1, _) = route[0], route[1]
+    target = _target(agent, (x1, y1, yaw))
+    right = ctrl.act(_obs(agent, (x0, y0, yaw + 1.1)), target)  # turned 1.1 rad left: the subgoal is to the right
+    assert right.status == "turn" and right.v == 0.0 and right.omega < 0.0 and right.bearing_rad < -0.8, right
+    # the same subgoal now estimated to the left (as a flickering estimate would): keep turning right
+    left_view = _obs(agent, (x0, y0, yaw - 1.1))
+    again = ctrl.act(left_view, target)
+    assert again.status == "turn" and again.bearing_rad > 0.8 and again.omega < 0.0, again
+    ctrl.reset()  # a new episode chooses again
+    fresh = ctrl.act(left_view, target)
+    assert fresh.status == "turn" and fresh.omega > 0.0, fresh
+
+
 def test_no_overlap_turns_in_place(world, agent) -> None:
     ctrl = ImageController(intrinsics(world), robot_radius_m=0.15)
     x, y, yaw = _route(world, agent)[0]

@@ -144,7 +144,9 @@ class ImageController:
     arrive_yaw_rad: stop when the derotated parallax and the heading error are below these;
     align_parallax_deg: below this parallax the robot is at the subgoal's place and only turns;
     stop_range_m: an obstacle closer than this (beyond the robot's radius) ahead stops it and
-    turns it towards the freer side.
+    turns it towards the freer side. commit_turn_rad: a subgoal farther to the side than this is
+    turned to in place, in the direction chosen when the turn began, until a subgoal is within it
+    again (status ``turn``; default inf = off, ``navigate.turn_commit_rad``).
     """
 
     def __init__(
@@ -161,6 +163,7 @@ class ImageController:
         slow_range_m: float = 0.7,
         mnn_max_ratio: float = 1.0,
         rotation_tol_deg: float = 1.2,
+        commit_turn_rad: float = math.inf,
     ) -> None:
         self.K = np.asarray(K, dtype=np.float64)
         self.max_v = float(max_speed_mps)
@@ -175,10 +178,13 @@ class ImageController:
         self.ratio = float(mnn_max_ratio)
         # at least 1.5 px at the image centre (small test renders have coarse pixels)
         self.rotation_tol_deg = max(float(rotation_tol_deg), math.degrees(1.5 / self.K[0, 0]))
+        self.commit_turn_rad = float(commit_turn_rad)
         self._search_sign = 1.0
+        self._turn_sign = 0.0
 
     def reset(self) -> None:
         self._search_sign = 1.0
+        self._turn_sign = 0.0
 
     def estimate(self, obs: Observation, target: Target) -> tuple[int, float, float, float]:
         """(inliers, bearing to the subgoal's centre, subgoal heading, parallax deg), robot frame,
@@ -230,6 +236,15 @@ class ImageController:
             w = float(np.clip(1.5 * heading, -self.max_w, self.max_w))
             return Command(0.0, w, "align", n, heading, parallax)
         self._search_sign = 1.0 if bearing >= 0 else -1.0
+        if abs(bearing) > self.commit_turn_rad:
+            # far to the side or behind: turn in place, in the direction chosen when the turn began,
+            # until a subgoal is ahead again (bearing estimates of a view beside or behind, and the
+            # subgoal itself as the path's hand-over picks it, flip from one frame to the next and
+            # would swing the robot back and forth)
+            if self._turn_sign == 0.0:
+                self._turn_sign = self._search_sign
+            return Command(0.0, self._turn_sign * self.max_w, "turn", n, bearing, parallax)
+        self._turn_sign = 0.0
         w = float(np.clip(1.5 * bearing, -self.max_w, self.max_w))
         v = self.max_v * max(0.0, math.cos(bearing)) ** 4 * min(1.0, parallax / (4.0 * self.align_parallax))
         return self._guard(obs, Command(v, w, "drive", n, bearing, parallax))

@@ -170,6 +170,11 @@ def run_episode(
             cmd = Command(0.0, 0.0, "kidnapped")
         elif planner.path:
             cmd, target_v = _command(planner, decision, controller, obs, target_of, goal_target)
+            if cfg.stop_at_goal_view and target_v == planner.goal and cmd.status == "arrived":
+                success = d_goal <= cfg.success_radius_m  # the controller sees the goal image's view
+                reason = "success" if success else "stopped-away"
+                rows.append(_finish_row(row, cmd, target_v, False, t0))
+                break
             collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
             if collided:
                 collisions += 1
@@ -204,6 +209,8 @@ def _finish_row(row: dict[str, Any], cmd: Command, target_v: int, collided: bool
         target=target_v,
         status=cmd.status,
         matches=cmd.matches,
+        bearing_rad=cmd.bearing_rad,
+        parallax_deg=cmd.parallax_deg,
         v_mps=cmd.v,
         omega_radps=cmd.omega,
         collided=collided,
@@ -495,6 +502,7 @@ def main(
             cfg.max_turn_radps,
             min_matches=cfg.min_matches,
             robot_radius_m=cfg.robot_radius_m,
+            commit_turn_rad=cfg.turn_commit_rad if cfg.turn_commit_rad > 0 else math.inf,
         )
     else:
         controller = geo

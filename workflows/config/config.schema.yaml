@@ -835,6 +835,10 @@ properties:
         type: number
         default: 1.0
         description: '... and the robot is within this geodesic distance of the goal image, m'
+      stop_at_goal_view:
+        type: boolean
+        default: false
+        description: also stop when the controller arrives at the goal's view (not the paper)
       dt_s:
         type: number
         default: 0.5
@@ -930,6 +934,9 @@ properties:
         type: integer
         default: 15
         description: 'image controller: fewer inlier matches with the subgoal image = no overlap'
+      turn_commit_rad:
+        type: number
+        default: 0.0
       no_path_patience:
         type: integer
         default: 10
