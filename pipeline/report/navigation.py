@@ -43,10 +43,12 @@ def _load(d: Path) -> dict[str, Any]:
     for f in ("summary.json", "episodes.parquet", "trajectories.parquet"):
         if not (d / f).is_file():
             raise UserError(d / f, "missing: not a `pipeline navigate --out` folder")
+    summary = read_json(d / "summary.json")
     return {
-        "world": d.parent.name,
+        # the world the episodes ran in (summary.json), else the folder layout NAV_DIR/<world>/<variant>
+        "world": Path(summary["world"]).name if summary.get("world") else d.parent.name,
         "variant": d.name,
-        "summary": read_json(d / "summary.json"),
+        "summary": summary,
         "episodes": read_table(d / "episodes.parquet", "episodes").to_pandas(),
         "steps": read_table(d / "trajectories.parquet", "trajectories").to_pandas(),
     }
