@@ -155,7 +155,7 @@ def colmap_exhaustive(
     """
     import pycolmap
 
-    from pipeline.config import ReconstructConfig
+    from pipeline.mapping import export
 
     if work.exists():
         shutil.rmtree(work)
@@ -186,24 +186,9 @@ def colmap_exhaustive(
         }
     finally:
         db.close()
-    # the same mapper policy as ours (pipeline.mapping.export.reconstruct): COLMAP's defaults, then the
-    # relaxed initial pair when the largest model holds fewer than relaxed_below of the images
-    relax = ReconstructConfig()
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.random_seed = 0
-    opts.num_threads = threads
+    # the same mapper policy as ours: pipeline.mapping.export.reconstruct's initial-pair fallback
     t0 = time.perf_counter()
-    recs = pycolmap.incremental_mapping(str(db_path), str(images), str(work / "sparse"), opts)
-    init = "default"
-    largest = max((r.num_reg_images() for r in recs.values()), default=0)
-    if relax.relaxed_init and largest < relax.relaxed_below * counts["images"]:
-        opts.mapper.init_min_tri_angle = relax.relaxed_min_tri_angle_deg
-        opts.mapper.init_max_forward_motion = relax.relaxed_max_forward_motion
-        shutil.rmtree(work / "sparse")
-        (work / "sparse").mkdir()
-        again = pycolmap.incremental_mapping(str(db_path), str(images), str(work / "sparse"), opts)
-        if max((r.num_reg_images() for r in again.values()), default=0) > largest:
-            recs, init = again, "relaxed"
+    recs, init, _ = export.map_database(db_path, images, work / "sparse", counts["images"], threads)
     t["map"] = time.perf_counter() - t0
     stats, centres = model_stats(recs)
     return {**counts, **stats, "initialization": init, "stages_s": t, "total_s": sum(t.values())}, centres

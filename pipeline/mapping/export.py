@@ -56,7 +56,7 @@ from pipeline.config import BuildConfig, ExportPairs, ReconstructConfig, config_
 from pipeline.errors import UserError
 from pipeline.log import progress
 
-__all__ = ["KEYPOINT_CACHE_IMAGES", "export_pairs", "known_camera", "main", "reconstruct"]
+__all__ = ["KEYPOINT_CACHE_IMAGES", "export_pairs", "known_camera", "main", "map_database", "reconstruct"]
 
 log = logging.getLogger(__name__)
 
@@ -306,14 +306,13 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
     return run.colmap_db
 
 
-def _map(run: RunLayout, out: Path, threads: int, relax: ReconstructConfig | None) -> dict[int, Any]:
-    """One pycolmap.incremental_mapping into ``out``; with ``relax``, its initial-pair limits."""
+def _map(db: Path, image_root: Path, out: Path, threads: int, relax: ReconstructConfig | None) -> dict[int, Any]:
+    """One pycolmap.incremental_mapping of ``db`` into ``out``; with ``relax``, its initial-pair limits."""
     import pycolmap
 
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    image_root = run.images_root()
     opts = pycolmap.IncrementalPipelineOptions()
     opts.random_seed = 0
     opts.num_threads = threads
@@ -321,11 +320,47 @@ def _map(run: RunLayout, out: Path, threads: int, relax: ReconstructConfig | Non
     if relax is not None:
         opts.mapper.init_min_tri_angle = float(relax.relaxed_min_tri_angle_deg)
         opts.mapper.init_max_forward_motion = float(relax.relaxed_max_forward_motion)
-    return pycolmap.incremental_mapping(str(run.colmap_db), str(image_root), str(out), opts)
+    return pycolmap.incremental_mapping(str(db), str(image_root), str(out), opts)
 
 
 def _largest(recs: dict[int, Any]) -> int:
     return max((int(r.num_reg_images()) for r in recs.values()), default=0)
+
+
+def map_database(
+    db: Path, image_root: Path, out: Path, total: int, threads: int = 1, cfg: ReconstructConfig | None = None
+) -> tuple[dict[int, Any], str, dict[str, int]]:
+    """Incremental mapping of the COLMAP database ``db`` (``total`` images) into ``out`` with the
+    initial-pair policy of :func:`reconstruct`: COLMAP's defaults, then the relaxed limits of ``cfg``
+    when the largest model holds fewer than ``cfg.relaxed_below`` of the images; the try with more
+    registered images is kept in ``out``. Returns (models, 'default' | 'relaxed', registered images of
+    the largest model per try).
+    """
+    cfg = cfg or ReconstructConfig()
+    if not 0.0 <= cfg.relaxed_below <= 1.0:
+        raise UserError("reconstruct.relaxed_below", f"must be a share in [0, 1], got {cfg.relaxed_below}")
+    recs = _map(db, image_root, out, threads, None)
+    init = "default"
+    tries = {"default": _largest(recs)}
+    if cfg.relaxed_init and total and tries["default"] < cfg.relaxed_below * total:
+        log.info(
+            "SfM: %d of %d images registered with COLMAP's initial-pair limits; mapping again with "
+            "init_min_tri_angle %.1f deg, init_max_forward_motion %.2f",
+            tries["default"],
+            total,
+            cfg.relaxed_min_tri_angle_deg,
+            cfg.relaxed_max_forward_motion,
+        )
+        relaxed_dir = out.parent / (out.name + ".relaxed")
+        relaxed = _map(db, image_root, relaxed_dir, threads, cfg)
+        tries["relaxed"] = _largest(relaxed)
+        if tries["relaxed"] > tries["default"]:
+            shutil.rmtree(out)
+            relaxed_dir.replace(out)
+            recs, init = relaxed, "relaxed"
+        else:
+            shutil.rmtree(relaxed_dir)
+    return recs, init, tries
 
 
 def reconstruct(run: RunLayout, threads: int = 1, cfg: ReconstructConfig | None = None) -> Path:
@@ -340,15 +375,11 @@ def reconstruct(run: RunLayout, threads: int = 1, cfg: ReconstructConfig | None 
     the images and ``cfg.relaxed_init`` is on, the mapping runs again with the relaxed initial-pair
     limits of ``cfg`` (small triangulation angle, forward motion allowed: what a drive or a walk
     matched by retrieval needs, see :class:`pipeline.config.ReconstructConfig`), and the try with
-    more registered images is kept. ``summary.json`` says which (``initialization``).
+    more registered images is kept (:func:`map_database`). ``summary.json`` says which (``initialization``).
     """
-    import pycolmap
-
-    cfg = cfg or ReconstructConfig()
     if threads == 0 or threads < -1:
         raise UserError("--threads", f"must be a positive count or -1 (all cores), got {threads}")
-    if not 0.0 <= cfg.relaxed_below <= 1.0:
-        raise UserError("reconstruct.relaxed_below", f"must be a share in [0, 1], got {cfg.relaxed_below}")
+    import pycolmap
 
     if not run.colmap_db.is_file():
         raise UserError(run.colmap_db, "file not found; run the COLMAP export first")
@@ -357,27 +388,7 @@ def reconstruct(run: RunLayout, threads: int = 1, cfg: ReconstructConfig | None 
         total = db.num_images()
     finally:
         db.close()
-    recs = _map(run, run.sparse_dir, threads, None)
-    init = "default"
-    tries = {"default": _largest(recs)}
-    if cfg.relaxed_init and total and tries["default"] < cfg.relaxed_below * total:
-        log.info(
-            "SfM: %d of %d images registered with COLMAP's initial-pair limits; mapping again with "
-            "init_min_tri_angle %.1f deg, init_max_forward_motion %.2f",
-            tries["default"],
-            total,
-            cfg.relaxed_min_tri_angle_deg,
-            cfg.relaxed_max_forward_motion,
-        )
-        relaxed_dir = run.sparse_dir.parent / (run.sparse_dir.name + ".relaxed")
-        relaxed = _map(run, relaxed_dir, threads, cfg)
-        tries["relaxed"] = _largest(relaxed)
-        if tries["relaxed"] > tries["default"]:
-            shutil.rmtree(run.sparse_dir)
-            relaxed_dir.replace(run.sparse_dir)
-            recs, init = relaxed, "relaxed"
-        else:
-            shutil.rmtree(relaxed_dir)
+    recs, init, tries = map_database(run.colmap_db, run.images_root(), run.sparse_dir, total, threads, cfg)
     models = []
     for idx in sorted(recs):
         rec = recs[idx]
