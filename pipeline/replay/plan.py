@@ -333,21 +333,19 @@ class BASSPlanner:
         """``P[min(k* + Delta, |P| - 1)]`` with ``k* = argmax_k b(P_k)``; with ``progress_ratchet``,
         ``k*`` is at least the previous step's (progress along a plan is not undone by a belief that
         flickers back to an earlier vertex; a replan resets it)."""
-        k = int(np.argmax(belief[self.path]))
-        if self.cfg.progress_ratchet:
-            k = max(k, min(self._k, len(self.path) - 1))
-        return self.path[min(k + self.cfg.lookahead, len(self.path) - 1)]
+        return self.path[min(self._progress(belief) + self.cfg.lookahead, len(self.path) - 1)]
 
-    def _advance(self, belief: np.ndarray) -> None:
-        if self.path:
-            self._k = max(self._k, int(np.argmax(belief[self.path])))
+    def _progress(self, belief: np.ndarray) -> int:
+        """``k*`` on the current plan (never below the stored progress with ``progress_ratchet``)."""
+        k = int(np.argmax(belief[self.path]))
+        return max(k, self._k) if self.cfg.progress_ratchet else k
 
     def _decide(self, r: StepResult, replanned: bool, reason: str) -> Decision:
         b = r.belief
         path = self.path or [r.estimate]
         subgoal = self._subgoal(b) if self.path else int(r.estimate)
-        if self.cfg.progress_ratchet:
-            self._advance(b)
+        if self.path:
+            self._k = self._progress(b)  # only read back with progress_ratchet
         goal_prob = float(b[self.goal])
         return Decision(
             map_vertex=int(r.estimate),
