@@ -167,7 +167,7 @@ def run_one(n: int, dim: int, args: argparse.Namespace) -> dict[str, Any]:
     del full
 
     # -- retrieval at the sampled calibration's radius, index by N (the default RetrievalConfig)
-    rc = RetrievalConfig()
+    rc = RetrievalConfig() if not args.approximate else RetrievalConfig(approximate=args.approximate)
     t0, c0 = time.perf_counter(), time.process_time()
     a, b, _, what, _, search = _retrieve(x, rc, float(th["d_vpr"]))
     out["retrieval"] = {
@@ -295,6 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--peak", type=float, default=120.0, help="oracle inliers of a pair at distance 0")
     ap.add_argument("--exact-compare-max", type=int, default=100_000, help="also run exact retrieval up to this N")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--approximate", default="", choices=["", "ivf", "hnsw"], help="retrieval.approximate (default: the config's)"
+    )
     ap.add_argument("--threads", type=int, default=2, help="OpenMP/BLAS threads in each size's process")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds from the start before a size is stopped")
     ap.add_argument("--parallel", action="store_true", help="run the sizes at the same time (each its own process)")
@@ -314,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         "load_start": " ".join(f"{v:.2f}" for v in os.getloadavg()),
         "params": {
             k: getattr(args, k)
-            for k in ("dim", "route", "rho", "noise", "overlap", "peak", "seed", "threads", "parallel")
+            for k in ("dim", "route", "rho", "noise", "overlap", "peak", "seed", "threads", "parallel", "approximate")
         },
         "sizes": [],
     }
@@ -366,7 +369,8 @@ def _collect(
 
 def _pass(args: argparse.Namespace) -> list[str]:
     keys = ("dim", "route", "rho", "noise", "overlap", "peak", "exact_compare_max", "seed")
-    return [a for k in keys for a in (f"--{k.replace('_', '-')}", str(getattr(args, k)))]
+    extra = ["--approximate", args.approximate] if args.approximate else []
+    return [a for k in keys for a in (f"--{k.replace('_', '-')}", str(getattr(args, k)))] + extra
 
 
 if __name__ == "__main__":

@@ -160,7 +160,7 @@ class RetrievalConfig:
         "auto"  # faiss index: auto (flat up to exact_max_images, then `approximate`) | flat (exact) | ivf | hnsw
     )
     exact_max_images: int = 50_000  # index = auto: exact search up to this many images (reports/bench/scale.md), count
-    approximate: str = "ivf"  # index = auto above exact_max_images: ivf (IndexIVFFlat) | hnsw (IndexHNSWFlat)
+    approximate: str = "hnsw"  # index = auto above exact_max_images: hnsw (IndexHNSWFlat, M 32) | ivf (IndexIVFFlat); hnsw had the higher recall at 10^5 and 10^6 (reports/bench/scale.md)
     ivf_nlist: int = 0  # IVF inverted lists (0 = 4 sqrt(N)), count
     ivf_nprobe: int = 16  # IVF lists searched per query (recall vs time, reports/bench/scale.md), count
     recall_sample: int = 1000  # approximate index: images also searched exactly to measure and log its recall, count

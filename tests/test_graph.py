@@ -42,6 +42,43 @@ def test_msf_ties_go_to_smallest_pair_whatever_the_input_order() -> None:
         assert kept == {(0, 1), (0, 3), (1, 2)}
 
 
+def kruskal_oracle(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """Textbook Kruskal: edges by weight descending, equal weights in ``order``, union-find."""
+    pos = np.empty(len(i), np.int64)
+    pos[order] = np.arange(len(i))
+    parent: dict[int, int] = {}
+
+    def root(v: int) -> int:
+        while parent.setdefault(v, v) != v:
+            v = parent[v]
+        return v
+
+    mask = np.zeros(len(i), bool)
+    for k in sorted(range(len(i)), key=lambda e: (-w[e], pos[e])):
+        a, b = root(int(i[k])), root(int(j[k]))
+        if a != b:
+            parent[a] = b
+            mask[k] = True
+    return mask
+
+
+def test_msf_equals_kruskal_with_ties_in_any_order() -> None:
+    # few distinct weights (many ties), sparse non-contiguous vertex ids, several components
+    rng = np.random.default_rng(3)
+    for trial in range(120):
+        nv = int(rng.integers(2, 50))
+        a, b = rng.integers(0, nv, (2, int(rng.integers(1, 150)))) * 7 + 3
+        pairs = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], 1), axis=0)
+        pairs = pairs[pairs[:, 0] < pairs[:, 1]]
+        if len(pairs) == 0:
+            continue
+        i, j = pairs[:, 0], pairs[:, 1]
+        w = rng.integers(1, 4, len(i)).astype(np.float64)
+        order = rng.permutation(len(i)) if trial % 2 else np.lexsort((j, i))
+        got = maximum_spanning_forest(i, j, w, order if trial % 2 else None)
+        assert (got == kruskal_oracle(i, j, w, order)).all(), trial
+
+
 def hand_graph() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # square 0-1-2-3 with a strong diagonal, a weak chord and an edge below tau
     return arrays([(0, 1, 100.0), (1, 2, 90.0), (2, 3, 80.0), (0, 3, 40.0), (0, 2, 95.0), (1, 3, 60.0), (3, 4, 10.0)])

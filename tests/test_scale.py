@@ -44,8 +44,9 @@ def oracle(route: int = 100, overlap: int = 3):
 def test_index_choice_by_n() -> None:
     assert choose_index(10, "auto", exact_max_images=100) == "flat"
     assert choose_index(100, "auto", exact_max_images=100) == "flat"
-    assert choose_index(101, "auto", exact_max_images=100) == "ivf"
-    assert choose_index(101, "auto", exact_max_images=100, approximate="hnsw") == "hnsw"
+    assert choose_index(101, "auto", exact_max_images=100) == "hnsw"
+    assert choose_index(101, "auto", exact_max_images=100, approximate="ivf") == "ivf"
+    assert choose_index(101, RetrievalConfig().index, 100, RetrievalConfig().approximate) == "hnsw"
     assert choose_index(10**6, "flat") == "flat" and choose_index(5, "hnsw") == "hnsw"
     assert choose_index(RetrievalConfig().exact_max_images, RetrievalConfig().index) == "flat"
     with pytest.raises(UserError, match=r"retrieval\.index"):

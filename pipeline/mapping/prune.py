@@ -67,31 +67,31 @@ def maximum_spanning_forest(i: np.ndarray, j: np.ndarray, w: np.ndarray, order: 
     """Boolean mask [E] of the edges in the maximum spanning forest (Kruskal, ties by (i, j)).
 
     i, j: [E] vertex ids with i < j, unique pairs; w: [E] weights; ``order``: the edge order that
-    breaks ties (default: by (i, j)). Kruskal over the edges sorted by weight (descending), equal
-    weights in ``order``, with a union-find: the ties follow ``order`` exactly (networkx's Kruskal,
+    breaks ties (default: by (i, j)). The edges are ranked by weight (descending), equal weights in
+    ``order``; the ranks 1..E are distinct, so the minimum spanning forest of the ranks
+    (``scipy.sparse.csgraph.minimum_spanning_tree``, on a sparse matrix over the vertices that occur)
+    is unique and is exactly Kruskal's maximum spanning forest with those ties (networkx's Kruskal,
     used before, visits equal weights in its adjacency order, which follows the vertex ids).
     """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
     n = len(i)
+    mask = np.zeros(n, bool)
+    if n == 0:
+        return mask
     if order is None:
         order = np.lexsort((j, i))
     pos = np.empty(n, np.int64)
     pos[np.asarray(order, np.int64)] = np.arange(n)
     seq = np.lexsort((pos, -np.asarray(w, np.float64)))
-    parent: dict[int, int] = {}
-
-    def root(v: int) -> int:
-        parent.setdefault(v, v)
-        while parent[v] != v:
-            parent[v] = parent[parent[v]]
-            v = parent[v]
-        return v
-
-    mask = np.zeros(n, bool)
-    for k in seq.tolist():
-        a, b = root(int(i[k])), root(int(j[k]))
-        if a != b:
-            parent[a] = b
-            mask[k] = True
+    rank = np.empty(n, np.float64)
+    rank[seq] = np.arange(1, n + 1)  # 1 = the heaviest edge; distinct, exact in float64 up to 2^53 edges
+    verts, inv = np.unique(np.concatenate([i, j]), return_inverse=True)
+    a, b = inv[:n], inv[n:]
+    m = len(verts)
+    tree = minimum_spanning_tree(coo_matrix((rank, (a, b)), shape=(m, m)).tocsr()).tocoo()
+    mask[seq[tree.data.astype(np.int64) - 1]] = True  # rank r is the edge seq[r - 1]
     return mask
 
 
@@ -202,15 +202,29 @@ def graph_stats(vertices: np.ndarray, edges: pd.DataFrame, seed: int = 0) -> dic
         rng = np.random.default_rng(seed)
         sources, estimated = sorted(rng.choice(nodes, size=_PATH_SAMPLES, replace=False).tolist()), True
     total, count, ecc = 0, 0, 0
-    for s in sources:
-        lengths = nx.single_source_shortest_path_length(sub, s)
-        total += sum(lengths.values())
-        count += len(lengths) - 1
-        ecc = max(ecc, max(lengths.values()))
+    for dist in _hop_distances(sub, nodes, sources):
+        total += int(dist.sum())
+        count += dist.shape[0] * (m - 1)
+        ecc = max(ecc, int(dist.max()))
     stats.update(avg_shortest_path=total / count if count else 0.0, diameter=int(ecc), paths_estimated=estimated)
     if estimated:
         stats["paths_note"] = f"estimated from {len(sources)} seeded BFS sources (diameter is a lower bound)"
     return stats
+
+
+def _hop_distances(sub: Any, nodes: list[int], sources: list[int], chunk: int = 256):
+    """Hop counts from ``sources`` to every vertex of the connected graph ``sub`` (vertices ``nodes``),
+    ``chunk`` sources at a time as [chunk x m] arrays (scipy's breadth-first shortest paths)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    pos = {v: k for k, v in enumerate(nodes)}
+    e = np.array([(pos[a], pos[b]) for a, b in sub.edges()], np.int64).reshape(-1, 2)
+    m = len(nodes)
+    adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m)).tocsr()
+    src = np.array([pos[v] for v in sources], np.int64)
+    for s in range(0, len(src), chunk):
+        yield shortest_path(adj, directed=False, unweighted=True, indices=src[s : s + chunk]).astype(np.int64)
 
 
 def _no_keypoints(cfg: BuildConfig, run: RunLayout, images: pd.DataFrame, isolated: list[int]) -> list[int]:

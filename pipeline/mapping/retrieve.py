@@ -21,8 +21,8 @@ paper's fallback 1.7 included. Without a cap (``max_per_image = 0``) it is a bat
 
 Index by N (:func:`choose_index`, ``retrieval.index``): ``auto`` (default) searches exactly
 (``IndexFlatL2``) up to ``exact_max_images`` images and with an approximate index
-(``retrieval.approximate``: ``ivf`` = ``IndexIVFFlat`` with ``ivf_nlist`` lists (0 = 4 sqrt(N)) and
-``ivf_nprobe`` probes, or ``hnsw`` = ``IndexHNSWFlat``) above; ``flat``, ``ivf`` and ``hnsw`` force
+(``retrieval.approximate``: ``hnsw`` = ``IndexHNSWFlat``, M 32, efSearch max(64, 2 k), the default;
+or ``ivf`` = ``IndexIVFFlat`` with ``ivf_nlist`` lists (0 = 4 sqrt(N)) and ``ivf_nprobe`` probes) above; ``flat``, ``ivf`` and ``hnsw`` force
 one. An approximate search is checked at build time: ``recall_sample`` seeded images are searched
 exactly as well and the recall of their final (radius-filtered, capped) neighbour lists is logged
 and stored in the candidates' metadata (:func:`approximate_recall`). Approximate indexes are built
@@ -198,7 +198,7 @@ _INDEXES = ("auto", "flat", "ivf", "hnsw")
 _KNN_BATCH = 16_384  # queries per FAISS search call (progress and bounded result memory)
 
 
-def choose_index(n: int, index: str = "auto", exact_max_images: int = 50_000, approximate: str = "ivf") -> str:
+def choose_index(n: int, index: str = "auto", exact_max_images: int = 50_000, approximate: str = "hnsw") -> str:
     """The FAISS index retrieval uses for ``n`` images: ``flat`` (exact), ``ivf`` or ``hnsw``.
 
     ``index = 'auto'``: exact up to ``exact_max_images`` images, ``approximate`` above; any other
