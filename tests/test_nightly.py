@@ -172,6 +172,46 @@ def test_incremental_equals_full_rebuild_with_pinned_calibration(base, tmp_path)
     assert_same_map(run, full)
 
 
+def _geometries(db_path: Path) -> dict[tuple[str, str], tuple]:
+    """Every two-view geometry of a COLMAP database keyed by image names: (config, inliers, F, E, H)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        name = {im.image_id: im.name for im in db.read_all_images()}
+        out = {}
+        for a, b in (pycolmap.pair_id_to_image_pair(p) for p in db.read_two_view_geometries()[0]):
+            g = db.read_two_view_geometry(a, b)
+            out[(name[a], name[b])] = (
+                int(g.config),
+                np.asarray(g.inlier_matches).tobytes(),
+                *(b"" if m is None else np.asarray(m, np.float64).tobytes() for m in (g.F, g.E, g.H)),
+            )
+        return out
+    finally:
+        db.close()
+
+
+def test_a_grown_run_exports_the_database_a_fresh_export_writes(base, tmp_path):
+    from pipeline.mapping import export
+
+    photos, run = _copy(base, tmp_path)
+    for name in ("a10.jpg", "a11.jpg"):
+        shutil.copy(base["spare"] / name, photos / name)
+    build.main(_cfg(), photos, run, feature_cache=base["cache"])
+    lay = RunLayout(run)
+    grown = read_json(lay.colmap_dir / "export.json")
+    assert 0 < grown["reused_geometries"] < grown["pairs"]  # the old pairs' geometry kept, the new estimated
+    fresh = tmp_path / "fresh"
+    shutil.copytree(run, fresh, symlinks=True)
+    (RunLayout(fresh).colmap_dir / "export.json").unlink()
+    RunLayout(fresh).colmap_db.unlink()
+    export.main(_cfg(), RunLayout(fresh))
+    assert read_json(RunLayout(fresh).colmap_dir / "export.json")["reused_geometries"] == 0
+    ours, theirs = _geometries(lay.colmap_db), _geometries(RunLayout(fresh).colmap_db)
+    assert len(ours) == grown["pairs"] and ours == theirs
+
+
 def test_recalibration_by_flag_and_by_growth(base, tmp_path):
     photos, run = _copy(base, tmp_path)
     build.main(_cfg(), photos, run, feature_cache=base["cache"], until="calibrate")

@@ -12,7 +12,11 @@
 * keypoints (original-image pixels, centre of the top-left pixel at (0.5, 0.5) as COLMAP wants);
 * for every exported pair: the inlier matches of its verification as matches, and a two-view
   geometry re-estimated on those inliers with ``pycolmap.estimate_two_view_geometry`` (config, F/E/H,
-  inlier matches). The matches come from the verification cache (the ``.npz`` beside each chunk, see
+  inlier matches). A pair whose two images (same content) and inlier matches are already in the
+  previous database of the RUN, written under the same export settings and camera, takes its
+  geometry from there instead of estimating it again (:class:`_Previous`: what a nightly build of a
+  grown archive re-estimates is its new pairs; the result is the same as a fresh export, tested).
+  The matches come from the verification cache (the ``.npz`` beside each chunk, see
   :mod:`pipeline.mapping.verify`); pairs without stored matches are matched again from the feature store.
 
 It streams: images and keypoints are written in one pass and not kept; the pairs are then written
@@ -170,6 +174,46 @@ def _geometry(cam_a: Any, kp_a: np.ndarray, cam_b: Any, kp_b: np.ndarray, inl: n
     return geom
 
 
+class _Previous:
+    """The RUN's previous COLMAP database, when its two-view geometries can be reused: written under
+    the same export config hash and camera (``camera`` of export.json), with each image's SHA-256
+    recorded. :meth:`geometry` gives a pair's stored geometry when both images have the same content
+    as then and the stored inlier matches are exactly ``inl``; None otherwise (estimate it)."""
+
+    def __init__(self, db: Any, ids: dict[int, int], sha: dict[int, str]) -> None:
+        self.db, self.ids, self.sha, self.reused = db, ids, sha, 0
+
+    @classmethod
+    def open(cls, run: RunLayout, stamp: Path, cfg_hash: str, known: dict[str, float] | None) -> _Previous | None:
+        import pycolmap
+
+        if not (run.colmap_db.is_file() and stamp.is_file()):
+            return None
+        try:
+            old = read_json(stamp)
+        except UserError:
+            return None
+        if old.get("_meta", {}).get("config_hash") != cfg_hash or "image_sha" not in old or old.get("camera") != known:
+            return None
+        ids = {int(k): int(v) for k, v in old.get("image_ids", {}).items()}
+        sha = {int(k): str(v) for k, v in old["image_sha"].items()}
+        return cls(pycolmap.Database.open(str(run.colmap_db)), ids, sha)
+
+    def geometry(self, i: int, j: int, sha_i: str, sha_j: str, inl: np.ndarray) -> Any:
+        if self.sha.get(i) != sha_i or self.sha.get(j) != sha_j or i not in self.ids or j not in self.ids:
+            return None
+        a, b = self.ids[i], self.ids[j]
+        if not (self.db.exists_matches(a, b) and self.db.exists_two_view_geometry(a, b)):
+            return None
+        if not np.array_equal(np.asarray(self.db.read_matches(a, b), np.int64), inl):
+            return None
+        self.reused += 1
+        return self.db.read_two_view_geometry(a, b)
+
+    def close(self) -> None:
+        self.db.close()
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Write run.colmap_db for the pairs of :func:`export_pairs`; returns its path."""
     import pandas as pd
@@ -195,6 +239,7 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             return run.colmap_db
     store = feature_store(cfg, run.features_dir, open_shards=OPEN_SHARDS)
     known = known_camera(run)
+    previous = _Previous.open(run, stamp, cfg_hash, known)
     image_root = run.images_root()
     run.colmap_dir.mkdir(parents=True, exist_ok=True)
     tmp_db = run.colmap_dir / ".database.db.tmp"
@@ -273,21 +318,27 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             if len(inl) == 0:
                 continue
             db.write_matches(db_id[i], db_id[j], inl.astype(np.uint32))
-            geom = _geometry(cams[i], keypoints(i), cams[j], keypoints(j), inl)
+            geom = previous.geometry(i, j, sha_of.get(i, ""), sha_of.get(j, ""), inl) if previous is not None else None
+            if geom is None:
+                geom = _geometry(cams[i], keypoints(i), cams[j], keypoints(j), inl)
             db.write_two_view_geometry(db_id[i], db_id[j], geom)
             written += 1
         n_images = db.num_images()
     finally:
         db.close()
+        if previous is not None:
+            previous.close()
     tmp_db.replace(run.colmap_db)
+    reused = previous.reused if previous is not None else 0
     log.info(
         "COLMAP database: %d images (focal: %s), %d verified pairs (export.pairs = %s; %d re-matched, "
-        "the rest from the verification cache)",
+        "the rest from the verification cache; %d two-view geometries from the previous database)",
         n_images,
         ", ".join(f"{v} {k}" for k, v in priors.items() if v),
         written,
         cfg.export.pairs,
         rematched,
+        reused,
     )
     write_json(
         stamp,
@@ -296,9 +347,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
             "pairs": written,
             "pairs_mode": str(cfg.export.pairs),
             "rematched_pairs": rematched,
+            "reused_geometries": reused,
             "known_camera": known is not None,
+            "camera": known,
             "focal_priors": priors,
             "image_ids": pd.Series(db_id).to_dict(),
+            "image_sha": {str(k): v for k, v in sha_of.items()},
         },
         config_hash=cfg_hash,
         input_fingerprint=fp,
