@@ -145,6 +145,11 @@ def main(dirs: list[Path], out: Path, worlds: list[Path] | None = None, figures:
         for r in runs:
             w = world_dirs.get(r["world"])
             if w is None:
+                log.warning(
+                    "navreport: no figures for world %s (%s): pass its dataset folder with --world",
+                    r["world"],
+                    r["variant"],
+                )
                 continue
             png = out / f"trajectories_{r['world']}_{r['variant']}.png"
             if contact_sheet(r, w, png):
