@@ -442,8 +442,9 @@ properties:
             description: 'index = auto: exact search up to this many images (reports/bench/scale.md), count'
           approximate:
             type: string
-            default: ivf
-            description: 'index = auto above exact_max_images: ivf (IndexIVFFlat) | hnsw (IndexHNSWFlat)'
+            default: hnsw
+            description: 'index = auto above exact_max_images: hnsw (IndexHNSWFlat, M 32) | ivf (IndexIVFFlat); hnsw had the
+              higher recall at 10^5 and 10^6 (reports/bench/scale.md)'
           ivf_nlist:
             type: integer
             default: 0
@@ -480,7 +481,7 @@ properties:
             description: bridge passes at most, each from the pieces still apart (bridge_k > 0), count
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
           ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''auto'', exact_max_images: ''int'' = 50000, approximate:
-          ''str'' = ''ivf'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
+          ''str'' = ''hnsw'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
           = 0, radius_scale: ''float'' = 1.0, exhaustive_below: ''int'' = 20, bridge_k: ''int'' = 0, bridge_rounds: ''int''
           = 1)'
       verify:
