@@ -184,6 +184,33 @@ def test_short_episode_succeeds_with_each_controller(world, agent, which) -> Non
         assert any(r["matches"] >= ctrl.min_matches for r in rows)
 
 
+@pytest.mark.parametrize("width_m", [0.5, 0.8, 1.2])
+@pytest.mark.parametrize("dt_s", [0.2, 0.5])
+def test_privileged_controller_turns_an_l_corner_without_touching_the_walls(width_m, dt_s) -> None:
+    # an L-shaped corridor (bottom row, then up the right side) for a 0.4 m robot; the goal is round
+    # the corner, so the geodesic's look-ahead points lie beyond the inner corner of the walls
+    res = 0.05
+    occ = np.ones((120, 120), np.uint8)
+    lo, w = round(0.5 / res), round(width_m / res)
+    occ[lo : lo + w, lo : round(5.5 / res)] = 0
+    occ[lo : round(5.5 / res), round(5.5 / res) - w : round(5.5 / res)] = 0
+    agent = Agent(None, occ, (0.0, 0.0), res, np.zeros((0, 2)), robot_radius_m=0.2)
+    ctrl = PrivilegedController(agent, step_s=dt_s)
+    goal = (5.5 - width_m / 2, 5.0, math.pi / 2)
+    agent.reset(1.0, 0.5 + width_m / 2, 0.0)
+    none = np.zeros((0, 2))
+    collisions, status = 0, ""
+    for _ in range(round(200 / dt_s)):
+        cmd = ctrl.act(Observation(none, none, np.zeros(0), np.zeros(0), agent.pose), Target(none, none, goal))
+        status = cmd.status
+        if status == "arrived":
+            break
+        collisions += agent.step(cmd.v, cmd.omega, dt_s)
+    x, y, _ = agent.pose
+    assert status == "arrived" and math.hypot(x - goal[0], y - goal[1]) <= ctrl.reached + 0.05, (x, y, status)
+    assert collisions == 0
+
+
 def test_unreachable_goal_ends_the_episode_with_a_reason() -> None:
     # two map components (0-1-2 and 3-4); the goal is in the other one: no path, no exception
     occ = np.zeros((30, 60), np.uint8)

@@ -278,7 +278,11 @@ class PrivilegedController:
     It reads the agent's occupancy grid (``clearance_m``, ``robot_radius_m``, ``origin_m``,
     ``resolution_m`` of :class:`pipeline.sim.rollout.Agent`), computes one geodesic distance field
     per goal cell (skimage MCP, cached) and steers towards the lowest-distance point on a circle of
-    ``lookahead_m`` around the robot; at the goal it turns in place to the goal's heading.
+    ``lookahead_m`` around the robot that it can reach in a straight line through free cells; when
+    the arc it would drive for one control period (``step_s``, the navigation's ``dt_s``; at least
+    half the look-ahead) leaves the free cells, it turns in place instead of driving (a blocked step
+    leaves the robot where it was, heading included, so driving into a corner would repeat
+    forever); at the goal it turns in place to the goal's heading.
     """
 
     def __init__(
@@ -291,6 +295,7 @@ class PrivilegedController:
         noise_w: float = 0.0,
         seed: int = 0,
         reached_m: float = 0.25,
+        step_s: float = 0.5,
     ) -> None:
         self.agent = agent
         self.max_v = float(max_speed_mps)
@@ -298,6 +303,7 @@ class PrivilegedController:
         self.lookahead = float(lookahead_m)
         self.noise_v, self.noise_w = float(noise_v), float(noise_w)
         self.reached = float(reached_m)
+        self.step_s = float(step_s)
         self.rng = np.random.default_rng(seed)
         self.free = np.asarray(agent.clearance_m) >= float(agent.robot_radius_m)
         self.origin = agent.origin_m
@@ -356,12 +362,38 @@ class PrivilegedController:
         best, heading = d_here, math.atan2(gy - y, gx - x)
         for a in np.linspace(-math.pi, math.pi, 24, endpoint=False):
             c = self.cell(x + self.lookahead * math.cos(a), y + self.lookahead * math.sin(a))
-            if c is not None and float(f[c]) < best:
+            # only points the robot can drive to in a straight line: a point beyond a wall's corner
+            # is geodesically closer but steers the robot into the corner
+            if c is not None and float(f[c]) < best and self._clear(x, y, a, self.lookahead):
                 best, heading = float(f[c]), float(a)
         err = _wrap(heading - yaw)
         omega = float(np.clip(2.0 * err, -self.max_w, self.max_w))
         v = self.max_v * max(0.0, math.cos(err)) ** 2
+        if v > 0.0 and not self._arc_clear(x, y, yaw, v, omega, max(v * self.step_s, 0.5 * self.lookahead)):
+            v = 0.0  # the arc ahead is blocked: turn in place (a blocked step would not turn the robot either)
         return v, omega, "drive"
+
+    def _arc_clear(self, x: float, y: float, yaw: float, v: float, omega: float, length: float) -> bool:
+        """True when the first ``length`` m of the unicycle arc of (v, omega) from (x, y, yaw) stay in free cells."""
+        k = omega / v  # curvature, 1/m
+        for s in np.arange(0.5 * self.res, length + 1e-9, 0.5 * self.res):
+            if abs(k) > 1e-9:
+                px = x + (math.sin(yaw + k * s) - math.sin(yaw)) / k
+                py = y - (math.cos(yaw + k * s) - math.cos(yaw)) / k
+            else:
+                px, py = x + s * math.cos(yaw), y + s * math.sin(yaw)
+            c = self.cell(px, py)
+            if c is None or not self.free[c]:
+                return False
+        return True
+
+    def _clear(self, x: float, y: float, a: float, length: float) -> bool:
+        """True when the straight segment of ``length`` m from (x, y) in direction ``a`` stays in free cells."""
+        for s in np.arange(0.5 * self.res, length + 1e-9, 0.5 * self.res):
+            c = self.cell(x + s * math.cos(a), y + s * math.sin(a))
+            if c is None or not self.free[c]:
+                return False
+        return True
 
     def act(self, obs: Observation, target: Target) -> Command:
         if target.pose is None or not all(math.isfinite(c) for c in target.pose):

@@ -493,6 +493,7 @@ def main(
         noise_v=cfg.control_noise_v,
         noise_w=cfg.control_noise_w,
         seed=cfg.seed,
+        step_s=cfg.dt_s,
     )
     controller: LocalController
     if cfg.controller == "image":
