@@ -246,14 +246,23 @@ def knn(
 
     ``kind`` flat (exact), ivf or hnsw; batched so the result is the only O(N * k) array.
     """
+    import faiss
+
     n = len(x)
     k = max(1, min(int(k), n))
-    index = _build_index(x, kind, k, nlist, nprobe, seed)
     q = np.arange(n) if queries is None else np.asarray(queries, np.int64)
     out = np.empty((len(q), k), np.int64)
+    base = np.ascontiguousarray(x, np.float32)
+    # flat: faiss.knn searches x in place, the labels of IndexFlatL2.search without the index's copy of N x D
+    index = None if kind == "flat" else _build_index(base, kind, k, nlist, nprobe, seed)
+
+    def search(rows: np.ndarray) -> np.ndarray:
+        xq = np.ascontiguousarray(base[rows])
+        return faiss.knn(xq, base, k)[1] if index is None else index.search(xq, k)[1]
+
     starts = range(0, len(q), _KNN_BATCH)
     for s in progress(starts, desc=f"retrieval ({kind})", total=len(starts), unit="batch"):
-        _, out[s : s + _KNN_BATCH] = index.search(np.ascontiguousarray(x[q[s : s + _KNN_BATCH]]), k)
+        out[s : s + _KNN_BATCH] = search(q[s : s + _KNN_BATCH])
     return out
 
 
