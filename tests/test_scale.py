@@ -73,6 +73,19 @@ def test_approximate_index_above_threshold_logs_recall_against_exact(caplog, app
     assert len(got & want) / len(want) >= 0.9
 
 
+def test_hnsw_search_and_construction_breadth_come_from_the_config() -> None:
+    from pipeline.mapping.retrieve import _build_index
+
+    x = planted(n=1500)
+    index = _build_index(x, "hnsw", 17, ef_search=160, ef_construction=80)
+    assert (index.hnsw.efSearch, index.hnsw.efConstruction) == (160, 80)
+    assert _build_index(x, "hnsw", 17).hnsw.efSearch == 64  # 0 = max(64, 2 k)
+    narrow = RetrievalConfig(exact_max_images=100, approximate="hnsw", recall_sample=500, hnsw_ef_search=1)
+    wide = replace(narrow, hnsw_ef_search=400, hnsw_ef_construction=200)
+    low, high = _retrieve(x, narrow, 1.0)[5], _retrieve(x, wide, 1.0)[5]
+    assert high["recall"] >= low["recall"] and high["recall"] >= 0.99
+
+
 def test_cap_bounds_output_even_at_the_fallback_radius() -> None:
     x = planted(n=2000)
     n, cap = len(x), 4

@@ -89,7 +89,18 @@ def bridge_pairs(cfg: BuildConfig, ids: np.ndarray, x: np.ndarray, comps: list[l
     groups = np.array([label.get(int(v), -1) for v in ids], np.int64)
     queries = np.flatnonzero(groups > 0)  # every image outside the largest component (0)
     kind = choose_index(len(ids), rc.index, rc.exact_max_images, rc.approximate)
-    q, c, d = knn_outside(x, groups, queries, rc.bridge_k, kind, nlist=rc.ivf_nlist, nprobe=rc.ivf_nprobe, seed=rc.seed)
+    q, c, d = knn_outside(
+        x,
+        groups,
+        queries,
+        rc.bridge_k,
+        kind,
+        nlist=rc.ivf_nlist,
+        nprobe=rc.ivf_nprobe,
+        seed=rc.seed,
+        ef_search=rc.hnsw_ef_search,
+        ef_construction=rc.hnsw_ef_construction,
+    )
     a, b = ids[q], ids[c]
     pairs = pd.DataFrame({"i": np.minimum(a, b), "j": np.maximum(a, b), "distance": d.astype(np.float32)})
     pairs = pairs.drop_duplicates(["i", "j"]).sort_values(["i", "j"], kind="stable").reset_index(drop=True)

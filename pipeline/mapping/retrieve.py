@@ -21,7 +21,8 @@ paper's fallback 1.7 included. Without a cap (``max_per_image = 0``) it is a bat
 
 Index by N (:func:`choose_index`, ``retrieval.index``): ``auto`` (default) searches exactly
 (``IndexFlatL2``) up to ``exact_max_images`` images and with an approximate index
-(``retrieval.approximate``: ``hnsw`` = ``IndexHNSWFlat``, M 32, efSearch max(64, 2 k), the default;
+(``retrieval.approximate``: ``hnsw`` = ``IndexHNSWFlat``, M 32, ``hnsw_ef_construction`` 40 and
+efSearch ``hnsw_ef_search`` (0 = max(64, 2 k)), the default;
 or ``ivf`` = ``IndexIVFFlat`` with ``ivf_nlist`` lists (0 = 4 sqrt(N)) and ``ivf_nprobe`` probes) above; ``flat``, ``ivf`` and ``hnsw`` force
 one. An approximate search is checked at build time: ``recall_sample`` seeded images are searched
 exactly as well and the recall of their final (radius-filtered, capped) neighbour lists is logged
@@ -213,8 +214,18 @@ def choose_index(n: int, index: str = "auto", exact_max_images: int = 50_000, ap
     return "flat" if n <= exact_max_images else approximate
 
 
-def _build_index(x: np.ndarray, kind: str, k: int, nlist: int = 0, nprobe: int = 16, seed: int = 0):
-    """A FAISS index over ``x`` [N x D] of ``kind`` flat | ivf | hnsw, ready to search for k neighbours."""
+def _build_index(
+    x: np.ndarray,
+    kind: str,
+    k: int,
+    nlist: int = 0,
+    nprobe: int = 16,
+    seed: int = 0,
+    ef_search: int = 0,
+    ef_construction: int = 40,
+):
+    """A FAISS index over ``x`` [N x D] of ``kind`` flat | ivf | hnsw, ready to search for k neighbours
+    (HNSW: M 32, ``ef_construction``, efSearch ``ef_search`` or, when 0, max(64, 2 k))."""
     import faiss
 
     n, dim = x.shape
@@ -222,7 +233,8 @@ def _build_index(x: np.ndarray, kind: str, k: int, nlist: int = 0, nprobe: int =
         index = faiss.IndexFlatL2(dim)
     elif kind == "hnsw":
         index = faiss.IndexHNSWFlat(dim, 32)
-        index.hnsw.efSearch = max(64, 2 * k)
+        index.hnsw.efConstruction = max(1, int(ef_construction))
+        index.hnsw.efSearch = int(ef_search) if ef_search > 0 else max(64, 2 * k)
     elif kind == "ivf":
         lists = int(nlist) if nlist > 0 else round(4 * float(np.sqrt(n)))
         lists = max(1, min(lists, n // 39))  # faiss wants >= 39 training points per list
@@ -240,7 +252,15 @@ def _build_index(x: np.ndarray, kind: str, k: int, nlist: int = 0, nprobe: int =
 
 
 def knn(
-    x: np.ndarray, k: int, kind: str = "flat", nlist: int = 0, nprobe: int = 16, seed: int = 0, queries=None
+    x: np.ndarray,
+    k: int,
+    kind: str = "flat",
+    nlist: int = 0,
+    nprobe: int = 16,
+    seed: int = 0,
+    queries=None,
+    ef_search: int = 0,
+    ef_construction: int = 40,
 ) -> np.ndarray:
     """FAISS neighbour labels ``[Q x k]`` (-1 = none) of the rows ``queries`` (default: all) of ``x`` among all of ``x``.
 
@@ -254,7 +274,7 @@ def knn(
     out = np.empty((len(q), k), np.int64)
     base = np.ascontiguousarray(x, np.float32)
     # flat: faiss.knn searches x in place, the labels of IndexFlatL2.search without the index's copy of N x D
-    index = None if kind == "flat" else _build_index(base, kind, k, nlist, nprobe, seed)
+    index = None if kind == "flat" else _build_index(base, kind, k, nlist, nprobe, seed, ef_search, ef_construction)
 
     def search(rows: np.ndarray) -> np.ndarray:
         xq = np.ascontiguousarray(base[rows])
@@ -275,6 +295,8 @@ def knn_outside(
     nlist: int = 0,
     nprobe: int = 16,
     seed: int = 0,
+    ef_search: int = 0,
+    ef_construction: int = 40,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each query row's ``k`` nearest rows of ``x`` [N x D] in another group (``groups`` [N], e.g. map
     components): (query rows, neighbour rows, exact L2 distances), nearest first, ties by row.
@@ -292,7 +314,7 @@ def knn_outside(
     if n < 2 or k <= 0 or len(queries) == 0:
         return empty, empty, np.zeros(0, np.float32)
     kk = max(1, min(int(k) + _SUPERSET_K, n))
-    index = _build_index(x, kind, kk, nlist, nprobe, seed)
+    index = _build_index(x, kind, kk, nlist, nprobe, seed, ef_search, ef_construction)
     rows, cols, dists = [], [], []
     for g in np.unique(groups[queries]):
         q = queries[groups[queries] == g]
@@ -455,7 +477,13 @@ def _retrieve(
     """
     n = len(x)
     kind = choose_index(n, rc.index, rc.exact_max_images, rc.approximate)
-    index_args = {"nlist": rc.ivf_nlist, "nprobe": rc.ivf_nprobe, "seed": rc.seed}
+    index_args = {
+        "nlist": rc.ivf_nlist,
+        "nprobe": rc.ivf_nprobe,
+        "seed": rc.seed,
+        "ef_search": rc.hnsw_ef_search,
+        "ef_construction": rc.hnsw_ef_construction,
+    }
     search: dict[str, Any] = {"index": kind, "images": n}
     radius = None
     if rc.mode == RetrievalMode.RADIUS:

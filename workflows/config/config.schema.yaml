@@ -453,6 +453,15 @@ properties:
             type: integer
             default: 16
             description: IVF lists searched per query (recall vs time, reports/bench/scale.md), count
+          hnsw_ef_search:
+            type: integer
+            default: 0
+            description: HNSW candidates kept while searching (recall vs time; 0 = max(64, 2 x the neighbours asked for)),
+              count
+          hnsw_ef_construction:
+            type: integer
+            default: 40
+            description: HNSW candidates kept while building the graph (faiss' default), count
           recall_sample:
             type: integer
             default: 1000
@@ -481,9 +490,9 @@ properties:
             description: bridge passes at most, each from the pieces still apart (bridge_k > 0), count
         description: 'RetrievalConfig(*, mode: ''RetrievalMode'' = <RetrievalMode.RADIUS: ''radius''>, k: ''int'' = 20, max_per_image:
           ''int'' = 8, min_per_image: ''int'' = 2, index: ''str'' = ''auto'', exact_max_images: ''int'' = 50000, approximate:
-          ''str'' = ''hnsw'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, recall_sample: ''int'' = 1000, seed: ''int''
-          = 0, radius_scale: ''float'' = 1.0, exhaustive_below: ''int'' = 20, bridge_k: ''int'' = 0, bridge_rounds: ''int''
-          = 1)'
+          ''str'' = ''hnsw'', ivf_nlist: ''int'' = 0, ivf_nprobe: ''int'' = 16, hnsw_ef_search: ''int'' = 0, hnsw_ef_construction:
+          ''int'' = 40, recall_sample: ''int'' = 1000, seed: ''int'' = 0, radius_scale: ''float'' = 1.0, exhaustive_below:
+          ''int'' = 20, bridge_k: ''int'' = 0, bridge_rounds: ''int'' = 1)'
       verify:
         type: object
         additionalProperties: false
