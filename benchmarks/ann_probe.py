@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from benchmarks.bench_scale import planted_descriptors  # noqa: E402
+from benchmarks.bench_scale import planted_descriptors
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,7 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         _, hits = index.search(x[q], 17)
         per = (time.perf_counter() - t) / len(q)
         recall = float(np.mean([len(set(exact[k]) & set(hits[k])) / 9 for k in range(len(q))]))
-        print(f"  nprobe {nprobe}: {per * 1e3:.3f} ms / query ({per * args.n:.0f} s for all {args.n:,}); recall {recall:.4f}")
+        print(
+            f"  nprobe {nprobe}: {per * 1e3:.3f} ms / query ({per * args.n:.0f} s for all {args.n:,}); recall {recall:.4f}"
+        )
     return 0
 
 

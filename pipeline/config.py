@@ -163,9 +163,7 @@ class RetrievalConfig:
     approximate: str = "hnsw"  # index = auto above exact_max_images: hnsw (IndexHNSWFlat, M 32) | ivf (IndexIVFFlat); hnsw had the higher recall at 10^5 and 10^6 (reports/bench/scale.md)
     ivf_nlist: int = 0  # IVF inverted lists (0 = 4 sqrt(N)), count
     ivf_nprobe: int = 16  # IVF lists searched per query (recall vs time, reports/bench/scale.md), count
-    hnsw_ef_search: int = (
-        0  # HNSW candidates kept while searching (recall vs time; 0 = max(64, 2 x the neighbours asked for)), count
-    )
+    hnsw_ef_search: int = 0  # HNSW candidates kept while searching (0 = max(64, 2 x neighbours asked)), count
     hnsw_ef_construction: int = 40  # HNSW candidates kept while building the graph (faiss' default), count
     recall_sample: int = 1000  # approximate index: images also searched exactly to measure and log its recall, count
     seed: int = 0  # seed of the IVF training sample / k-means and of the recall sample

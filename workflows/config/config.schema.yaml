@@ -456,8 +456,7 @@ properties:
           hnsw_ef_search:
             type: integer
             default: 0
-            description: HNSW candidates kept while searching (recall vs time; 0 = max(64, 2 x the neighbours asked for)),
-              count
+            description: HNSW candidates kept while searching (0 = max(64, 2 x neighbours asked)), count
           hnsw_ef_construction:
             type: integer
             default: 40
