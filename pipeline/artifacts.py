@@ -243,6 +243,19 @@ TABLES: dict[str, Table] = {
             C("distance", pa.float32(), "L2 distance between global descriptors."),
         ),
         _t(
+            "neighbours",
+            1,
+            "Exact retrieval's stored neighbour lists (RUN/neighbours.parquet), one row per accepted image in "
+            "path order: what the next build updates instead of searching everything again "
+            "(pipeline/mapping/neighbours.py). Its extra names the descriptor settings the lists hold for.",
+            C("image_id", pa.int32(), "The query image."),
+            C("sha256", pa.string(), "Its content when the list was computed (a changed file is searched again)."),
+            C("path", pa.string(), "Its path then (a renamed file is searched again: ties fall in path order)."),
+            C("complete", pa.bool_(), "True when the list holds every other image."),
+            C("neighbours", pa.list_(pa.int32()), "Nearest other images (image_id), nearest first, ties by path."),
+            C("distances", pa.list_(pa.float32()), "Their L2 distances between global descriptors."),
+        ),
+        _t(
             "verified",
             1,
             "Geometric verification of every candidate pair (verified.parquet). bridge.parquet holds the pairs "
@@ -714,6 +727,7 @@ class RunLayout:
     calibration_samples = property(lambda s: s.root / "calibration_samples.parquet")
     calibration_png = property(lambda s: s.root / "calibration.png")
     candidates = property(lambda s: s.root / "candidates.parquet")
+    neighbours = property(lambda s: s.root / "neighbours.parquet")  # exact retrieval's stored k-NN lists
     verify_chunks = property(lambda s: s.root / "verify_chunks")  # resumable chunk files
     verified = property(lambda s: s.root / "verified.parquet")
     edges = property(lambda s: s.root / "edges.parquet")

@@ -35,6 +35,11 @@ candidate (:func:`exhaustive_pairs`), as COLMAP and hloc advise for small sets: 
 about as much as the radius search's capped N * max_per_image there, and no true overlap is lost to a
 radius calibrated on few samples or to a vocabulary fitted on few images (docs/real.md).
 
+Nightly builds: exact capped retrieval (index ``flat``, radius with a cap or top-k) keeps every image's
+nearest neighbours in ``RUN/neighbours.parquet`` and reads the candidates off those lists; the next
+build searches only the new (changed, renamed) images against all and the old ones against the new,
+with the same candidates as a fresh search (:mod:`pipeline.mapping.neighbours`).
+
 Output ``candidates.parquet``: i < j, deduplicated, sorted by (i, j), with the L2 ``distance``.
 """
 
@@ -54,12 +59,19 @@ from pipeline.artifacts import (
     is_fresh,
     iter_batches,
     read_json,
+    read_meta,
     read_table,
     write_table,
 )
 from pipeline.config import ALGORITHM_VERSIONS, BuildConfig, RetrievalConfig, RetrievalMode, config_hash, to_dict
 from pipeline.errors import UserError
 from pipeline.log import progress
+from pipeline.mapping import neighbours
+from pipeline.mapping.neighbours import SUPERSET_K as _SUPERSET_K
+from pipeline.mapping.neighbours import exact_distances
+from pipeline.mapping.neighbours import rank_hits as _neighbour_lists
+
+_SUPERSET_RADIUS = 1e-4  # relative widening of the squared radius FAISS searches (exact test after)
 
 __all__ = [
     "approximate_recall",
@@ -139,51 +151,6 @@ def _finish(
     first = np.ones(len(a), bool)
     first[1:] = (a[1:] != a[:-1]) | (b[1:] != b[:-1])
     return a[first], b[first], d[first]
-
-
-def exact_distances(x: np.ndarray, a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
-    """L2 distances [P] of the pairs (a, b) of rows of ``x`` [N x D], in chunks of ``chunk`` pairs.
-
-    numpy's fixed-order reduction: the same bits whatever the thread count (unlike FAISS/BLAS).
-    """
-    out = np.empty(len(a), np.float32)
-    for s in range(0, len(a), chunk):
-        diff = x[a[s : s + chunk]] - x[b[s : s + chunk]]
-        out[s : s + chunk] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-    return out
-
-
-_SUPERSET_RADIUS = 1e-4  # relative widening of the squared radius FAISS searches (exact test after)
-_SUPERSET_K = 8  # extra neighbours top-k asks FAISS for before the exact re-ranking
-
-
-def _neighbour_lists(
-    x: np.ndarray, rows: np.ndarray, labels: np.ndarray, cap: int, r2: float | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Kept neighbours of the queries ``rows`` [B] among their FAISS hits ``labels`` [B x k] (-1 = none).
-
-    Every hit is re-scored exactly (:func:`exact_distances`); the query itself and -1 are dropped, then
-    the hits within squared radius ``r2`` (when given) are kept, nearest first (ties by index), at most
-    ``cap`` per query (0 = all). Returns (query rows, neighbour rows, L2 distances), grouped by query.
-    """
-    k = labels.shape[1] if labels.ndim == 2 else 0
-    q = np.repeat(np.asarray(rows, np.int64), k)
-    c = np.asarray(labels, np.int64).reshape(-1)
-    ok = (c >= 0) & (c != q)
-    q, c = q[ok], c[ok]
-    d = exact_distances(x, q, c)
-    if r2 is not None:
-        keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
-        q, c, d = q[keep], c[keep], d[keep]
-    order = np.lexsort((c, d, q))
-    q, c, d = q[order], c[order], d[order]
-    if cap > 0 and len(q):
-        first = np.ones(len(q), bool)
-        first[1:] = q[1:] != q[:-1]
-        start = np.maximum.accumulate(np.where(first, np.arange(len(q)), 0))
-        keep = np.arange(len(q)) - start < cap
-        q, c, d = q[keep], c[keep], d[keep]
-    return q, c, d
 
 
 def _cap_sorted(
@@ -528,6 +495,72 @@ def _retrieve(
     return a, b, d, what, radius, search
 
 
+def _needed(rc: RetrievalConfig) -> int:
+    """The longest neighbour list the candidates take: max(cap, min_per_image) or k."""
+    if rc.mode == RetrievalMode.RADIUS:
+        return max(int(rc.max_per_image), int(rc.min_per_image))
+    return int(rc.k)
+
+
+def _keeps_lists(n: int, rc: RetrievalConfig) -> bool:
+    """Exact capped retrieval keeps neighbour lists a later build updates (pipeline/mapping/neighbours.py)."""
+    capped = rc.max_per_image > 0 if rc.mode == RetrievalMode.RADIUS else rc.k > 0
+    return capped and choose_index(n, rc.index, rc.exact_max_images, rc.approximate) == "flat"
+
+
+def _select(lists: neighbours.Lists, cap: int, r2: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Undirected pairs (a < b) of each list's first ``cap`` entries within squared radius ``r2``."""
+    q, c, d = lists.q, lists.c, lists.d
+    if r2 is not None:
+        keep = d.astype(np.float64) ** 2 <= r2
+        q, c, d = q[keep], c[keep], d[keep]
+    q, c, d = neighbours.sorted_capped(q, c, d, cap, presorted=True)  # a filter keeps the order
+    return _finish([q], [c], [d])
+
+
+def _retrieve_from_lists(
+    run: RunLayout, ids: np.ndarray, x: np.ndarray, rc: RetrievalConfig, d_vpr: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, float | None, dict[str, Any]]:
+    """:func:`_retrieve` for exact capped retrieval, from the stored neighbour lists brought up to date
+    (only new images are searched against all, old ones against the new; pipeline/mapping/neighbours.py)."""
+    meta = read_meta(run.descriptors)
+    identity = {
+        "descriptors_config_hash": meta.get("config_hash"),
+        "encoder_fingerprint": meta.get("extra", {}).get("encoder_fingerprint"),
+        "algorithm": ALGORITHM_VERSIONS["retrieval"],
+    }
+    images = read_table(run.images, "images", columns=["image_id", "sha256", "path"]).to_pydict()
+    by_id = {int(i): (sha, p) for i, sha, p in zip(images["image_id"], images["sha256"], images["path"])}
+    keys = [(int(i), *by_id[int(i)]) for i in ids]
+    previous = neighbours.load(run.neighbours, identity)
+    lists, counts = neighbours.update(x, keys, _needed(rc), previous)
+    neighbours.save(run.neighbours, lists, keys, identity)
+    log.info(
+        "retrieval: %d images searched against all, %d against the %d new ones only, %d lists searched again "
+        "(cut short by removals), %d images left the stored lists",
+        counts["searched"],
+        counts["against_new"],
+        counts["searched"],
+        counts["re_searched"],
+        counts["removed"],
+    )
+    search: dict[str, Any] = {"index": "flat", "images": len(ids), "lists": counts}
+    radius = None
+    if rc.mode == RetrievalMode.RADIUS:
+        assert d_vpr is not None
+        radius = d_vpr * float(rc.radius_scale)
+        cap, keep_near = int(rc.max_per_image), max(0, int(rc.min_per_image))
+        what = f"radius {radius:.4f} (d_VPR {d_vpr:.4f} x {rc.radius_scale}), cap {cap}, index flat"
+        a, b, d = _select(lists, cap, _radius_r2(radius))
+        if keep_near > 0:
+            a, b, d = _union(a, b, d, *_select(lists, keep_near, None))
+            what += f", plus the {keep_near} nearest per image"
+    else:
+        a, b, d = _select(lists, int(rc.k), None)
+        what = f"top-{rc.k}, index flat"
+    return a, b, d, what, radius, search
+
+
 def main(cfg: BuildConfig, run: RunLayout) -> Path:
     """Write ``run.candidates`` from the run's descriptors (and calibration.json in radius mode)."""
     rc = cfg.retrieval
@@ -554,8 +587,12 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         a, b, d = exhaustive_pairs(x)
         radius, search = None, {"index": "exhaustive", "images": len(ids)}
         what = f"exhaustive ({len(ids)} images < retrieval.exhaustive_below = {rc.exhaustive_below})"
+    elif _keeps_lists(len(ids), rc):
+        a, b, d, what, radius, search = _retrieve_from_lists(run, ids, x, rc, d_vpr)
     else:
         a, b, d, what, radius, search = _retrieve(x, rc, d_vpr)
+    if mode_name == "exhaustive" or not _keeps_lists(len(ids), rc):
+        run.neighbours.unlink(missing_ok=True)  # lists of an earlier build: they would name removed images
     st = degree_stats(len(ids), a, b)
     log.info(
         "retrieval %s: %d candidate pairs over %d images; per image min %d / mean %.1f / max %d",
