@@ -172,6 +172,28 @@ def test_incremental_equals_full_rebuild_with_pinned_calibration(base, tmp_path)
     assert_same_map(run, full)
 
 
+def test_a_grown_build_updates_the_neighbour_lists_and_equals_a_full_rebuild(base, tmp_path):
+    """Exact retrieval on (exhaustive_below = 0): the grown night searches only the new images."""
+    from pipeline.artifacts import read_meta
+
+    photos, run = _copy(base, tmp_path)
+    cfg = build_config("fast", {**SETTINGS, "retrieval": {"exhaustive_below": 0, "max_per_image": 3}})
+    build.main(cfg, photos, run, feature_cache=base["cache"], force=True)  # other settings: the lists of the ten
+    assert read_meta(RunLayout(run).candidates)["extra"]["search"]["lists"]["searched"] == 10
+    for name in ("a10.jpg", "a11.jpg"):
+        shutil.copy(base["spare"] / name, photos / name)
+    (photos / "p04.jpg").unlink()
+    build.main(cfg, photos, run, feature_cache=base["cache"])
+    lists = read_meta(RunLayout(run).candidates)["extra"]["search"]["lists"]
+    assert (lists["searched"], lists["against_new"], lists["removed"]) == (2, 9, 1)
+
+    full = tmp_path / "full"
+    shutil.copytree(base["cache"], full / "features")
+    build.main(cfg, photos, full, calibration_file=RunLayout(run).calibration)
+    assert read_meta(RunLayout(full).candidates)["extra"]["search"]["lists"]["searched"] == 11
+    assert_same_map(run, full)
+
+
 def _geometries(db_path: Path) -> dict[tuple[str, str], tuple]:
     """Every two-view geometry of a COLMAP database keyed by image names: (config, inliers, F, E, H)."""
     import pycolmap
