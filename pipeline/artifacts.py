@@ -385,7 +385,8 @@ TABLES: dict[str, Table] = {
             C(
                 "status",
                 pa.string(),
-                "Controller state: drive, align, arrived, turn, search, blocked, kidnapped, idle.",
+                "Controller state: drive, align, arrived, turn, search, blocked, kidnapped, idle, no-path; "
+                "look-around (turning in place, navigate.lookaround_hops).",
             ),
             C("matches", pa.int32(), "Inlier matches with the target image (-1: privileged controller)."),
             C(

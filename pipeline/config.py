@@ -289,6 +289,7 @@ class NavigateConfig:
     success_prob: float = 0.5  # success when the belief on the goal node exceeds this
     success_radius_m: float = 1.0  # ... and the robot is within this geodesic distance of the goal image, m
     stop_at_goal_view: bool = False  # also stop when the controller arrives at the goal's view (not the paper)
+    confirm_goal_view: bool = True  # the belief's stop waits while the controller still sees the goal's view ahead, not yet reached (False = the paper: stop on the belief alone)
     dt_s: float = 0.5  # control period: one observation + belief update per step, s
     max_speed_mps: float = 0.5  # local controller top speed, m/s
     max_turn_radps: float = 1.5  # local controller top turn rate, rad/s
@@ -315,10 +316,10 @@ class NavigateConfig:
     control_noise_v: float = 0.05  # privileged controller: std of the noise on v, m/s
     control_noise_w: float = 0.15  # privileged controller: std of the noise on omega, rad/s
     min_matches: int = 15  # image controller: fewer inlier matches with the subgoal image = no overlap
-    turn_commit_rad: float = (
-        0.0  # image controller: a subgoal farther to the side is turned to in one direction (0 = off), rad
-    )
+    turn_commit_rad: float = 2.5  # image controller: a subgoal farther to the side (behind: its bearing's sign is ill-conditioned) is turned to in one direction (0 = off), rad
     no_path_patience: int = 10  # end the episode as 'unreachable' after this many steps without a path, steps
+    lookaround_hops: int = 0  # turn once in place when a replan's path is this many hops longer than the episode's shortest plan so far (0 = off, the paper), hops
+    lookaround_max: int = 2  # look-around turns per episode at most (lookaround_hops > 0), count
 
 
 @dataclass(frozen=True, kw_only=True)

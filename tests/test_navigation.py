@@ -17,8 +17,16 @@ from pipeline.mapping.descriptors.encode import encode_collection
 from pipeline.mapping.features.extract import extract
 from pipeline.replay.bpl import BPLFilter
 from pipeline.replay.control import ImageController, Observation, PrivilegedController, Target
-from pipeline.replay.navigation import EpisodeSpec, beams, intrinsics, run_episode, step_limit
-from pipeline.replay.plan import BASSPlanner
+from pipeline.replay.navigation import (
+    EpisodeSpec,
+    LookAround,
+    OracleLocalizer,
+    beams,
+    intrinsics,
+    run_episode,
+    step_limit,
+)
+from pipeline.replay.plan import BASSPlanner, Decision
 from pipeline.replay.transition import TransitionModel
 from pipeline.sim import dataset
 from pipeline.sim.rollout import Agent
@@ -240,6 +248,90 @@ def test_unreachable_goal_ends_the_episode_with_a_reason() -> None:
     assert not ep["success"] and ep["reason"] == "unreachable"
     assert ep["steps"] == cfg.no_path_patience and ep["spl"] == 0.0
     assert all(r["path_hops"] == 0 for r in rows)
+
+
+def _decision(path: list[int], replanned: bool) -> Decision:
+    return Decision(
+        path[0], path[min(2, len(path) - 1)], path, replanned, "off-path" if replanned else "", 1.0, 0.0, False
+    )
+
+
+def test_look_around_turns_once_when_the_plan_gets_longer_and_stops_at_a_shorter_one() -> None:
+    cfg = NavigateConfig(lookaround_hops=3, lookaround_max=2, dt_s=0.5)
+    look = LookAround(cfg, max_w=1.5)
+    assert look.turn_steps == math.ceil(2 * math.pi / 0.75)  # one full turn at the top turn rate
+    assert not look.update(_decision([0, 1, 2, 3], True), True)  # the first plan: 3 hops, the best so far
+    assert not look.update(_decision([1, 2, 3], True), True)  # shorter: best 2
+    assert not look.update(_decision([1, 2, 3, 4, 5], True), True)  # 4 hops: not 3 longer than 2
+    assert look.update(_decision([9, 8, 7, 6, 5, 4, 3], True), True)  # 6 hops >= 2 + 3: turn
+    turned = 1
+    while look.update(_decision([9, 8, 7, 6, 5, 4, 3], False), True):
+        turned += 1
+    assert turned == look.turn_steps and look.count == 1  # a whole turn, nothing shorter seen
+    assert look.update(_decision([8, 7, 6, 5, 4, 3], True), True)  # still >= best + 3: the second turn
+    assert look.update(_decision([8, 7, 6, 5, 4, 3], False), True)
+    assert not look.update(_decision([2, 3], True), True)  # a view with a shorter plan ends the turn
+    assert look.best == 1
+    assert not look.update(_decision(list(range(10)), True), True)  # limit of 2 turns reached
+    assert look.count == 2
+    look.reset()  # a kidnap: the record of plans starts again
+    assert not look.update(_decision(list(range(10)), True), True) and look.best == 9
+    off = LookAround(NavigateConfig(), max_w=1.5)  # lookaround_hops = 0: the paper, never turns
+    assert not off.update(_decision([0, 1], True), True) and not off.update(_decision(list(range(20)), True), True)
+
+
+class _AliasOnce(OracleLocalizer):
+    """The oracle, except that the first time the robot is within ``near`` of the goal view it
+    reports a view of the other chain (perceptual aliasing: a view whose plan runs round the loop)."""
+
+    def __init__(self, poses, agent, goal: int, alias: int, near: float) -> None:
+        super().__init__(poses, agent)
+        self.goal, self.alias, self.near, self.fired = goal, alias, near, False
+
+    def update(self, descriptor):
+        r = super().update(descriptor)
+        x, y, _ = self.agent.pose
+        if not self.fired and math.hypot(self.poses[self.goal, 0] - x, self.poses[self.goal, 1] - y) < self.near:
+            self.fired = True
+            b = np.zeros(len(self.poses))
+            b[self.alias] = 1.0
+            return type(r)(self.alias, 1.0, 0.0, 0.0, r.top5, b)
+        return r
+
+
+@pytest.mark.parametrize("lookaround", [0, 2])
+def test_a_look_around_recovers_from_a_view_whose_plan_leads_away(lookaround) -> None:
+    # a corridor with east-facing views 0..4 and west-facing views 5..9 at x = 0.5..4.5, the two
+    # chains joined only at the ends (an image graph links no opposite views); goal: view 3
+    occ = np.zeros((30, 60), np.uint8)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
+    xs = 0.5 + np.arange(5.0)
+    poses = np.array([(x, 1.5, 0.0) for x in xs] + [(x, 1.5, math.pi) for x in xs])
+    agent = Agent(None, occ, (0.0, 0.0), 0.1, poses[:, :2], robot_radius_m=0.15)
+    edges = [(k, k + 1) for k in range(4)] + [(5 + k, 6 + k) for k in range(4)] + [(0, 5), (4, 9)]
+    z = np.eye(10, dtype=np.float32)
+    g = _Graph(z, edges)
+    cfg = NavigateConfig(controller="privileged", lookaround_hops=lookaround, success_radius_m=0.5, replan_dwell=1)
+    loc = _AliasOnce(poses, agent, goal=3, alias=6, near=1.2)  # 6: 5 hops from the goal, the start 3
+    planner = BASSPlanner(g, loc, cfg)
+    ctrl = PrivilegedController(agent, noise_v=0.0, noise_w=0.0)
+    none = np.zeros((0, 2))
+
+    def sense():
+        return z[0], Observation(none, np.zeros((0, 128)), agent.ranges(beams()), beams(), agent.pose)
+
+    targets = [Target(none, np.zeros((0, 128)), tuple(p), k) for k, p in enumerate(poses)]
+    spec = EpisodeSpec(0, (0.6, 1.5, 0.0), tuple(poses[3]), "map", 3, 2.4, 80)
+    agent.reset(*spec.start)
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[3], z[3], spec, ctrl.distance, cfg
+    )
+    assert loc.fired and ep["success"], (ep, [(r["status"], r["map_vertex"], r["path_hops"]) for r in rows])
+    turning = [r for r in rows if r["status"] == "look-around"]
+    if lookaround:
+        assert ep["lookarounds"] == 1 and 0 < len(turning) < LookAround(cfg, ctrl.max_w).turn_steps
+    else:
+        assert ep["lookarounds"] == 0 and not turning
 
 
 def test_missing_goal_image_is_a_user_error(tmp_path: Path) -> None:

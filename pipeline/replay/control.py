@@ -146,7 +146,10 @@ class ImageController:
     stop_range_m: an obstacle closer than this (beyond the robot's radius) ahead stops it and
     turns it towards the freer side. commit_turn_rad: a subgoal farther to the side than this is
     turned to in place, in the direction chosen when the turn began, until a subgoal is within it
-    again (status ``turn``; default inf = off, ``navigate.turn_commit_rad``).
+    again (status ``turn``; ``navigate.turn_commit_rad``, inf = off). The default, 2.5 rad (143 deg),
+    commits only for subgoals behind the robot, where the sign of the estimated bearing flips between
+    frames and would hold the robot in a two-step cycle of left and right turns; a 1 rad commitment
+    kept it spinning (reports/navigation/README.md, second run).
     """
 
     def __init__(
@@ -163,7 +166,7 @@ class ImageController:
         slow_range_m: float = 0.7,
         mnn_max_ratio: float = 1.0,
         rotation_tol_deg: float = 1.2,
-        commit_turn_rad: float = math.inf,
+        commit_turn_rad: float = 2.5,
     ) -> None:
         self.K = np.asarray(K, dtype=np.float64)
         self.max_v = float(max_speed_mps)

@@ -12,8 +12,16 @@ One step of an episode (``dt_s`` of robot time):
    ``P[k* + Delta - 1] .. P[k* + 1]`` first; the subgoal ``v_g`` is the goal image itself;
 4. the agent moves (unicycle, occupancy-grid collisions).
 
+Look-around (``navigate.lookaround_hops`` > 0, off by default as in the paper): when a replan's path
+is that many hops longer than the shortest plan of the episode so far, the robot first turns once in
+place, the belief updated at every heading, and goes on as soon as a view gives a shorter plan
+(:class:`LookAround`): the remedy for reaching a place facing away from the view it looks for.
+
 The episode ends when the belief on the goal vertex exceeds ``success_prob`` (success when the
-robot is then within ``success_radius_m`` geodesic of the goal pose, else 'stopped-away'), when
+robot is then within ``success_radius_m`` geodesic of the goal pose, else 'stopped-away'); with
+``confirm_goal_view`` (the default; the paper stops on the belief alone) the controller must agree:
+while it still sees the goal image ahead and not yet reached (status drive or turn) the robot drives
+on towards it, and the episode ends when it arrives or aligns there, or loses the view. It also ends when
 no path exists for ``no_path_patience`` steps ('unreachable'), or at the step limit
 (``step_factor`` x geodesic / (max speed x dt) + ``step_slack``).
 
@@ -58,6 +66,7 @@ from pipeline.replay.plan import BASSPlanner, components
 
 __all__ = [
     "EpisodeSpec",
+    "LookAround",
     "OracleLocalizer",
     "beams",
     "main",
@@ -127,6 +136,7 @@ def run_episode(
     reason, success = "step-limit", False
     pre_kidnap, ref = 0.0, spec.geodesic_m
     decision = None
+    look = LookAround(cfg, controller.max_w)
     for step in range(spec.max_steps):
         t0 = time.perf_counter()
         desc, obs = sense()
@@ -134,6 +144,7 @@ def run_episode(
         x, y, yaw = agent.pose
         no_path = no_path + 1 if not planner.path else 0
         cmd, target_v = Command(0.0, 0.0, "idle"), decision.subgoal
+        turning = look.update(decision, bool(planner.path)) and step != spec.kidnap_step
         d_goal = distance(x, y, spec.goal[0], spec.goal[1])
         row: dict[str, Any] = {"step": step, "x_m": x, "y_m": y, "yaw_rad": yaw}
         row.update(
@@ -152,7 +163,14 @@ def run_episode(
         else:
             row["loc_error_m"] = math.nan
         steps = step + 1
-        if decision.done:
+        approach = None
+        if decision.done and cfg.confirm_goal_view and planner.path:
+            # the belief says "goal": the controller confirms it, going on while it still sees the
+            # goal's view ahead and not yet reached (a view seen from a metre away looks alike)
+            approach = controller.act(obs, goal_target)
+            if approach.status not in ("drive", "turn"):
+                approach = None
+        if decision.done and approach is None:
             success = d_goal <= cfg.success_radius_m
             reason = "success" if success else "stopped-away"
             rows.append(_finish_row(row, cmd, target_v, False, t0))
@@ -168,6 +186,17 @@ def run_episode(
             kx, ky, _ = spec.kidnap_pose
             ref = pre_kidnap + distance(kx, ky, spec.goal[0], spec.goal[1])
             cmd = Command(0.0, 0.0, "kidnapped")
+            look.reset()
+        elif approach is not None:  # confirming the goal: drive on to its view
+            cmd, target_v = approach, planner.goal
+            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
+            collisions += int(collided)
+            nx_, ny_, _ = agent.pose
+            length += math.hypot(nx_ - x, ny_ - y)
+        elif turning:  # look around: one turn in place, the belief updated at every heading
+            cmd = Command(0.0, look.omega, "look-around")
+            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
+            collisions += int(collided)
         elif planner.path:
             cmd, target_v = _command(planner, decision, controller, obs, target_of, goal_target)
             if cfg.stop_at_goal_view and target_v == planner.goal and cmd.status == "arrived":
@@ -199,9 +228,58 @@ def run_episode(
         "max_steps": spec.max_steps,
         "goal_vertex": planner.goal,
         "kidnapped": spec.kidnap_step >= 0,
+        "lookarounds": look.count,
         "step_s_mean": float(np.mean([r["step_s"] for r in rows])) if rows else math.nan,
     }
     return episode, rows
+
+
+class LookAround:
+    """Turn round at a place whose views the robot no longer sees (``navigate.lookaround_hops``).
+
+    Two views of one place facing opposite ways share no content, so an image graph has no edge
+    between them: a robot that reaches the goal's place facing away is localized on a view whose
+    plan runs round a loop, and drives away from the goal it reached. When a replan's path is
+    ``lookaround_hops`` or more hops longer than the shortest plan of the episode so far, the robot
+    turns once in place (``ceil(2 pi / (max_turn x dt))`` steps), updating the belief at every
+    heading; it stops turning as soon as a replan gives a path shorter than the one that started the
+    turn. At most ``lookaround_max`` turns per episode; a kidnap resets the record. Only what the
+    robot observes (its own plan) starts a turn: no pose is used.
+    """
+
+    def __init__(self, cfg: NavigateConfig, max_w: float) -> None:
+        self.margin = int(cfg.lookaround_hops)
+        self.limit = int(cfg.lookaround_max)
+        self.omega = float(max_w)
+        self.turn_steps = math.ceil(2 * math.pi / max(1e-9, abs(max_w) * cfg.dt_s))
+        self.count = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self.best = math.inf  # fewest hops of any plan this episode (since the last kidnap)
+        self.left = 0  # steps of the current turn still to go
+        self.trigger = math.inf  # hops of the plan that started the current turn
+
+    def update(self, decision: Any, has_path: bool) -> bool:
+        """True when this step turns in place."""
+        if self.margin <= 0 or not has_path:
+            return False
+        hops = len(decision.path) - 1
+        if self.left > 0:
+            if decision.replanned and hops < self.trigger:
+                self.left = 0  # a view with a shorter plan: go on from here
+                self.best = min(self.best, hops)
+                return False
+            self.left -= 1
+            return True
+        if decision.replanned:
+            if hops >= self.best + self.margin and self.count < self.limit:
+                self.count += 1
+                self.trigger = hops
+                self.left = self.turn_steps - 1
+                return True
+            self.best = min(self.best, hops)
+        return False
 
 
 def _finish_row(row: dict[str, Any], cmd: Command, target_v: int, collided: bool, t0: float) -> dict[str, Any]:
@@ -616,6 +694,9 @@ def summarize(ep: dict[str, list], traj: dict[str, list]) -> dict[str, Any]:
         "replans_mean": float(np.mean(ep["replans"])) if s.size else math.nan,
         "steps_mean": float(np.mean(ep["steps"])) if s.size else math.nan,
         "step_s_mean": float(np.mean(traj["step_s"])) if traj["step_s"] else math.nan,
+        "lookaround_steps_mean": float(sum(st == "look-around" for st in traj["status"]) / s.size)
+        if s.size
+        else math.nan,
         "reasons": {r: int(sum(1 for x in ep["reason"] if x == r)) for r in sorted(set(ep["reason"]))},
     }
 

@@ -848,6 +848,11 @@ properties:
         type: boolean
         default: false
         description: also stop when the controller arrives at the goal's view (not the paper)
+      confirm_goal_view:
+        type: boolean
+        default: true
+        description: 'the belief''s stop waits while the controller still sees the goal''s view ahead, not yet reached (False
+          = the paper: stop on the belief alone)'
       dt_s:
         type: number
         default: 0.5
@@ -945,11 +950,22 @@ properties:
         description: 'image controller: fewer inlier matches with the subgoal image = no overlap'
       turn_commit_rad:
         type: number
-        default: 0.0
+        default: 2.5
+        description: 'image controller: a subgoal farther to the side (behind: its bearing''s sign is ill-conditioned) is
+          turned to in one direction (0 = off), rad'
       no_path_patience:
         type: integer
         default: 10
         description: end the episode as 'unreachable' after this many steps without a path, steps
+      lookaround_hops:
+        type: integer
+        default: 0
+        description: turn once in place when a replan's path is this many hops longer than the episode's shortest plan so
+          far (0 = off, the paper), hops
+      lookaround_max:
+        type: integer
+        default: 2
+        description: look-around turns per episode at most (lookaround_hops > 0), count
     description: BASS navigation (pipeline.config.NavigateConfig).
   evaluate:
     type: object
