@@ -289,6 +289,7 @@ class NavigateConfig:
     success_prob: float = 0.5  # success when the belief on the goal node exceeds this
     success_radius_m: float = 1.0  # ... and the robot is within this geodesic distance of the goal image, m
     stop_at_goal_view: bool = False  # also stop when the controller arrives at the goal's view (not the paper)
+    goal_lock: bool = True  # a controller aligning at the goal's place keeps the goal as its target (up to one turn) and the episode ends when it arrives (False = the paper), whatever a replan says meanwhile
     confirm_goal_view: bool = True  # the belief's stop waits while the controller still sees the goal's view ahead, not yet reached (False = the paper: stop on the belief alone)
     dt_s: float = 0.5  # control period: one observation + belief update per step, s
     max_speed_mps: float = 0.5  # local controller top speed, m/s

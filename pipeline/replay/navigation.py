@@ -21,7 +21,10 @@ The episode ends when the belief on the goal vertex exceeds ``success_prob`` (su
 robot is then within ``success_radius_m`` geodesic of the goal pose, else 'stopped-away'); with
 ``confirm_goal_view`` (the default; the paper stops on the belief alone) the controller must agree:
 while it still sees the goal image ahead and not yet reached (status drive or turn) the robot drives
-on towards it, and the episode ends when it arrives or aligns there, or loses the view. It also ends when
+on towards it, and the episode ends when it arrives or aligns there, or loses the view. With
+``goal_lock`` (the default; not the paper's) a controller that reports ``align`` towards the goal
+image (at its place, turning to its heading) keeps the goal as its target for up to one full turn,
+whatever the plan says meanwhile, and the episode ends when it arrives there. It also ends when
 no path exists for ``no_path_patience`` steps ('unreachable'), or at the step limit
 (``step_factor`` x geodesic / (max speed x dt) + ``step_slack``).
 
@@ -137,6 +140,8 @@ def run_episode(
     pre_kidnap, ref = 0.0, spec.geodesic_m
     decision = None
     look = LookAround(cfg, controller.max_w)
+    lock_left = 0  # goal lock: steps the goal stays the target after the controller aligned at its place
+    lock_steps = math.ceil(2 * math.pi / max(1e-9, controller.max_w * cfg.dt_s)) + 2
     for step in range(spec.max_steps):
         t0 = time.perf_counter()
         desc, obs = sense()
@@ -187,6 +192,18 @@ def run_episode(
             ref = pre_kidnap + distance(kx, ky, spec.goal[0], spec.goal[1])
             cmd = Command(0.0, 0.0, "kidnapped")
             look.reset()
+        elif lock_left > 0 and planner.path:  # at the goal's place: finish turning to its view
+            lock_left -= 1
+            cmd, target_v = controller.act(obs, goal_target), planner.goal
+            if cmd.status == "arrived":
+                success = d_goal <= cfg.success_radius_m
+                reason = "success" if success else "stopped-away"
+                rows.append(_finish_row(row, cmd, target_v, False, t0))
+                break
+            if cmd.status in ("search", "drive"):
+                lock_left = 0  # lost the goal's view, or no longer at its place: the plan leads again
+            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
+            collisions += int(collided)
         elif approach is not None:  # confirming the goal: drive on to its view
             cmd, target_v = approach, planner.goal
             collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
@@ -199,6 +216,8 @@ def run_episode(
             collisions += int(collided)
         elif planner.path:
             cmd, target_v = _command(planner, decision, controller, obs, target_of, goal_target)
+            if cfg.goal_lock and target_v == planner.goal and cmd.status == "align":
+                lock_left = lock_steps  # at the goal's place: a replan must not take the robot away now
             if cfg.stop_at_goal_view and target_v == planner.goal and cmd.status == "arrived":
                 success = d_goal <= cfg.success_radius_m  # the controller sees the goal image's view
                 reason = "success" if success else "stopped-away"

@@ -848,6 +848,11 @@ properties:
         type: boolean
         default: false
         description: also stop when the controller arrives at the goal's view (not the paper)
+      goal_lock:
+        type: boolean
+        default: true
+        description: a controller aligning at the goal's place keeps the goal as its target (up to one turn) and the episode
+          ends when it arrives (False = the paper), whatever a replan says meanwhile
       confirm_goal_view:
         type: boolean
         default: true
