@@ -15,7 +15,7 @@ from pipeline.config import BuildConfig, LocalizeConfig, NavigateConfig, SimConf
 from pipeline.errors import UserError
 from pipeline.mapping.descriptors.encode import encode_collection
 from pipeline.mapping.features.extract import extract
-from pipeline.replay.bpl import BPLFilter
+from pipeline.replay.bpl import BPLFilter, StepResult
 from pipeline.replay.control import ImageController, Observation, PrivilegedController, Target
 from pipeline.replay.navigation import (
     EpisodeSpec,
@@ -332,6 +332,63 @@ def test_a_look_around_recovers_from_a_view_whose_plan_leads_away(lookaround) ->
         assert ep["lookarounds"] == 1 and 0 < len(turning) < LookAround(cfg, ctrl.max_w).turn_steps
     else:
         assert ep["lookarounds"] == 0 and not turning
+
+
+class _AliasWhileAligning(OracleLocalizer):
+    """The nearest view facing within 45 degrees of the robot, except that once the robot has turned
+    0.3 rad away from east within ``near`` of the goal view's place it reports view ``alias`` (a
+    replan while the controller aligns at the goal, as when a turn at the place shows other views)."""
+
+    def __init__(self, poses, agent, goal: int, alias: int, near: float) -> None:
+        super().__init__(poses, agent)
+        self.goal, self.alias, self.near = goal, alias, near
+
+    def update(self, descriptor):
+        x, y, yaw = self.agent.pose
+        v = self.alias
+        if math.hypot(self.poses[self.goal, 0] - x, self.poses[self.goal, 1] - y) >= self.near or abs(yaw) < 0.3:
+            d = np.hypot(self.poses[:, 0] - x, self.poses[:, 1] - y)
+            v = int(np.argmin(np.where(np.cos(self.poses[:, 2] - yaw) >= math.cos(math.pi / 4), d, np.inf)))
+        b = np.zeros(len(self.poses))
+        b[v] = 1.0
+        return StepResult(v, 1.0, 0.0, 0.0, np.array([v] * 5), b)
+
+
+@pytest.mark.parametrize("lock", [False, True])
+def test_the_goal_lock_finishes_the_turn_at_the_goal_whatever_a_replan_says(lock) -> None:
+    # east-facing views 0..2 at x = 0.5..2.5, the goal view 3 at x = 3.5 facing north (+y), a loop of
+    # west-facing views 4..8 at x = 0.5..4.5 joined at the left end: view 8 is 8 hops from the goal
+    occ = np.zeros((40, 60), np.uint8)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
+    poses = np.array(
+        [(0.5, 1.5, 0.0), (1.5, 1.5, 0.0), (2.5, 1.5, 0.0), (3.5, 1.5, math.pi / 2)]
+        + [(0.5 + k, 1.5, math.pi) for k in range(5)]
+    )
+    agent = Agent(None, occ, (0.0, 0.0), 0.1, poses[:, :2], robot_radius_m=0.15)
+    edges = [(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (6, 7), (7, 8), (0, 4)]
+    z = np.eye(9, dtype=np.float32)
+    cfg = NavigateConfig(controller="privileged", goal_lock=lock, success_radius_m=0.5)
+    loc = _AliasWhileAligning(poses, agent, goal=3, alias=8, near=0.35)
+    planner = BASSPlanner(_Graph(z, edges), loc, cfg)
+    ctrl = PrivilegedController(agent, noise_v=0.0, noise_w=0.0)
+    none = np.zeros((0, 2))
+
+    def sense():
+        return z[0], Observation(none, np.zeros((0, 128)), agent.ranges(beams()), beams(), agent.pose)
+
+    targets = [Target(none, np.zeros((0, 128)), tuple(p), k) for k, p in enumerate(poses)]
+    spec = EpisodeSpec(0, (0.6, 1.5, 0.0), tuple(poses[3]), "map", 3, 2.9, 50)
+    agent.reset(*spec.start)
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[3], z[3], spec, ctrl.distance, cfg
+    )
+    trace = [(r["status"], r["map_vertex"], r["target"], round(r["goal_distance_m"], 2)) for r in rows]
+    assert any(r["status"] == "align" and r["target"] == 3 for r in rows), trace  # it reached the goal's place
+    assert any(r["map_vertex"] == 8 for r in rows), trace  # ... and the alias replanned while it turned there
+    if lock:
+        assert ep["success"] and rows[-1]["status"] == "arrived", trace
+    else:
+        assert not ep["success"], trace  # the replan took it away from the goal it had reached
 
 
 def test_missing_goal_image_is_a_user_error(tmp_path: Path) -> None:
