@@ -155,12 +155,18 @@ def test_a_grown_run_retrieves_the_candidates_of_a_fresh_one(tmp_path, mode):
     assert len(_candidates(full)) > len(items)
 
 
-def test_a_new_radius_reuses_the_lists_without_searching(tmp_path):
-    pool = _pool(3, 200)
+def _first_build(tmp_path: Path, seed: int, images: int, d_vpr: float):
+    """The first retrieval of ``images`` images on ``tmp_path/run``: (config, pool, items, layout)."""
+    pool = _pool(seed, 2 * images + 20)
     cfg = build_config("fast", {"retrieval": {"exhaustive_below": 0, "index": "flat"}})
-    items = [(i, f"sha{i}", f"img{i:03d}.jpg", i) for i in range(80)]
-    lay = _write_run(tmp_path / "run", items, pool, d_vpr=0.8)
+    items = [(i, f"sha{i}", f"img{i:03d}.jpg", i) for i in range(images)]
+    lay = _write_run(tmp_path / "run", items, pool, d_vpr=d_vpr)
     retrieve.main(cfg, lay)
+    return cfg, pool, items, lay
+
+
+def test_a_new_radius_reuses_the_lists_without_searching(tmp_path):
+    cfg, _, _, lay = _first_build(tmp_path, seed=3, images=80, d_vpr=0.8)
     write_json(lay.calibration, {"tau": 10.0, "d_vpr": 1.1})  # recalibrated
     retrieve.main(cfg, lay)
     lists = read_meta(lay.candidates)["extra"]["search"]["lists"]
@@ -173,11 +179,7 @@ def test_a_new_radius_reuses_the_lists_without_searching(tmp_path):
 
 
 def test_lists_of_other_descriptor_settings_are_not_reused(tmp_path):
-    pool = _pool(4, 100)
-    cfg = build_config("fast", {"retrieval": {"exhaustive_below": 0, "index": "flat"}})
-    items = [(i, f"sha{i}", f"img{i:03d}.jpg", i) for i in range(40)]
-    lay = _write_run(tmp_path / "run", items, pool, d_vpr=0.9)
-    retrieve.main(cfg, lay)
+    cfg, pool, items, lay = _first_build(tmp_path, seed=4, images=40, d_vpr=0.9)
     other = [(i, sha, path, v + 50) for i, sha, path, v in items]  # same images, other descriptors
     lay = _write_run(tmp_path / "run", other, pool, d_vpr=0.9)
     t = read_table(lay.descriptors, "descriptors")

@@ -299,33 +299,49 @@ class _AliasOnce(OracleLocalizer):
         return r
 
 
+def _corridor_episode(rows_cells, poses, edges, cfg, make_localizer, start, goal, geodesic_m, max_steps):
+    """One privileged episode in a walled rectangle (0.1 m cells) over a map of one-hot views at
+    ``poses``: (episode, rows, localizer, controller)."""
+    occ = np.zeros(rows_cells, np.uint8)
+    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
+    agent = Agent(None, occ, (0.0, 0.0), 0.1, poses[:, :2], robot_radius_m=0.15)
+    z = np.eye(len(poses), dtype=np.float32)
+    loc = make_localizer(agent)
+    planner = BASSPlanner(_Graph(z, edges), loc, cfg)
+    ctrl = PrivilegedController(agent, noise_v=0.0, noise_w=0.0)
+    none, desc = np.zeros((0, 2)), np.zeros((0, 128))
+
+    def sense():
+        return z[0], Observation(none, desc, agent.ranges(beams()), beams(), agent.pose)
+
+    targets = [Target(none, desc, tuple(p), k) for k, p in enumerate(poses)]
+    spec = EpisodeSpec(0, start, tuple(poses[goal]), "map", goal, geodesic_m, max_steps)
+    agent.reset(*start)
+    ep, rows = run_episode(
+        planner, agent, ctrl, sense, lambda v: targets[v], targets[goal], z[goal], spec, ctrl.distance, cfg
+    )
+    return ep, rows, loc, ctrl
+
+
 @pytest.mark.parametrize("lookaround", [0, 2])
 def test_a_look_around_recovers_from_a_view_whose_plan_leads_away(lookaround) -> None:
     # a corridor with east-facing views 0..4 and west-facing views 5..9 at x = 0.5..4.5, the two
     # chains joined only at the ends (an image graph links no opposite views); goal: view 3
-    occ = np.zeros((30, 60), np.uint8)
-    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
     xs = 0.5 + np.arange(5.0)
     poses = np.array([(x, 1.5, 0.0) for x in xs] + [(x, 1.5, math.pi) for x in xs])
-    agent = Agent(None, occ, (0.0, 0.0), 0.1, poses[:, :2], robot_radius_m=0.15)
     edges = [(k, k + 1) for k in range(4)] + [(5 + k, 6 + k) for k in range(4)] + [(0, 5), (4, 9)]
-    z = np.eye(10, dtype=np.float32)
-    g = _Graph(z, edges)
     cfg = NavigateConfig(controller="privileged", lookaround_hops=lookaround, success_radius_m=0.5, replan_dwell=1)
-    loc = _AliasOnce(poses, agent, goal=3, alias=6, near=1.2)  # 6: 5 hops from the goal, the start 3
-    planner = BASSPlanner(g, loc, cfg)
-    ctrl = PrivilegedController(agent, noise_v=0.0, noise_w=0.0)
-    none = np.zeros((0, 2))
-
-    def sense():
-        return z[0], Observation(none, np.zeros((0, 128)), agent.ranges(beams()), beams(), agent.pose)
-
-    targets = [Target(none, np.zeros((0, 128)), tuple(p), k) for k, p in enumerate(poses)]
-    spec = EpisodeSpec(0, (0.6, 1.5, 0.0), tuple(poses[3]), "map", 3, 2.4, 80)
-    agent.reset(*spec.start)
-    ep, rows = run_episode(
-        planner, agent, ctrl, sense, lambda v: targets[v], targets[3], z[3], spec, ctrl.distance, cfg
-    )
+    ep, rows, loc, ctrl = _corridor_episode(
+        (30, 60),
+        poses,
+        edges,
+        cfg,
+        lambda agent: _AliasOnce(poses, agent, goal=3, alias=6, near=1.2),
+        (0.6, 1.5, 0.0),
+        3,
+        2.4,
+        80,
+    )  # alias 6: 5 hops from the goal, the start 3
     assert loc.fired and ep["success"], (ep, [(r["status"], r["map_vertex"], r["path_hops"]) for r in rows])
     turning = [r for r in rows if r["status"] == "look-around"]
     if lookaround:
@@ -358,29 +374,22 @@ class _AliasWhileAligning(OracleLocalizer):
 def test_the_goal_lock_finishes_the_turn_at_the_goal_whatever_a_replan_says(lock) -> None:
     # east-facing views 0..2 at x = 0.5..2.5, the goal view 3 at x = 3.5 facing north (+y), a loop of
     # west-facing views 4..8 at x = 0.5..4.5 joined at the left end: view 8 is 8 hops from the goal
-    occ = np.zeros((40, 60), np.uint8)
-    occ[0, :] = occ[-1, :] = occ[:, 0] = occ[:, -1] = 1
     poses = np.array(
         [(0.5, 1.5, 0.0), (1.5, 1.5, 0.0), (2.5, 1.5, 0.0), (3.5, 1.5, math.pi / 2)]
         + [(0.5 + k, 1.5, math.pi) for k in range(5)]
     )
-    agent = Agent(None, occ, (0.0, 0.0), 0.1, poses[:, :2], robot_radius_m=0.15)
     edges = [(0, 1), (1, 2), (2, 3), (4, 5), (5, 6), (6, 7), (7, 8), (0, 4)]
-    z = np.eye(9, dtype=np.float32)
     cfg = NavigateConfig(controller="privileged", goal_lock=lock, success_radius_m=0.5)
-    loc = _AliasWhileAligning(poses, agent, goal=3, alias=8, near=0.35)
-    planner = BASSPlanner(_Graph(z, edges), loc, cfg)
-    ctrl = PrivilegedController(agent, noise_v=0.0, noise_w=0.0)
-    none = np.zeros((0, 2))
-
-    def sense():
-        return z[0], Observation(none, np.zeros((0, 128)), agent.ranges(beams()), beams(), agent.pose)
-
-    targets = [Target(none, np.zeros((0, 128)), tuple(p), k) for k, p in enumerate(poses)]
-    spec = EpisodeSpec(0, (0.6, 1.5, 0.0), tuple(poses[3]), "map", 3, 2.9, 50)
-    agent.reset(*spec.start)
-    ep, rows = run_episode(
-        planner, agent, ctrl, sense, lambda v: targets[v], targets[3], z[3], spec, ctrl.distance, cfg
+    ep, rows, _, _ = _corridor_episode(
+        (40, 60),
+        poses,
+        edges,
+        cfg,
+        lambda agent: _AliasWhileAligning(poses, agent, goal=3, alias=8, near=0.35),
+        (0.6, 1.5, 0.0),
+        3,
+        2.9,
+        50,
     )
     trace = [(r["status"], r["map_vertex"], r["target"], round(r["goal_distance_m"], 2)) for r in rows]
     assert any(r["status"] == "align" and r["target"] == 3 for r in rows), trace  # it reached the goal's place
