@@ -373,6 +373,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "nonzero-tau": {"calibration": {"cluster_zeros": False}},
     # another global encoder on the same local features (Pearson r per encoder)
     "cnn-gem": {"descriptors": {"encoder": "cnn-gem"}},
+    # archives: PCA-whitened 256-D global descriptors (1 KiB per image instead of 32 KiB); node F1
+    # 0.007 below 8192-D over seven benchmark worlds (reports/bench/scale.md); needs > 256 images
+    "compact": {"descriptors": {"pca_dim": 256}},
 }
 
 

@@ -32,6 +32,8 @@ def test_presets_and_chaining():
     assert sift.features.extractor is C.Extractor.SIFT
     chained = C.build_config("fast+no-msf")
     assert chained.verify.matcher is C.Matcher.MNN and chained.graph.msf is False
+    compact = C.build_config("fast+compact")
+    assert compact.descriptors.pca_dim == 256 and compact.verify.matcher is C.Matcher.MNN
     with pytest.raises(UserError, match="unknown preset"):
         C.build_config("nope")
 
