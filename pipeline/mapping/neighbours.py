@@ -52,6 +52,7 @@ __all__ = [
     "search",
     "sorted_capped",
     "update",
+    "within_radius",
 ]
 
 log = logging.getLogger(__name__)
@@ -129,11 +130,18 @@ def rank_hits(
     c = np.asarray(labels, np.int64).reshape(-1)
     ok = (c >= 0) & (c != q)
     q, c = q[ok], c[ok]
-    d = exact_distances(x, q, c)
-    if r2 is not None:
-        keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
-        q, c, d = q[keep], c[keep], d[keep]
+    q, c, d = within_radius(q, c, exact_distances(x, q, c), r2)
     return sorted_capped(q, c, d, cap)
+
+
+def within_radius(
+    q: np.ndarray, c: np.ndarray, d: np.ndarray, r2: float | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The entries whose L2 distance ``d`` is within squared radius ``r2`` (None = all), order kept."""
+    if r2 is None:
+        return q, c, d
+    keep = d.astype(np.float64) ** 2 <= r2  # exact: a float32 squares without rounding in float64
+    return q[keep], c[keep], d[keep]
 
 
 def _exact_knn(x: np.ndarray, queries: np.ndarray, among: np.ndarray | None, length: int, desc: str):
@@ -233,10 +241,10 @@ def update(
     mq = np.concatenate([old_q, aq])
     mc = np.concatenate([old_c, ac])
     md = np.concatenate([old_d, ad]).astype(np.float32)
+    whole = np.isinf(bd) & (np.bincount(mq, minlength=n) <= length)  # nothing cut: every other image
     exact = _within(md, mc, bd[mq], bc[mq])
     mq, mc, md = sorted_capped(mq[exact], mc[exact], md[exact], length)
     count = np.bincount(mq, minlength=n)
-    whole = np.isinf(bd) & (np.bincount(np.concatenate([old_q, aq]), minlength=n) <= length)
     complete = np.zeros(n, bool)
     complete[old_rows] = whole[old_rows]
     short = old_rows[(count[old_rows] < min(needed, n - 1)) & ~complete[old_rows]]

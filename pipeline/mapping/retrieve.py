@@ -510,10 +510,7 @@ def _keeps_lists(n: int, rc: RetrievalConfig) -> bool:
 
 def _select(lists: neighbours.Lists, cap: int, r2: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Undirected pairs (a < b) of each list's first ``cap`` entries within squared radius ``r2``."""
-    q, c, d = lists.q, lists.c, lists.d
-    if r2 is not None:
-        keep = d.astype(np.float64) ** 2 <= r2
-        q, c, d = q[keep], c[keep], d[keep]
+    q, c, d = neighbours.within_radius(lists.q, lists.c, lists.d, r2)
     q, c, d = neighbours.sorted_capped(q, c, d, cap, presorted=True)  # a filter keeps the order
     return _finish([q], [c], [d])
 
@@ -582,16 +579,18 @@ def main(cfg: BuildConfig, run: RunLayout) -> Path:
         return run.candidates
     ids, x = load_descriptors(run, path_order=True)  # ties by row then fall as in a fresh build of the same images
     mode_name = str(rc.mode)
-    if radius_mode and len(ids) < rc.exhaustive_below:
+    exhaustive = radius_mode and len(ids) < rc.exhaustive_below
+    keeps_lists = not exhaustive and _keeps_lists(len(ids), rc)
+    if exhaustive:
         mode_name = "exhaustive"
         a, b, d = exhaustive_pairs(x)
         radius, search = None, {"index": "exhaustive", "images": len(ids)}
         what = f"exhaustive ({len(ids)} images < retrieval.exhaustive_below = {rc.exhaustive_below})"
-    elif _keeps_lists(len(ids), rc):
+    elif keeps_lists:
         a, b, d, what, radius, search = _retrieve_from_lists(run, ids, x, rc, d_vpr)
     else:
         a, b, d, what, radius, search = _retrieve(x, rc, d_vpr)
-    if mode_name == "exhaustive" or not _keeps_lists(len(ids), rc):
+    if not keeps_lists:
         run.neighbours.unlink(missing_ok=True)  # lists of an earlier build: they would name removed images
     st = degree_stats(len(ids), a, b)
     log.info(

@@ -77,6 +77,7 @@ __all__ = [
     "run_episode",
     "sample_episodes",
     "step_limit",
+    "turn_steps",
 ]
 
 log = logging.getLogger(__name__)
@@ -141,7 +142,23 @@ def run_episode(
     decision = None
     look = LookAround(cfg, controller.max_w)
     lock_left = 0  # goal lock: steps the goal stays the target after the controller aligned at its place
-    lock_steps = math.ceil(2 * math.pi / max(1e-9, controller.max_w * cfg.dt_s)) + 2
+    lock_steps = turn_steps(controller.max_w, cfg.dt_s) + 2
+
+    def move(cmd: Command) -> bool:
+        """One control period of ``cmd``: collisions and path length counted; True when blocked."""
+        nonlocal collisions, length
+        px, py, _ = agent.pose
+        blocked = agent.step(cmd.v, cmd.omega, cfg.dt_s)
+        collisions += int(blocked)
+        nx_, ny_, _ = agent.pose
+        length += math.hypot(nx_ - px, ny_ - py)
+        return blocked
+
+    def stopped(d_goal: float) -> tuple[bool, str]:
+        """The robot stops here: (success, reason) by the success radius."""
+        ok = d_goal <= cfg.success_radius_m
+        return ok, "success" if ok else "stopped-away"
+
     for step in range(spec.max_steps):
         t0 = time.perf_counter()
         desc, obs = sense()
@@ -176,8 +193,7 @@ def run_episode(
             if approach.status not in ("drive", "turn"):
                 approach = None
         if decision.done and approach is None:
-            success = d_goal <= cfg.success_radius_m
-            reason = "success" if success else "stopped-away"
+            success, reason = stopped(d_goal)
             rows.append(_finish_row(row, cmd, target_v, False, t0))
             break
         if no_path >= cfg.no_path_patience:
@@ -196,38 +212,27 @@ def run_episode(
             lock_left -= 1
             cmd, target_v = controller.act(obs, goal_target), planner.goal
             if cmd.status == "arrived":
-                success = d_goal <= cfg.success_radius_m
-                reason = "success" if success else "stopped-away"
+                success, reason = stopped(d_goal)
                 rows.append(_finish_row(row, cmd, target_v, False, t0))
                 break
             if cmd.status in ("search", "drive"):
                 lock_left = 0  # lost the goal's view, or no longer at its place: the plan leads again
-            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
-            collisions += int(collided)
+            collided = move(cmd)
         elif approach is not None:  # confirming the goal: drive on to its view
             cmd, target_v = approach, planner.goal
-            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
-            collisions += int(collided)
-            nx_, ny_, _ = agent.pose
-            length += math.hypot(nx_ - x, ny_ - y)
+            collided = move(cmd)
         elif turning:  # look around: one turn in place, the belief updated at every heading
             cmd = Command(0.0, look.omega, "look-around")
-            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
-            collisions += int(collided)
+            collided = move(cmd)
         elif planner.path:
             cmd, target_v = _command(planner, decision, controller, obs, target_of, goal_target)
             if cfg.goal_lock and target_v == planner.goal and cmd.status == "align":
                 lock_left = lock_steps  # at the goal's place: a replan must not take the robot away now
             if cfg.stop_at_goal_view and target_v == planner.goal and cmd.status == "arrived":
-                success = d_goal <= cfg.success_radius_m  # the controller sees the goal image's view
-                reason = "success" if success else "stopped-away"
+                success, reason = stopped(d_goal)  # the controller sees the goal image's view
                 rows.append(_finish_row(row, cmd, target_v, False, t0))
                 break
-            collided = agent.step(cmd.v, cmd.omega, cfg.dt_s)
-            if collided:
-                collisions += 1
-            nx_, ny_, _ = agent.pose
-            length += math.hypot(nx_ - x, ny_ - y)
+            collided = move(cmd)
         else:  # no plan yet (start vertex in another component): look around
             cmd = Command(0.0, controller.max_w * 0.6, "no-path")
             agent.step(cmd.v, cmd.omega, cfg.dt_s)
@@ -253,6 +258,11 @@ def run_episode(
     return episode, rows
 
 
+def turn_steps(max_w: float, dt_s: float) -> int:
+    """Control periods of one full turn in place at ``max_w`` rad/s."""
+    return math.ceil(2 * math.pi / max(1e-9, abs(max_w) * dt_s))
+
+
 class LookAround:
     """Turn round at a place whose views the robot no longer sees (``navigate.lookaround_hops``).
 
@@ -270,7 +280,7 @@ class LookAround:
         self.margin = int(cfg.lookaround_hops)
         self.limit = int(cfg.lookaround_max)
         self.omega = float(max_w)
-        self.turn_steps = math.ceil(2 * math.pi / max(1e-9, abs(max_w) * cfg.dt_s))
+        self.turn_steps = turn_steps(max_w, cfg.dt_s)
         self.count = 0
         self.reset()
 
